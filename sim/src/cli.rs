@@ -1,0 +1,598 @@
+//! The `r2r` command: subcommands over a dataset folder. With `--json`, stdout carries
+//! exactly one JSON document; logs and tables go to stderr.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand};
+use serde_json::json;
+
+use crate::dataset::{R2rPath, Split};
+use crate::env::{Action, BatchEnv, EnvConfig};
+use crate::features::{Dtype, FeatureStore};
+use crate::metrics::{ResultEntry, Summary};
+use crate::panorama::ViewIndex;
+use crate::world::{World, split_path};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "r2r",
+    version,
+    about = "The R2R world: graphs, candidates, features, episodes, metrics"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Args, Clone)]
+pub struct DataDir {
+    /// Dataset folder: connectivity/<scan>_connectivity.json, R2R_<split>.json, features/.
+    #[arg(long, value_name = "DIR")]
+    pub data_dir: PathBuf,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Dataset and graph statistics (validates every split it reads).
+    Stats {
+        #[command(flatten)]
+        data: DataDir,
+        /// Splits to read (default: every R2R_<split>.json in the folder).
+        #[arg(long = "split", value_name = "SPLIT")]
+        splits: Vec<String>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The candidates of one viewpoint, in candidate order.
+    Candidates {
+        #[command(flatten)]
+        data: DataDir,
+        #[arg(long)]
+        scan: String,
+        #[arg(long)]
+        viewpoint: String,
+        /// The agent's current view (0–35); relative headings are taken from it.
+        #[arg(long, default_value_t = 12)]
+        view: usize,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Feature stores: convert, derive geometry features, inspect.
+    #[command(subcommand)]
+    Features(FeaturesCommand),
+    /// Sample shortest-path routes (R2R JSON without instructions) for augmentation.
+    Routes {
+        #[command(flatten)]
+        data: DataDir,
+        /// Scans to sample in, comma-separated (default: every scan of the folder).
+        #[arg(long, value_delimiter = ',')]
+        scans: Vec<String>,
+        /// Sample in the scans of this split instead.
+        #[arg(long, conflicts_with = "scans")]
+        split: Option<String>,
+        /// Routes per scan (0: every qualifying route).
+        #[arg(long, default_value_t = 100)]
+        per_scan: usize,
+        #[arg(long, default_value_t = 4)]
+        min_edges: usize,
+        #[arg(long, default_value_t = 6)]
+        max_edges: usize,
+        /// Minimum path length in metres.
+        #[arg(long, default_value_t = 5.0)]
+        min_length: f64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 1_000_000)]
+        first_path_id: i64,
+        /// Output R2R JSON file.
+        #[arg(long, value_name = "FILE")]
+        out: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Score an official-format result file against a split.
+    Score {
+        #[command(flatten)]
+        data: DataDir,
+        #[arg(long, value_name = "FILE")]
+        results: PathBuf,
+        #[arg(long)]
+        split: String,
+        /// Score the episodes present instead of requiring every instr_id once.
+        #[arg(long)]
+        allow_partial: bool,
+        /// Add per-episode metrics keyed by instr_id.
+        #[arg(long)]
+        per_episode: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Benchmark observation assembly, panorama gathering and start-up.
+    Bench {
+        #[command(flatten)]
+        data: DataDir,
+        #[arg(long, default_value_t = 64)]
+        batch: usize,
+        /// Seconds of stepping to time.
+        #[arg(long, default_value_t = 5.0)]
+        seconds: f64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// D of the random f16 store used when the folder has none.
+        #[arg(long, default_value_t = 2048)]
+        random_dim: usize,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Build a small world, run a teacher and a random walker through the batch
+    /// environment, write result files and score them.
+    Demo {
+        /// Folder for the demo world and its result files.
+        #[arg(long, default_value = "runs/demo")]
+        out: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum FeaturesCommand {
+    /// Convert between the community's ResNet TSV and the binary store (by extension:
+    /// .tsv is TSV, anything else is the binary format).
+    Convert {
+        #[arg(long, value_name = "FILE")]
+        input: PathBuf,
+        #[arg(long, value_name = "FILE")]
+        output: PathBuf,
+        /// dtype of a binary output.
+        #[arg(long, default_value = "f16")]
+        dtype: Dtype,
+        /// Expected D of a TSV input (default: inferred from its first line).
+        #[arg(long)]
+        dim: Option<usize>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Derive geometry features from the graphs and write them to a binary store.
+    Geometry {
+        #[command(flatten)]
+        data: DataDir,
+        /// Output store (default: DIR/features/geometry.r2rf).
+        #[arg(long, value_name = "FILE")]
+        output: Option<PathBuf>,
+        /// Values per view; above 16 the base features are lifted.
+        #[arg(long, default_value_t = crate::geometry::BASE_DIM)]
+        dim: usize,
+        #[arg(long, default_value = "f32")]
+        dtype: Dtype,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Print a store's summary (verifies its checksums).
+    Info {
+        #[arg(long, value_name = "FILE")]
+        store: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// Prints `value` as the single JSON document on stdout, or `text` for people.
+fn emit(json: bool, value: &serde_json::Value, text: impl FnOnce() -> String) {
+    if json {
+        println!("{}", serde_json::to_string(value).expect("serialisable"));
+    } else {
+        println!("{}", text());
+    }
+}
+
+pub fn main(allocations: &dyn Fn() -> u64) -> std::process::ExitCode {
+    let cli = Cli::parse();
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .init();
+    match run(cli, allocations) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+/// Splits present in a folder: every `R2R_<split>.json`, sorted.
+pub fn splits_in(data_dir: &Path) -> Result<Vec<String>> {
+    let mut splits = Vec::new();
+    for entry in
+        std::fs::read_dir(data_dir).with_context(|| format!("reading {}", data_dir.display()))?
+    {
+        let name = entry?.file_name();
+        if let Some(split) = name
+            .to_str()
+            .and_then(|n| n.strip_prefix("R2R_")?.strip_suffix(".json"))
+        {
+            splits.push(split.to_owned());
+        }
+    }
+    splits.sort();
+    Ok(splits)
+}
+
+fn summary_text(name: &str, s: &Summary) -> String {
+    format!(
+        "{name:<12} {:>6} {:>7.2} {:>7.2} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>6.1}",
+        s.episodes,
+        s.nl,
+        s.ne,
+        100.0 * s.sr,
+        100.0 * s.osr,
+        100.0 * s.spl,
+        100.0 * s.ndtw,
+        100.0 * s.sdtw
+    )
+}
+
+const SUMMARY_HEADER: &str =
+    "split        episodes     NL      NE     SR    OSR    SPL   nDTW   SDTW";
+
+pub fn run(cli: Cli, allocations: &dyn Fn() -> u64) -> Result<()> {
+    match cli.command {
+        Command::Stats { data, splits, json } => {
+            let world = World::load(&data.data_dir)?;
+            let splits = if splits.is_empty() {
+                splits_in(&data.data_dir)?
+            } else {
+                splits
+            };
+            let graph = crate::stats::graph_stats(&world);
+            let mut split_stats = Vec::new();
+            for name in &splits {
+                let split = Split::load(&data.data_dir, name, &world)?;
+                split_stats.push(crate::stats::split_stats(&world, &split));
+            }
+            let value = json!({ "data_dir": data.data_dir.display().to_string(), "graph": graph, "splits": split_stats });
+            emit(json, &value, || {
+                serde_json::to_string_pretty(&value).expect("serialisable")
+            });
+        }
+        Command::Candidates {
+            data,
+            scan,
+            viewpoint,
+            view,
+            json,
+        } => {
+            let world = World::load_scans(&data.data_dir, std::slice::from_ref(&scan))?;
+            let scan_index = world.scan_index(&scan).expect("loaded");
+            let graph = world.scan(scan_index);
+            let local = graph.index_of(&viewpoint).with_context(|| {
+                format!("scan {scan}: viewpoint {viewpoint} is not in the graph")
+            })?;
+            let current =
+                ViewIndex::new(view).with_context(|| format!("--view {view}: must be 0–35"))?;
+            let list: Vec<_> = world
+                .candidates(scan_index, local)
+                .iter()
+                .map(|c| {
+                    json!({
+                        "viewpoint": graph.viewpoint_id(c.to),
+                        "view": c.view.index(),
+                        "heading": c.heading,
+                        "elevation": c.elevation,
+                        "rel_heading": c.rel_heading(current),
+                        "distance": c.distance,
+                    })
+                })
+                .collect();
+            let value = serde_json::Value::Array(list);
+            emit(json, &value, || {
+                let mut text = String::from(
+                    "k  viewpoint                         view  heading  elevation  rel_heading  distance\n",
+                );
+                for (k, c) in world.candidates(scan_index, local).iter().enumerate() {
+                    text.push_str(&format!(
+                        "{k:<2} {:<33} {:>4} {:>8.4} {:>10.4} {:>12.4} {:>9.3}\n",
+                        graph.viewpoint_id(c.to),
+                        c.view.index(),
+                        c.heading,
+                        c.elevation,
+                        c.rel_heading(current),
+                        c.distance
+                    ));
+                }
+                text
+            });
+        }
+        Command::Features(cmd) => features(cmd)?,
+        Command::Routes {
+            data,
+            scans,
+            split,
+            per_scan,
+            min_edges,
+            max_edges,
+            min_length,
+            seed,
+            first_path_id,
+            out,
+            json,
+        } => {
+            let names = match split {
+                Some(s) => Split::scans_in(&split_path(&data.data_dir, &s))?,
+                None if scans.is_empty() => crate::world::scan_names(&data.data_dir)?,
+                None => scans,
+            };
+            let world = World::load_scans(&data.data_dir, &names)?;
+            let indices: Vec<u32> = (0..world.scans().len() as u32).collect();
+            let filter = crate::routes::RouteFilter {
+                min_edges,
+                max_edges,
+                min_length,
+                max_length: f64::INFINITY,
+                per_scan: (per_scan > 0).then_some(per_scan),
+                seed,
+                first_path_id,
+            };
+            let routes = crate::routes::sample_routes(&world, &indices, &filter);
+            write_r2r(&out, &routes)?;
+            let value = json!({ "out": out.display().to_string(), "routes": routes.len(), "scans": names.len() });
+            emit(json, &value, || {
+                format!(
+                    "wrote {} routes in {} scans to {}",
+                    routes.len(),
+                    names.len(),
+                    out.display()
+                )
+            });
+        }
+        Command::Score {
+            data,
+            results,
+            split,
+            allow_partial,
+            per_episode,
+            json,
+        } => {
+            let names = Split::scans_in(&split_path(&data.data_dir, &split))?;
+            let world = World::load_scans(&data.data_dir, &names)?;
+            let split_data = Split::load(&data.data_dir, &split, &world)?;
+            let entries = crate::metrics::read_results(&results)?;
+            let report = crate::metrics::score_results(
+                &world,
+                &split_data,
+                &entries,
+                allow_partial,
+                per_episode,
+            )
+            .with_context(|| format!("scoring {}", results.display()))?;
+            let value = serde_json::to_value(&report)?;
+            emit(json, &value, || {
+                format!(
+                    "{SUMMARY_HEADER}\n{}",
+                    summary_text(&split, &report.summary)
+                )
+            });
+        }
+        Command::Bench {
+            data,
+            batch,
+            seconds,
+            seed,
+            random_dim,
+            json,
+        } => {
+            if batch == 0 {
+                bail!("--batch must be at least 1");
+            }
+            let config = crate::bench::BenchConfig {
+                data_dir: data.data_dir,
+                batch,
+                seconds,
+                seed,
+                random_dim,
+                orientation_size: 128,
+            };
+            let report = crate::bench::run(&config, allocations)?;
+            let value = serde_json::to_value(&report)?;
+            emit(json, &value, || {
+                serde_json::to_string_pretty(&value).expect("serialisable")
+            });
+        }
+        Command::Demo { out, seed, json } => demo(&out, seed, json)?,
+    }
+    Ok(())
+}
+
+fn write_r2r(path: &Path, routes: &[R2rPath]) -> Result<()> {
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent)
+            .with_context(|| format!("creating {}", parent.display()))?;
+    }
+    let text = serde_json::to_string_pretty(routes)?;
+    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
+}
+
+fn features(cmd: FeaturesCommand) -> Result<()> {
+    let is_tsv = |p: &Path| p.extension().is_some_and(|e| e == "tsv");
+    match cmd {
+        FeaturesCommand::Convert {
+            input,
+            output,
+            dtype,
+            dim,
+            json,
+        } => {
+            let store = if is_tsv(&input) {
+                FeatureStore::read_tsv(&input, dim)?
+            } else {
+                FeatureStore::open(&input)?
+            };
+            if is_tsv(&output) {
+                store.write_tsv(&output)?;
+            } else {
+                store.write(&output, dtype)?;
+            }
+            let written = if is_tsv(&output) {
+                store.summary()
+            } else {
+                FeatureStore::open(&output)?.summary()
+            };
+            let value = serde_json::to_value(&written)?;
+            emit(json, &value, || {
+                format!(
+                    "wrote {}: {} viewpoints × 36 × {}",
+                    output.display(),
+                    written.viewpoints,
+                    written.dim
+                )
+            });
+        }
+        FeaturesCommand::Geometry {
+            data,
+            output,
+            dim,
+            dtype,
+            json,
+        } => {
+            if dim < crate::geometry::BASE_DIM {
+                bail!(
+                    "--dim {dim}: geometry features need at least {}",
+                    crate::geometry::BASE_DIM
+                );
+            }
+            let world = World::load(&data.data_dir)?;
+            let output =
+                output.unwrap_or_else(|| data.data_dir.join("features").join("geometry.r2rf"));
+            crate::geometry::write_geometry_store(&world, &output, dim, dtype)?;
+            let summary = FeatureStore::open(&output)?.summary();
+            let value = serde_json::to_value(&summary)?;
+            emit(json, &value, || {
+                format!(
+                    "wrote {}: {} viewpoints × 36 × {}",
+                    output.display(),
+                    summary.viewpoints,
+                    summary.dim
+                )
+            });
+        }
+        FeaturesCommand::Info { store, json } => {
+            let summary = FeatureStore::open(&store)?.summary();
+            let value = serde_json::to_value(&summary)?;
+            emit(json, &value, || {
+                serde_json::to_string_pretty(&value).expect("serialisable")
+            });
+        }
+    }
+    Ok(())
+}
+
+/// The demo: three toy buildings, routes with plain instructions, a teacher and a random
+/// walker stepped in the batch environment, result files scored by the scorer.
+fn demo(out: &Path, seed: u64, json: bool) -> Result<()> {
+    let connectivity = out.join("connectivity");
+    std::fs::create_dir_all(&connectivity)
+        .with_context(|| format!("creating {}", connectivity.display()))?;
+    let names: Vec<String> = (0..3).map(|i| format!("toy{i}")).collect();
+    for (i, name) in names.iter().enumerate() {
+        let entries = crate::toy::grid_building(seed * 16 + i as u64, 7, 0.5);
+        let path = crate::world::connectivity_path(out, name);
+        std::fs::write(&path, serde_json::to_string(&entries)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    let world = World::load(out)?;
+    let indices: Vec<u32> = (0..world.scans().len() as u32).collect();
+    let filter = crate::routes::RouteFilter {
+        per_scan: Some(40),
+        seed,
+        first_path_id: 1,
+        ..Default::default()
+    };
+    let mut routes = crate::routes::sample_routes(&world, &indices, &filter);
+    for r in &mut routes {
+        let scan = world.scan(world.scan_index(&r.scan).expect("loaded"));
+        let path: Vec<u32> = r
+            .path
+            .iter()
+            .map(|v| scan.index_of(v).expect("sampled"))
+            .collect();
+        r.instructions = vec![crate::toy::describe_route(scan, &path, r.heading)];
+    }
+    write_r2r(&split_path(out, "demo"), &routes)?;
+    let split = Split::load(out, "demo", &world)?;
+
+    let mut reports = serde_json::Map::new();
+    let mut table = vec![SUMMARY_HEADER.to_owned()];
+    for agent in ["teacher", "random"] {
+        let mut env = BatchEnv::new(&world, EnvConfig::default());
+        let mut results = Vec::new();
+        let mut rng = rand::SeedableRng::seed_from_u64(seed);
+        for batch in split.episodes.chunks(64) {
+            env.reset(batch.iter().map(Into::into))?;
+            // The random walker takes five random moves, then stops.
+            while !env.all_done() {
+                let actions: Vec<Action> = env
+                    .observations()
+                    .iter()
+                    .map(|o| match agent {
+                        "teacher" => {
+                            Action::from_index(o.teacher as usize, o.candidate_count as usize)
+                                .expect("teacher in range")
+                        }
+                        _ if o.steps >= 5 || o.candidate_count == 0 => Action::Stop,
+                        _ => Action::Move(rand::Rng::random_range(
+                            &mut rng as &mut rand_chacha::ChaCha8Rng,
+                            0..o.candidate_count,
+                        )),
+                    })
+                    .collect();
+                env.step(&actions)?;
+            }
+            for (i, e) in batch.iter().enumerate() {
+                let scan = world.scan(e.scan);
+                let trajectory = env
+                    .trajectory(i)
+                    .iter()
+                    .map(|p| {
+                        (
+                            scan.viewpoint_id(p.viewpoint).to_owned(),
+                            p.heading,
+                            p.elevation,
+                        )
+                    })
+                    .collect();
+                results.push(ResultEntry {
+                    instr_id: e.instr_id.clone(),
+                    trajectory,
+                });
+            }
+        }
+        let file = out.join(format!("results_{agent}.json"));
+        crate::metrics::write_results(&file, &results)?;
+        let report = crate::metrics::score_results(
+            &world,
+            &split,
+            &crate::metrics::read_results(&file)?,
+            false,
+            false,
+        )?;
+        table.push(summary_text(agent, &report.summary));
+        reports.insert(agent.to_owned(), serde_json::to_value(report.summary)?);
+    }
+    let value = serde_json::Value::Object(reports);
+    emit(json, &value, || {
+        format!(
+            "demo world in {} ({} episodes)\n{}",
+            out.display(),
+            split.episodes.len(),
+            table.join("\n")
+        )
+    });
+    Ok(())
+}
