@@ -210,9 +210,7 @@ pub fn main(allocations: &dyn Fn() -> u64) -> std::process::ExitCode {
 /// Splits present in a folder: every `R2R_<split>.json`, sorted.
 pub fn splits_in(data_dir: &Path) -> Result<Vec<String>> {
     let mut splits = Vec::new();
-    for entry in
-        std::fs::read_dir(data_dir).with_context(|| format!("reading {}", data_dir.display()))?
-    {
+    for entry in std::fs::read_dir(data_dir).with_context(|| format!("reading {}", data_dir.display()))? {
         let name = entry?.file_name();
         if let Some(split) = name
             .to_str()
@@ -239,8 +237,7 @@ fn summary_text(name: &str, s: &Summary) -> String {
     )
 }
 
-const SUMMARY_HEADER: &str =
-    "split        episodes     NL      NE     SR    OSR    SPL   nDTW   SDTW";
+const SUMMARY_HEADER: &str = "split        episodes     NL      NE     SR    OSR    SPL   nDTW   SDTW";
 
 pub fn run(cli: Cli, allocations: &dyn Fn() -> u64) -> Result<()> {
     match cli.command {
@@ -272,11 +269,10 @@ pub fn run(cli: Cli, allocations: &dyn Fn() -> u64) -> Result<()> {
             let world = World::load_scans(&data.data_dir, std::slice::from_ref(&scan))?;
             let scan_index = world.scan_index(&scan).expect("loaded");
             let graph = world.scan(scan_index);
-            let local = graph.index_of(&viewpoint).with_context(|| {
-                format!("scan {scan}: viewpoint {viewpoint} is not in the graph")
-            })?;
-            let current =
-                ViewIndex::new(view).with_context(|| format!("--view {view}: must be 0–35"))?;
+            let local = graph
+                .index_of(&viewpoint)
+                .with_context(|| format!("scan {scan}: viewpoint {viewpoint} is not in the graph"))?;
+            let current = ViewIndex::new(view).with_context(|| format!("--view {view}: must be 0–35"))?;
             let list: Vec<_> = world
                 .candidates(scan_index, local)
                 .iter()
@@ -342,7 +338,8 @@ pub fn run(cli: Cli, allocations: &dyn Fn() -> u64) -> Result<()> {
             };
             let routes = crate::routes::sample_routes(&world, &indices, &filter);
             write_r2r(&out, &routes)?;
-            let value = json!({ "out": out.display().to_string(), "routes": routes.len(), "scans": names.len() });
+            let value =
+                json!({ "out": out.display().to_string(), "routes": routes.len(), "scans": names.len() });
             emit(json, &value, || {
                 format!(
                     "wrote {} routes in {} scans to {}",
@@ -364,20 +361,12 @@ pub fn run(cli: Cli, allocations: &dyn Fn() -> u64) -> Result<()> {
             let world = World::load_scans(&data.data_dir, &names)?;
             let split_data = Split::load(&data.data_dir, &split, &world)?;
             let entries = crate::metrics::read_results(&results)?;
-            let report = crate::metrics::score_results(
-                &world,
-                &split_data,
-                &entries,
-                allow_partial,
-                per_episode,
-            )
-            .with_context(|| format!("scoring {}", results.display()))?;
+            let report =
+                crate::metrics::score_results(&world, &split_data, &entries, allow_partial, per_episode)
+                    .with_context(|| format!("scoring {}", results.display()))?;
             let value = serde_json::to_value(&report)?;
             emit(json, &value, || {
-                format!(
-                    "{SUMMARY_HEADER}\n{}",
-                    summary_text(&split, &report.summary)
-                )
+                format!("{SUMMARY_HEADER}\n{}", summary_text(&split, &report.summary))
             });
         }
         Command::Bench {
@@ -412,8 +401,7 @@ pub fn run(cli: Cli, allocations: &dyn Fn() -> u64) -> Result<()> {
 
 fn write_r2r(path: &Path, routes: &[R2rPath]) -> Result<()> {
     if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent)
-            .with_context(|| format!("creating {}", parent.display()))?;
+        std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
     }
     let text = serde_json::to_string_pretty(routes)?;
     std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
@@ -468,8 +456,7 @@ fn features(cmd: FeaturesCommand) -> Result<()> {
                 );
             }
             let world = World::load(&data.data_dir)?;
-            let output =
-                output.unwrap_or_else(|| data.data_dir.join("features").join("geometry.r2rf"));
+            let output = output.unwrap_or_else(|| data.data_dir.join("features").join("geometry.r2rf"));
             crate::geometry::write_geometry_store(&world, &output, dim, dtype)?;
             let summary = FeatureStore::open(&output)?.summary();
             let value = serde_json::to_value(&summary)?;
@@ -497,8 +484,7 @@ fn features(cmd: FeaturesCommand) -> Result<()> {
 /// walker stepped in the batch environment, result files scored by the scorer.
 fn demo(out: &Path, seed: u64, json: bool) -> Result<()> {
     let connectivity = out.join("connectivity");
-    std::fs::create_dir_all(&connectivity)
-        .with_context(|| format!("creating {}", connectivity.display()))?;
+    std::fs::create_dir_all(&connectivity).with_context(|| format!("creating {}", connectivity.display()))?;
     let names: Vec<String> = (0..3).map(|i| format!("toy{i}")).collect();
     for (i, name) in names.iter().enumerate() {
         let entries = crate::toy::grid_building(seed * 16 + i as u64, 7, 0.5);
@@ -541,10 +527,8 @@ fn demo(out: &Path, seed: u64, json: bool) -> Result<()> {
                     .observations()
                     .iter()
                     .map(|o| match agent {
-                        "teacher" => {
-                            Action::from_index(o.teacher as usize, o.candidate_count as usize)
-                                .expect("teacher in range")
-                        }
+                        "teacher" => Action::from_index(o.teacher as usize, o.candidate_count as usize)
+                            .expect("teacher in range"),
                         _ if o.steps >= 5 || o.candidate_count == 0 => Action::Stop,
                         _ => Action::Move(rand::Rng::random_range(
                             &mut rng as &mut rand_chacha::ChaCha8Rng,
@@ -559,13 +543,7 @@ fn demo(out: &Path, seed: u64, json: bool) -> Result<()> {
                 let trajectory = env
                     .trajectory(i)
                     .iter()
-                    .map(|p| {
-                        (
-                            scan.viewpoint_id(p.viewpoint).to_owned(),
-                            p.heading,
-                            p.elevation,
-                        )
-                    })
+                    .map(|p| (scan.viewpoint_id(p.viewpoint).to_owned(), p.heading, p.elevation))
                     .collect();
                 results.push(ResultEntry {
                     instr_id: e.instr_id.clone(),

@@ -11,10 +11,7 @@ use crate::world::World;
 #[derive(Debug, thiserror::Error)]
 pub enum DatasetError {
     #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    Io { path: PathBuf, source: std::io::Error },
     #[error("{path}: invalid R2R JSON: {source}")]
     Json {
         path: PathBuf,
@@ -33,9 +30,7 @@ pub enum DatasetError {
         scan: String,
         viewpoint: String,
     },
-    #[error(
-        "{path}: path_id {path_id}: not a walk on the graph of scan {scan}: no edge {from} -> {to}"
-    )]
+    #[error("{path}: path_id {path_id}: not a walk on the graph of scan {scan}: no edge {from} -> {to}")]
     NotAWalk {
         path: PathBuf,
         path_id: String,
@@ -228,15 +223,12 @@ fn validate(origin: &Path, item: &R2rPath, world: &World) -> Result<Route, Datas
     }
     let mut path = Vec::with_capacity(item.path.len());
     for vp in &item.path {
-        path.push(
-            scan.index_of(vp)
-                .ok_or_else(|| DatasetError::UnknownViewpoint {
-                    path: origin.to_owned(),
-                    path_id: path_id.clone(),
-                    scan: item.scan.clone(),
-                    viewpoint: vp.clone(),
-                })?,
-        );
+        path.push(scan.index_of(vp).ok_or_else(|| DatasetError::UnknownViewpoint {
+            path: origin.to_owned(),
+            path_id: path_id.clone(),
+            scan: item.scan.clone(),
+            viewpoint: vp.clone(),
+        })?);
     }
     for w in path.windows(2) {
         if !scan.is_edge(w[0], w[1]) {

@@ -31,9 +31,7 @@ impl std::str::FromStr for RewardKind {
         match s {
             "paper" => Ok(RewardKind::Paper),
             "quantised" | "quantized" => Ok(RewardKind::Quantised),
-            other => Err(format!(
-                "unknown reward `{other}` (expected paper or quantised)"
-            )),
+            other => Err(format!("unknown reward `{other}` (expected paper or quantised)")),
         }
     }
 }
@@ -131,11 +129,7 @@ pub enum EnvError {
     #[error("episode {slot}: candidate {index} out of range ({count} candidates)")]
     BadAction { slot: usize, index: u16, count: u16 },
     #[error("episode {slot}: viewpoint {viewpoint} is not in scan {scan}")]
-    BadStart {
-        slot: usize,
-        scan: u32,
-        viewpoint: u32,
-    },
+    BadStart { slot: usize, scan: u32, viewpoint: u32 },
 }
 
 #[derive(Debug, Clone)]
@@ -227,8 +221,7 @@ impl<'w> BatchEnv<'w> {
     ) -> Observation {
         let global = self.world.global(scan, viewpoint);
         let range = self.world.candidate_table().range(global);
-        let candidates =
-            &self.world.candidate_table().all()[range.start as usize..range.end as usize];
+        let candidates = &self.world.candidate_table().all()[range.start as usize..range.end as usize];
         let graph = self.world.scan(scan);
         Observation {
             scan,
@@ -293,8 +286,8 @@ impl<'w> BatchEnv<'w> {
                     }
                 }
                 Action::Move(k) => {
-                    let c: Candidate = self.world.candidate_table().all()
-                        [(obs.candidates_start + k as u32) as usize];
+                    let c: Candidate =
+                        self.world.candidate_table().all()[(obs.candidates_start + k as u32) as usize];
                     let steps = obs.steps + 1;
                     let moved = self.observe(
                         obs.scan,
@@ -371,8 +364,7 @@ fn teacher_action(scan: &crate::graph::Scan, at: u32, goal: u32, candidates: &[C
         .iter()
         .enumerate()
         .min_by(|(_, a), (_, b)| {
-            (a.distance + scan.distance(a.to, goal))
-                .total_cmp(&(b.distance + scan.distance(b.to, goal)))
+            (a.distance + scan.distance(a.to, goal)).total_cmp(&(b.distance + scan.distance(b.to, goal)))
         })
         .map(|(k, _)| k as u16);
     best.unwrap_or(candidates.len() as u16)

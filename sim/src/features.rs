@@ -77,10 +77,7 @@ impl std::str::FromStr for Dtype {
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
     #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    Io { path: PathBuf, source: std::io::Error },
     #[error("{path}: not a feature store (bad magic bytes)")]
     BadMagic { path: PathBuf },
     #[error("{path}: unsupported store version {version}")]
@@ -208,10 +205,7 @@ fn key_table(keys: &[(String, String)]) -> Vec<u8> {
     table
 }
 
-fn index_keys(
-    path: &Path,
-    keys: &[(String, String)],
-) -> Result<HashMap<(String, String), u32>, StoreError> {
+fn index_keys(path: &Path, keys: &[(String, String)]) -> Result<HashMap<(String, String), u32>, StoreError> {
     let mut rows = HashMap::with_capacity(keys.len());
     for (i, k) in keys.iter().enumerate() {
         if rows.insert(k.clone(), i as u32).is_some() {
@@ -321,10 +315,7 @@ impl FeatureStore {
         let (keys_sum, data_sum) = (u64_at(48), u64_at(56));
         let data_len = count * VIEWS as u64 * dim as u64 * dtype.size() as u64;
         let expected = data_offset.saturating_add(data_len);
-        if data_offset % 64 != 0
-            || data_offset < HEADER_LEN as u64 + keys_len
-            || expected != file_len
-        {
+        if data_offset % 64 != 0 || data_offset < HEADER_LEN as u64 + keys_len || expected != file_len {
             return Err(StoreError::Truncated {
                 path: path.to_owned(),
                 expected,
@@ -354,10 +345,7 @@ impl FeatureStore {
         }
         let text = std::str::from_utf8(table).map_err(|e| StoreError::BadKey {
             path: path.to_owned(),
-            line: 1 + table[..e.valid_up_to()]
-                .iter()
-                .filter(|&&b| b == b'\n')
-                .count(),
+            line: 1 + table[..e.valid_up_to()].iter().filter(|&&b| b == b'\n').count(),
             reason: "not UTF-8".into(),
         })?;
         let mut keys = Vec::with_capacity(count as usize);
@@ -407,9 +395,7 @@ impl FeatureStore {
         &self.keys
     }
     pub fn row_of(&self, scan: &str, viewpoint: &str) -> Option<u32> {
-        self.rows
-            .get(&(scan.to_owned(), viewpoint.to_owned()))
-            .copied()
+        self.rows.get(&(scan.to_owned(), viewpoint.to_owned())).copied()
     }
 
     /// Row of every viewpoint of `world`, in the world's global order: the index map
@@ -418,13 +404,14 @@ impl FeatureStore {
         let mut out = Vec::with_capacity(world.total_viewpoints());
         for scan in world.scans() {
             for vp in scan.viewpoint_ids() {
-                out.push(self.row_of(scan.name(), vp).ok_or_else(|| {
-                    StoreError::MissingViewpoint {
-                        path: self.origin.clone(),
-                        scan: scan.name().to_owned(),
-                        viewpoint: vp.clone(),
-                    }
-                })?);
+                out.push(
+                    self.row_of(scan.name(), vp)
+                        .ok_or_else(|| StoreError::MissingViewpoint {
+                            path: self.origin.clone(),
+                            scan: scan.name().to_owned(),
+                            viewpoint: vp.clone(),
+                        })?,
+                );
             }
         }
         Ok(out)
@@ -469,17 +456,13 @@ impl FeatureStore {
             }
             Dtype::F16 => {
                 let data: &[f16] = bytemuck::cast_slice(self.bytes());
-                half::slice::HalfFloatSliceExt::convert_to_f32_slice(
-                    &data[start..start + out.len()],
-                    out,
-                );
+                half::slice::HalfFloatSliceExt::convert_to_f32_slice(&data[start..start + out.len()], out);
             }
         }
     }
 
     pub fn summary(&self) -> StoreSummary {
-        let scans: std::collections::HashSet<&str> =
-            self.keys.iter().map(|k| k.0.as_str()).collect();
+        let scans: std::collections::HashSet<&str> = self.keys.iter().map(|k| k.0.as_str()).collect();
         StoreSummary {
             path: self.origin.display().to_string(),
             viewpoints: self.len(),
@@ -510,8 +493,8 @@ impl FeatureStore {
         let mut row = vec![0.0f32; VIEWS * self.dim];
         for (r, (scan, vp)) in self.keys.iter().enumerate() {
             self.read_row(r as u32, &mut row);
-            let encoded = base64::engine::general_purpose::STANDARD
-                .encode(bytemuck::cast_slice::<f32, u8>(&row));
+            let encoded =
+                base64::engine::general_purpose::STANDARD.encode(bytemuck::cast_slice::<f32, u8>(&row));
             writeln!(out, "{scan}\t{vp}\t640\t480\t60\t{encoded}").map_err(io_err(&tmp))?;
         }
         out.flush().map_err(io_err(&tmp))?;
@@ -589,10 +572,7 @@ impl FeatureStore {
 }
 
 fn tmp_path(path: &Path) -> PathBuf {
-    let mut name = path
-        .file_name()
-        .map(|n| n.to_os_string())
-        .unwrap_or_default();
+    let mut name = path.file_name().map(|n| n.to_os_string()).unwrap_or_default();
     name.push(".tmp");
     path.with_file_name(name)
 }
@@ -647,8 +627,7 @@ impl StoreWriter {
         header.extend_from_slice(&(data_offset as u64).to_le_bytes());
         header.extend_from_slice(&xxhash_rust::xxh3::xxh3_64(&table).to_le_bytes());
         header.extend_from_slice(&0u64.to_le_bytes()); // data checksum, patched by finish
-        let write =
-            |out: &mut BufWriter<File>, bytes: &[u8]| out.write_all(bytes).map_err(io_err(&tmp));
+        let write = |out: &mut BufWriter<File>, bytes: &[u8]| out.write_all(bytes).map_err(io_err(&tmp));
         write(&mut out, &header)?;
         write(&mut out, &table)?;
         write(&mut out, &vec![0u8; data_offset - HEADER_LEN - table.len()])?;
@@ -682,15 +661,12 @@ impl StoreWriter {
             Dtype::F32 => self.scratch.extend_from_slice(bytemuck::cast_slice(row)),
             Dtype::F16 => {
                 for &v in row {
-                    self.scratch
-                        .extend_from_slice(&f16::from_f32(v).to_le_bytes());
+                    self.scratch.extend_from_slice(&f16::from_f32(v).to_le_bytes());
                 }
             }
         }
         self.hasher.update(&self.scratch);
-        self.out
-            .write_all(&self.scratch)
-            .map_err(io_err(&self.tmp))?;
+        self.out.write_all(&self.scratch).map_err(io_err(&self.tmp))?;
         self.written += 1;
         Ok(())
     }
@@ -711,8 +687,7 @@ impl StoreWriter {
             source: e.into_error(),
         })?;
         file.seek(SeekFrom::Start(56)).map_err(io_err(&self.tmp))?;
-        file.write_all(&sum.to_le_bytes())
-            .map_err(io_err(&self.tmp))?;
+        file.write_all(&sum.to_le_bytes()).map_err(io_err(&self.tmp))?;
         file.sync_all().map_err(io_err(&self.tmp))?;
         drop(file);
         std::fs::rename(&self.tmp, &self.path).map_err(io_err(&self.path))
@@ -777,12 +752,7 @@ impl PanoramaGather {
     }
 
     /// Fills `out` (`observations.len() · 36 · width` values).
-    pub fn gather(
-        &self,
-        store: &FeatureStore,
-        observations: &[crate::env::Observation],
-        out: &mut [f32],
-    ) {
+    pub fn gather(&self, store: &FeatureStore, observations: &[crate::env::Observation], out: &mut [f32]) {
         let width = self.width();
         assert_eq!(
             out.len(),
@@ -794,9 +764,7 @@ impl PanoramaGather {
             for (view, slot) in panorama.chunks_exact_mut(width).enumerate() {
                 let (visual, orientation) = slot.split_at_mut(self.dim);
                 store.read_view(row, view, visual);
-                let quad = self
-                    .orientation
-                    .quad(obs.view, crate::ViewIndex(view as u8));
+                let quad = self.orientation.quad(obs.view, crate::ViewIndex(view as u8));
                 for chunk in orientation.chunks_exact_mut(4) {
                     chunk.copy_from_slice(&quad);
                 }

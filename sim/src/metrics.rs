@@ -41,10 +41,7 @@ pub fn score_path(scan: &Scan, reference: &[u32], trajectory: &[u32]) -> PathMet
     );
     let goal = *reference.last().expect("non-empty");
     let start = reference[0];
-    let nl: f64 = trajectory
-        .windows(2)
-        .map(|w| scan.distance(w[0], w[1]))
-        .sum();
+    let nl: f64 = trajectory.windows(2).map(|w| scan.distance(w[0], w[1])).sum();
     let ne = scan.distance(*trajectory.last().expect("non-empty"), goal);
     let oracle_error = trajectory
         .iter()
@@ -150,10 +147,7 @@ pub struct ResultEntry {
 #[derive(Debug, thiserror::Error)]
 pub enum ScoreError {
     #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    Io { path: PathBuf, source: std::io::Error },
     #[error("{path}: invalid result file: {source}")]
     Json {
         path: PathBuf,
@@ -232,12 +226,7 @@ pub fn write_results(path: &Path, entries: &[ResultEntry]) -> Result<(), ScoreEr
 
 fn list_ids(ids: &[&str]) -> String {
     const SHOWN: usize = 10;
-    let mut text = ids
-        .iter()
-        .take(SHOWN)
-        .copied()
-        .collect::<Vec<_>>()
-        .join(", ");
+    let mut text = ids.iter().take(SHOWN).copied().collect::<Vec<_>>().join(", ");
     if ids.len() > SHOWN {
         text.push_str(&format!(", … ({} more)", ids.len() - SHOWN));
     }
@@ -307,14 +296,11 @@ pub fn score_results(
         let scan = world.scan(episode.scan);
         trajectory.clear();
         for (vp, _, _) in &r.trajectory {
-            trajectory.push(
-                scan.index_of(vp)
-                    .ok_or_else(|| ScoreError::UnknownViewpoint {
-                        instr_id: r.instr_id.clone(),
-                        scan: scan.name().to_owned(),
-                        viewpoint: vp.clone(),
-                    })?,
-            );
+            trajectory.push(scan.index_of(vp).ok_or_else(|| ScoreError::UnknownViewpoint {
+                instr_id: r.instr_id.clone(),
+                scan: scan.name().to_owned(),
+                viewpoint: vp.clone(),
+            })?);
         }
         let Some(&first) = trajectory.first() else {
             return Err(ScoreError::EmptyTrajectory {

@@ -62,10 +62,7 @@ pub fn wrap_tau(angle: f64) -> f64 {
 /// multiple of 4): θ the heading relative to the agent, φ the absolute elevation.
 #[inline]
 pub fn orientation_feature(rel_heading: f64, elevation: f64, out: &mut [f32]) {
-    debug_assert!(
-        out.len() % 4 == 0,
-        "orientation size must be a multiple of 4"
-    );
+    debug_assert!(out.len() % 4 == 0, "orientation size must be a multiple of 4");
     let quad = [
         rel_heading.sin() as f32,
         rel_heading.cos() as f32,

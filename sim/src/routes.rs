@@ -72,10 +72,7 @@ pub fn sample_routes(world: &World, scans: &[u32], filter: &RouteFilter) -> Vec<
                 distance: Some((scan.path_length(&path) * 100.0).round() / 100.0),
                 scan: scan.name().to_owned(),
                 path_id: PathId::Int(next_id),
-                path: path
-                    .iter()
-                    .map(|&v| scan.viewpoint_id(v).to_owned())
-                    .collect(),
+                path: path.iter().map(|&v| scan.viewpoint_id(v).to_owned()).collect(),
                 heading: (rng.random::<f64>() * std::f64::consts::TAU * 1000.0).round() / 1000.0,
                 instructions: Vec::new(),
             });

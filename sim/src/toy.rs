@@ -69,9 +69,7 @@ pub fn grid_building(seed: u64, side: usize, keep: f64) -> Vec<ConnectivityEntry
             link(at, at + side + 1);
         }
     }
-    let ids: Vec<String> = (0..=n)
-        .map(|i| format!("{:016x}{:016x}", seed, i))
-        .collect();
+    let ids: Vec<String> = (0..=n).map(|i| format!("{:016x}{:016x}", seed, i)).collect();
     positions.push([positions[0][0] + 1.0, positions[0][1], positions[0][2]]);
     for row in adjacency.iter_mut() {
         row.push(false);

@@ -11,10 +11,7 @@ use crate::graph::{ConnectivityError, Scan};
 #[derive(Debug, thiserror::Error)]
 pub enum WorldError {
     #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    Io { path: PathBuf, source: std::io::Error },
     #[error(transparent)]
     Connectivity(#[from] ConnectivityError),
     #[error("{dir}: no `<scan>_connectivity.json` files in connectivity/")]
@@ -47,10 +44,7 @@ pub fn scan_names(data_dir: &Path) -> Result<Vec<String>, WorldError> {
             source,
         })?;
         let file = entry.file_name();
-        if let Some(scan) = file
-            .to_str()
-            .and_then(|f| f.strip_suffix("_connectivity.json"))
-        {
+        if let Some(scan) = file.to_str().and_then(|f| f.strip_suffix("_connectivity.json")) {
             names.push(scan.to_owned());
         }
     }
@@ -119,10 +113,7 @@ impl World {
         let mut slots: Vec<Option<Result<Scan, ConnectivityError>>> =
             (0..names.len()).map(|_| None).collect();
         std::thread::scope(|scope| {
-            for (worker, chunk) in slots
-                .chunks_mut(names.len().div_ceil(workers).max(1))
-                .enumerate()
-            {
+            for (worker, chunk) in slots.chunks_mut(names.len().div_ceil(workers).max(1)).enumerate() {
                 let base = worker * names.len().div_ceil(workers).max(1);
                 scope.spawn(move || {
                     for (i, slot) in chunk.iter_mut().enumerate() {
@@ -171,11 +162,7 @@ impl World {
     pub fn keys(&self) -> Vec<(String, String)> {
         self.scans
             .iter()
-            .flat_map(|s| {
-                s.viewpoint_ids()
-                    .iter()
-                    .map(|v| (s.name().to_owned(), v.clone()))
-            })
+            .flat_map(|s| s.viewpoint_ids().iter().map(|v| (s.name().to_owned(), v.clone())))
             .collect()
     }
 }

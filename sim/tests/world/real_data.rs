@@ -41,8 +41,7 @@ fn angle_diff(a: f64, b: f64) -> f64 {
 #[test]
 fn candidates_match_the_matterport_simulator() {
     let Some(data) = shared_data() else { return };
-    let text =
-        std::fs::read_to_string(data.join("mattersim/candidates.json")).expect("candidates.json");
+    let text = std::fs::read_to_string(data.join("mattersim/candidates.json")).expect("candidates.json");
     let reference: HashMap<String, HashMap<String, Vec<SimCandidate>>> =
         serde_json::from_str(&text).expect("parses");
     let scans: Vec<String> = reference.keys().cloned().collect();
@@ -61,10 +60,8 @@ fn candidates_match_the_matterport_simulator() {
                 .iter()
                 .map(|c| (scan.viewpoint_id(c.to), c.view.index()))
                 .collect();
-            let theirs: Vec<(&str, usize)> = expected
-                .iter()
-                .map(|c| (c.viewpoint.as_str(), c.view))
-                .collect();
+            let theirs: Vec<(&str, usize)> =
+                expected.iter().map(|c| (c.viewpoint.as_str(), c.view)).collect();
             if ours_ids != theirs {
                 failures.push(format!(
                     "{scan_name}/{vp}: ours {ours_ids:?}\n   simulator {theirs:?}"
@@ -72,9 +69,7 @@ fn candidates_match_the_matterport_simulator() {
                 continue;
             }
             for (c, e) in ours.iter().zip(expected) {
-                if angle_diff(c.heading, e.heading) > 1e-3
-                    || (c.elevation - e.elevation).abs() > 1e-3
-                {
+                if angle_diff(c.heading, e.heading) > 1e-3 || (c.elevation - e.elevation).abs() > 1e-3 {
                     failures.push(format!(
                         "{scan_name}/{vp} -> {}: heading {} vs {}, elevation {} vs {}",
                         e.viewpoint, c.heading, e.heading, c.elevation, e.elevation
@@ -104,8 +99,7 @@ fn real_annotations_are_consistent_with_the_graphs() {
     assert_eq!(world.scans().len(), 61);
     const KNOWN_DISTANCE_DEFECTS: &[&str] = &["4554"];
     for split_name in ["train", "val_seen"] {
-        let split =
-            Split::load(&data, split_name, &world).expect("split validates: every path is a walk");
+        let split = Split::load(&data, split_name, &world).expect("split validates: every path is a walk");
         assert!(!split.episodes.is_empty());
         for route in &split.routes {
             let scan = world.scan(route.scan);
@@ -121,8 +115,7 @@ fn real_annotations_are_consistent_with_the_graphs() {
             }
             let length = scan.path_length(&route.path);
             let annotated = route.distance.expect("R2R paths carry a distance");
-            if KNOWN_DISTANCE_DEFECTS.contains(&route.path_id.as_str()) && split_name == "val_seen"
-            {
+            if KNOWN_DISTANCE_DEFECTS.contains(&route.path_id.as_str()) && split_name == "val_seen" {
                 assert!(
                     (annotated - length).abs() > 1.0,
                     "known defect {} seems fixed",
@@ -155,19 +148,13 @@ fn real_annotations_are_consistent_with_the_graphs() {
                 let actions: Vec<Action> = env
                     .observations()
                     .iter()
-                    .map(|o| {
-                        Action::from_index(o.teacher as usize, o.candidate_count as usize).unwrap()
-                    })
+                    .map(|o| Action::from_index(o.teacher as usize, o.candidate_count as usize).unwrap())
                     .collect();
                 env.step(&actions).unwrap();
             }
             for i in 0..chunk.len() {
                 let route = &split.routes[chunk_index * 64 + i];
-                assert!(
-                    env.stopped(i),
-                    "path {}: teacher did not stop",
-                    route.path_id
-                );
+                assert!(env.stopped(i), "path {}: teacher did not stop", route.path_id);
                 let visited: Vec<u32> = env.trajectory(i).iter().map(|p| p.viewpoint).collect();
                 assert_eq!(
                     visited.len(),

@@ -1,0 +1,13 @@
+//! Integration tests of the R2R world: one binary, one module per capability. None of
+//! them needs `../shared` except `real_data`, which says so and passes when it is absent.
+
+mod candidates;
+mod cli;
+mod env;
+mod features;
+mod fixture;
+mod graph;
+mod malformed;
+mod metrics;
+mod real_data;
+mod routes;
