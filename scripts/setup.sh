@@ -2,8 +2,8 @@
 # Shared set-up for the README's two commands: installs what the build needs into folders
 # inside the project (git ignores them) and exports the variables the build reads.
 # Idempotent: a second run downloads and rebuilds nothing it already has.
-# Source it: `. scripts/setup.sh`.
-set -euo pipefail
+# Source it: `. scripts/setup.sh`. It leaves the caller's shell options alone and
+# returns non-zero when the install fails.
 
 ENVDROP_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 export ENVDROP_ROOT
@@ -16,10 +16,10 @@ TORCH_DIR="$VENV/lib/python3.11/site-packages/torch"
 STAMP="$VENV/.libtorch-$TORCH_VERSION"
 if [ ! -f "$STAMP" ]; then
   echo "setup: installing libtorch $TORCH_VERSION into .venv (once)" >&2
-  python3 -m venv "$VENV"
+  python3 -m venv "$VENV" || return 1
   "$VENV/bin/pip" install --quiet --disable-pip-version-check --no-deps \
-    "torch==$TORCH_VERSION" nvidia-cuda-runtime==13.0.96 nvidia-cuda-cupti==13.0.85
-  [ -f "$TORCH_DIR/lib/libtorch_cpu.so" ] || { echo "setup: libtorch_cpu.so missing under $TORCH_DIR/lib" >&2; exit 1; }
+    "torch==$TORCH_VERSION" nvidia-cuda-runtime==13.0.96 nvidia-cuda-cupti==13.0.85 || return 1
+  [ -f "$TORCH_DIR/lib/libtorch_cpu.so" ] || { echo "setup: libtorch_cpu.so missing under $TORCH_DIR/lib" >&2; return 1; }
   touch "$STAMP"
 fi
 export LIBTORCH="$TORCH_DIR"

@@ -125,8 +125,42 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// Build a small world, run a teacher and a random walker through the batch
-    /// environment, write result files and score them.
+    /// Generate the built-in synthetic world as a dataset folder.
+    Synth {
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Output dataset folder (created; existing files are replaced).
+        #[arg(long, value_name = "DIR", required_unless_present = "bench")]
+        out: Option<PathBuf>,
+        /// Training buildings.
+        #[arg(long)]
+        buildings: Option<usize>,
+        /// Held-out buildings for val_unseen.
+        #[arg(long)]
+        unseen_buildings: Option<usize>,
+        /// Visual feature size D (the paper's cost: 2048).
+        #[arg(long)]
+        feature_dim: Option<usize>,
+        /// Train routes per training building (three instructions each).
+        #[arg(long)]
+        train_routes: Option<usize>,
+        /// val_seen routes per training building.
+        #[arg(long)]
+        val_seen_routes: Option<usize>,
+        /// val_unseen routes per held-out building.
+        #[arg(long)]
+        val_unseen_routes: Option<usize>,
+        /// Augmentation routes (no instructions) per training building.
+        #[arg(long)]
+        aug_routes: Option<usize>,
+        /// Print generation time and size of this world and of one with 10× the buildings.
+        #[arg(long)]
+        bench: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// On the synthetic world (generated into --out when absent), run a teacher and a
+    /// random walker through the batch environment, write result files and score them.
     Demo {
         /// Folder for the demo world and its result files.
         #[arg(long, default_value = "runs/demo")]
@@ -225,7 +259,7 @@ pub fn splits_in(data_dir: &Path) -> Result<Vec<String>> {
 
 fn summary_text(name: &str, s: &Summary) -> String {
     format!(
-        "{name:<12} {:>6} {:>7.2} {:>7.2} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>6.1}",
+        "{name:<22} {:>6} {:>7.2} {:>7.2} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>6.1}",
         s.episodes,
         s.nl,
         s.ne,
@@ -237,7 +271,8 @@ fn summary_text(name: &str, s: &Summary) -> String {
     )
 }
 
-const SUMMARY_HEADER: &str = "split        episodes     NL      NE     SR    OSR    SPL   nDTW   SDTW";
+const SUMMARY_HEADER: &str =
+    "split                  episodes     NL      NE     SR    OSR    SPL   nDTW   SDTW";
 
 pub fn run(cli: Cli, allocations: &dyn Fn() -> u64) -> Result<()> {
     match cli.command {
@@ -395,8 +430,104 @@ pub fn run(cli: Cli, allocations: &dyn Fn() -> u64) -> Result<()> {
             });
         }
         Command::Demo { out, seed, json } => demo(&out, seed, json)?,
+        Command::Synth {
+            seed,
+            out,
+            buildings,
+            unseen_buildings,
+            feature_dim,
+            train_routes,
+            val_seen_routes,
+            val_unseen_routes,
+            aug_routes,
+            bench,
+            json,
+        } => {
+            let d = crate::synth::SynthConfig::default();
+            let config = crate::synth::SynthConfig {
+                seed,
+                buildings: buildings.unwrap_or(d.buildings),
+                unseen_buildings: unseen_buildings.unwrap_or(d.unseen_buildings),
+                feature_dim: feature_dim.unwrap_or(d.feature_dim),
+                train_routes_per_building: train_routes.unwrap_or(d.train_routes_per_building),
+                val_seen_routes_per_building: val_seen_routes.unwrap_or(d.val_seen_routes_per_building),
+                val_unseen_routes_per_building: val_unseen_routes.unwrap_or(d.val_unseen_routes_per_building),
+                aug_routes_per_building: aug_routes.unwrap_or(d.aug_routes_per_building),
+                ..d
+            };
+            if bench {
+                let mut report = serde_json::Map::new();
+                for (label, scale) in [("default", 1), ("x10", 10)] {
+                    let scaled = crate::synth::SynthConfig {
+                        buildings: config.buildings * scale,
+                        unseen_buildings: config.unseen_buildings * scale,
+                        ..config.clone()
+                    };
+                    let dir =
+                        std::env::temp_dir().join(format!("r2r-synth-bench-{}-{label}", std::process::id()));
+                    let summary = synth_summary(&scaled, &dir);
+                    let _ = std::fs::remove_dir_all(&dir);
+                    report.insert(label.to_owned(), summary?);
+                }
+                let value = serde_json::Value::Object(report);
+                emit(json, &value, || {
+                    serde_json::to_string_pretty(&value).expect("serialisable")
+                });
+            } else {
+                let out = out.expect("clap requires --out without --bench");
+                let value = synth_summary(&config, &out)?;
+                emit(json, &value, || {
+                    serde_json::to_string_pretty(&value).expect("serialisable")
+                });
+            }
+        }
     }
     Ok(())
+}
+
+/// Generates `config` into `dir` and describes what was written.
+fn synth_summary(config: &crate::synth::SynthConfig, dir: &Path) -> Result<serde_json::Value> {
+    let t = std::time::Instant::now();
+    let synth =
+        crate::synth::write_world(config, dir).with_context(|| format!("writing {}", dir.display()))?;
+    let seconds = t.elapsed().as_secs_f64();
+    let bytes = dir_size(dir)?;
+    let splits: serde_json::Map<String, serde_json::Value> = synth
+        .splits
+        .iter()
+        .map(|(name, routes)| {
+            let episodes: usize = routes.iter().map(|r| r.instructions.len()).sum();
+            (
+                name.clone(),
+                json!({ "routes": routes.len(), "episodes": episodes }),
+            )
+        })
+        .collect();
+    Ok(json!({
+        "out": dir.display().to_string(),
+        "seed": config.seed,
+        "buildings": config.buildings,
+        "unseen_buildings": config.unseen_buildings,
+        "viewpoints": synth.buildings().map(|b| b.viewpoints.len()).sum::<usize>(),
+        "feature_dim": config.feature_dim,
+        "splits": splits,
+        "seconds": seconds,
+        "bytes": bytes,
+    }))
+}
+
+fn dir_size(dir: &Path) -> Result<u64> {
+    let mut total = 0;
+    for entry in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
+        let entry = entry?;
+        let meta = entry.metadata()?;
+        total += if meta.is_dir() {
+            dir_size(&entry.path())?
+        } else {
+            meta.len()
+        };
+    }
+    Ok(total)
 }
 
 fn write_r2r(path: &Path, routes: &[R2rPath]) -> Result<()> {
@@ -480,95 +611,77 @@ fn features(cmd: FeaturesCommand) -> Result<()> {
     Ok(())
 }
 
-/// The demo: three toy buildings, routes with plain instructions, a teacher and a random
-/// walker stepped in the batch environment, result files scored by the scorer.
+/// The demo: the built-in synthetic world (generated into `out` when absent), a teacher
+/// and a five-step random walker stepped through the batch environment on its validation
+/// splits, result files written and scored by the scorer.
 fn demo(out: &Path, seed: u64, json: bool) -> Result<()> {
-    let connectivity = out.join("connectivity");
-    std::fs::create_dir_all(&connectivity).with_context(|| format!("creating {}", connectivity.display()))?;
-    let names: Vec<String> = (0..3).map(|i| format!("toy{i}")).collect();
-    for (i, name) in names.iter().enumerate() {
-        let entries = crate::toy::grid_building(seed * 16 + i as u64, 7, 0.5);
-        let path = crate::world::connectivity_path(out, name);
-        std::fs::write(&path, serde_json::to_string(&entries)?)
-            .with_context(|| format!("writing {}", path.display()))?;
+    if !out.join("R2R_val_unseen.json").is_file() {
+        let config = crate::synth::SynthConfig {
+            seed,
+            ..Default::default()
+        };
+        crate::synth::write_world(&config, out)
+            .with_context(|| format!("writing the synthetic world to {}", out.display()))?;
+        tracing::info!("wrote the synthetic world (seed {seed}) to {}", out.display());
     }
     let world = World::load(out)?;
-    let indices: Vec<u32> = (0..world.scans().len() as u32).collect();
-    let filter = crate::routes::RouteFilter {
-        per_scan: Some(40),
-        seed,
-        first_path_id: 1,
-        ..Default::default()
-    };
-    let mut routes = crate::routes::sample_routes(&world, &indices, &filter);
-    for r in &mut routes {
-        let scan = world.scan(world.scan_index(&r.scan).expect("loaded"));
-        let path: Vec<u32> = r
-            .path
-            .iter()
-            .map(|v| scan.index_of(v).expect("sampled"))
-            .collect();
-        r.instructions = vec![crate::toy::describe_route(scan, &path, r.heading)];
-    }
-    write_r2r(&split_path(out, "demo"), &routes)?;
-    let split = Split::load(out, "demo", &world)?;
-
     let mut reports = serde_json::Map::new();
     let mut table = vec![SUMMARY_HEADER.to_owned()];
-    for agent in ["teacher", "random"] {
-        let mut env = BatchEnv::new(&world, EnvConfig::default());
-        let mut results = Vec::new();
-        let mut rng = rand::SeedableRng::seed_from_u64(seed);
-        for batch in split.episodes.chunks(64) {
-            env.reset(batch.iter().map(Into::into))?;
-            // The random walker takes five random moves, then stops.
-            while !env.all_done() {
-                let actions: Vec<Action> = env
-                    .observations()
-                    .iter()
-                    .map(|o| match agent {
-                        "teacher" => Action::from_index(o.teacher as usize, o.candidate_count as usize)
-                            .expect("teacher in range"),
-                        _ if o.steps >= 5 || o.candidate_count == 0 => Action::Stop,
-                        _ => Action::Move(rand::Rng::random_range(
-                            &mut rng as &mut rand_chacha::ChaCha8Rng,
-                            0..o.candidate_count,
-                        )),
-                    })
-                    .collect();
-                env.step(&actions)?;
+    for split_name in ["val_seen", "val_unseen"] {
+        let split = Split::load(out, split_name, &world)?;
+        let mut per_agent = serde_json::Map::new();
+        for agent in ["teacher", "random"] {
+            let mut env = BatchEnv::new(&world, EnvConfig::default());
+            let mut results = Vec::new();
+            let mut rng: rand_chacha::ChaCha8Rng = rand::SeedableRng::seed_from_u64(seed);
+            for batch in split.episodes.chunks(64) {
+                env.reset(batch.iter().map(Into::into))?;
+                while !env.all_done() {
+                    let actions: Vec<Action> = env
+                        .observations()
+                        .iter()
+                        .map(|o| match agent {
+                            "teacher" => Action::from_index(o.teacher as usize, o.candidate_count as usize)
+                                .expect("teacher in range"),
+                            // The random walker takes five random moves, then stops.
+                            _ if o.steps >= 5 || o.candidate_count == 0 => Action::Stop,
+                            _ => Action::Move(rand::Rng::random_range(&mut rng, 0..o.candidate_count)),
+                        })
+                        .collect();
+                    env.step(&actions)?;
+                }
+                for (i, e) in batch.iter().enumerate() {
+                    let scan = world.scan(e.scan);
+                    let trajectory = env
+                        .trajectory(i)
+                        .iter()
+                        .map(|p| (scan.viewpoint_id(p.viewpoint).to_owned(), p.heading, p.elevation))
+                        .collect();
+                    results.push(ResultEntry {
+                        instr_id: e.instr_id.clone(),
+                        trajectory,
+                    });
+                }
             }
-            for (i, e) in batch.iter().enumerate() {
-                let scan = world.scan(e.scan);
-                let trajectory = env
-                    .trajectory(i)
-                    .iter()
-                    .map(|p| (scan.viewpoint_id(p.viewpoint).to_owned(), p.heading, p.elevation))
-                    .collect();
-                results.push(ResultEntry {
-                    instr_id: e.instr_id.clone(),
-                    trajectory,
-                });
-            }
+            let file = out.join(format!("results_{split_name}_{agent}.json"));
+            crate::metrics::write_results(&file, &results)?;
+            let report = crate::metrics::score_results(
+                &world,
+                &split,
+                &crate::metrics::read_results(&file)?,
+                false,
+                false,
+            )?;
+            table.push(summary_text(&format!("{split_name}/{agent}"), &report.summary));
+            per_agent.insert(agent.to_owned(), serde_json::to_value(report.summary)?);
         }
-        let file = out.join(format!("results_{agent}.json"));
-        crate::metrics::write_results(&file, &results)?;
-        let report = crate::metrics::score_results(
-            &world,
-            &split,
-            &crate::metrics::read_results(&file)?,
-            false,
-            false,
-        )?;
-        table.push(summary_text(agent, &report.summary));
-        reports.insert(agent.to_owned(), serde_json::to_value(report.summary)?);
+        reports.insert(split_name.to_owned(), serde_json::Value::Object(per_agent));
     }
     let value = serde_json::Value::Object(reports);
     emit(json, &value, || {
         format!(
-            "demo world in {} ({} episodes)\n{}",
+            "demo on the synthetic world in {}\n{}",
             out.display(),
-            split.episodes.len(),
             table.join("\n")
         )
     });

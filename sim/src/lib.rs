@@ -20,6 +20,7 @@ pub mod metrics;
 pub mod panorama;
 pub mod routes;
 pub mod stats;
+pub mod synth;
 pub mod toy;
 pub mod world;
 

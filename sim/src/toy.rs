@@ -105,23 +105,3 @@ pub fn grid_building(seed: u64, side: usize, keep: f64) -> Vec<ConnectivityEntry
         })
         .collect()
 }
-
-/// A plain description of a route from its turns ("turn left , walk forward , …"),
-/// enough for demo episodes. The synthetic world has a real instruction grammar.
-pub fn describe_route(scan: &crate::Scan, path: &[u32], heading: f64) -> String {
-    let mut parts = Vec::new();
-    let mut facing = crate::ViewIndex::start(heading).heading();
-    for w in path.windows(2) {
-        let (p, q) = (scan.position(w[0]), scan.position(w[1]));
-        let towards = (q[0] - p[0]).atan2(q[1] - p[1]);
-        let turn = crate::panorama::wrap_pi(towards - facing).to_degrees();
-        parts.push(match turn {
-            t if t.abs() < 30.0 => "walk forward",
-            t if t.abs() > 150.0 => "turn around",
-            t if t > 0.0 => "turn right",
-            _ => "turn left",
-        });
-        facing = towards;
-    }
-    format!("{} and stop .", parts.join(" , "))
-}

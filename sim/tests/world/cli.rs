@@ -229,6 +229,7 @@ fn every_subcommand_has_help_and_bad_flags_fail() {
         &["score", "--help"],
         &["bench", "--help"],
         &["demo", "--help"],
+        &["synth", "--help"],
     ] {
         let out = r2r(args);
         assert!(out.status.success(), "{args:?}");
@@ -242,23 +243,49 @@ fn every_subcommand_has_help_and_bad_flags_fail() {
 }
 
 #[test]
-fn demo_runs_end_to_end_and_teacher_beats_random() {
+fn synth_then_demo_end_to_end() {
     let dir = tempfile::tempdir().unwrap();
-    let out_dir = dir.path().join("demo");
-    let v = json_of(&r2r(&["demo", "--out", &dir_arg(&out_dir), "--json"]));
-    assert_eq!(v["teacher"]["sr"], 1.0);
-    assert_eq!(v["teacher"]["spl"], 1.0);
-    assert!(v["random"]["sr"].as_f64().unwrap() < 0.5);
+    let world = dir.path().join("world");
+    let v = json_of(&r2r(&[
+        "synth",
+        "--seed",
+        "5",
+        "--out",
+        &dir_arg(&world),
+        "--buildings",
+        "3",
+        "--unseen-buildings",
+        "1",
+        "--feature-dim",
+        "16",
+        "--train-routes",
+        "10",
+        "--json",
+    ]));
+    assert_eq!(v["splits"]["train"]["routes"], 30);
+    assert_eq!(v["splits"]["train"]["episodes"], 90);
+    assert_eq!(v["splits"]["val_unseen"]["routes"], 30);
+    let stats = json_of(&r2r(&["stats", "--data-dir", &dir_arg(&world), "--json"]));
+    assert_eq!(stats["graph"]["scans"], 4);
+    let demo = json_of(&r2r(&["demo", "--out", &dir_arg(&world), "--json"]));
+    for split in ["val_seen", "val_unseen"] {
+        assert_eq!(demo[split]["teacher"]["sr"], 1.0);
+        assert_eq!(demo[split]["teacher"]["spl"], 1.0);
+        assert!(demo[split]["random"]["sr"].as_f64().unwrap() < 0.5);
+    }
     // The files it wrote are scored the same by `r2r score`.
     let again = json_of(&r2r(&[
         "score",
         "--data-dir",
-        &dir_arg(&out_dir),
+        &dir_arg(&world),
         "--results",
-        &dir_arg(&out_dir.join("results_random.json")),
+        &dir_arg(&world.join("results_val_unseen_random.json")),
         "--split",
-        "demo",
+        "val_unseen",
         "--json",
     ]));
-    assert_eq!(again, v["random"]);
+    assert_eq!(again, demo["val_unseen"]["random"]);
+    let out = r2r(&["synth", "--out", &dir_arg(&world), "--buildings", "0"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("training building"));
 }

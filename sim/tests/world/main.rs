@@ -11,3 +11,4 @@ mod malformed;
 mod metrics;
 mod real_data;
 mod routes;
+mod synth;
