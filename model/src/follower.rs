@@ -1,0 +1,267 @@
+//! The follower of the paper §3.2: an embedding and Bi-LSTM encoder over the instruction
+//! and an attentive LSTM decoder over panoramic views. At step t (equations 3–9):
+//!
+//! ```text
+//! α_t = softmax_i(f_{t,i}ᵀ W_F h̃_{t−1})          attention over the 36 views
+//! f̃_t = Σ_i α_{t,i} f_{t,i}
+//! h_t = LSTM([f̃_t; ã_{t−1}], (h̃_{t−1}, c_{t−1}))  fed with the instruction-aware h̃
+//! β_t = softmax_j(u_jᵀ W_U h_t);  ũ_t = Σ_j β_{t,j} u_j
+//! h̃_t = tanh(W [ũ_t; h_t])
+//! p_t(a_k) = softmax_k(g_{t,k}ᵀ W_G h̃_t)         masked to real candidates and stop
+//! ```
+//! Attention scores are computed as f·(W h), never (f W)·h. The critic reads h̃_t.
+//! Feature dropout applies to the visual dimensions of view and candidate features
+//! only; dropout elsewhere.
+
+use serde::{Deserialize, Serialize};
+use tch::nn::{self, Module, RNN};
+use tch::{Kind, Tensor};
+
+/// Every size of the follower; travels with its checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FollowerConfig {
+    pub vocab_size: i64,
+    pub word_embedding: i64,
+    /// Encoder LSTM size per direction (context size is twice this).
+    pub encoder_hidden: i64,
+    /// Decoder LSTM size.
+    pub hidden: i64,
+    pub action_embedding: i64,
+    /// Visual feature size D.
+    pub feature_dim: i64,
+    /// Orientation feature size (a multiple of 4).
+    pub orientation: i64,
+    pub dropout: f64,
+    pub feature_dropout: f64,
+}
+
+impl FollowerConfig {
+    /// The paper's sizes for a vocabulary and a visual feature size.
+    pub fn paper(vocab_size: i64, feature_dim: i64) -> FollowerConfig {
+        FollowerConfig {
+            vocab_size,
+            word_embedding: 256,
+            encoder_hidden: 256,
+            hidden: 512,
+            action_embedding: 64,
+            feature_dim,
+            orientation: 128,
+            dropout: 0.5,
+            feature_dropout: 0.3,
+        }
+    }
+    /// Values per view or candidate: D + orientation.
+    pub fn feature_width(&self) -> i64 {
+        self.feature_dim + self.orientation
+    }
+}
+
+/// The encoded instruction.
+#[derive(Debug)]
+pub struct Context {
+    /// `[B, L, 2·encoder_hidden]`.
+    pub words: Tensor,
+    /// `[B, L]`, true at padding.
+    pub padding: Tensor,
+}
+
+/// The decoder's recurrent state: the instruction-aware h̃ and the LSTM cell.
+#[derive(Debug)]
+pub struct DecoderState {
+    pub h_tilde: Tensor,
+    pub cell: Tensor,
+}
+
+/// What one step sees, as tensors on the model's device.
+#[derive(Debug)]
+pub struct StepInput {
+    /// `[B, O]`: orientation feature of the agent's current heading and elevation.
+    pub previous_action: Tensor,
+    /// `[B, 36, D + O]`.
+    pub panorama: Tensor,
+    /// `[B, K, D + O]`: candidates, then the all-zero stop candidate, then padding.
+    pub candidates: Tensor,
+    /// `[B, K]`, true for real candidates and stop.
+    pub candidate_mask: Tensor,
+}
+
+/// The paper's follower, its layers named so checkpoint keys mirror the struct.
+#[derive(Debug)]
+pub struct Follower {
+    config: FollowerConfig,
+    embedding: nn::Embedding,
+    encoder_forward: nn::LSTM,
+    encoder_backward: nn::LSTM,
+    encoder_to_decoder: nn::Linear,
+    action_embedding: nn::Linear,
+    decoder: nn::LSTM,
+    view_attention: nn::Linear,
+    word_attention: nn::Linear,
+    attention_out: nn::Linear,
+    candidate_attention: nn::Linear,
+    critic_hidden: nn::Linear,
+    critic_out: nn::Linear,
+}
+
+fn no_bias() -> nn::LinearConfig {
+    nn::LinearConfig {
+        bias: false,
+        ..Default::default()
+    }
+}
+
+/// Dot-product attention scores `keys · (W query)`: `[B, N]`.
+fn scores(keys: &Tensor, projected_query: &Tensor) -> Tensor {
+    keys.bmm(&projected_query.unsqueeze(2)).squeeze_dim(2)
+}
+
+impl Follower {
+    pub fn new(p: &nn::Path, config: FollowerConfig) -> Follower {
+        let c = &config;
+        let context = 2 * c.encoder_hidden;
+        let width = c.feature_width();
+        let lstm = nn::RNNConfig {
+            batch_first: true,
+            ..Default::default()
+        };
+        Follower {
+            embedding: nn::embedding(
+                p / "embedding",
+                c.vocab_size,
+                c.word_embedding,
+                Default::default(),
+            ),
+            encoder_forward: nn::lstm(p / "encoder_forward", c.word_embedding, c.encoder_hidden, lstm),
+            encoder_backward: nn::lstm(p / "encoder_backward", c.word_embedding, c.encoder_hidden, lstm),
+            encoder_to_decoder: nn::linear(p / "encoder_to_decoder", context, c.hidden, Default::default()),
+            action_embedding: nn::linear(
+                p / "action_embedding",
+                c.orientation,
+                c.action_embedding,
+                Default::default(),
+            ),
+            decoder: nn::lstm(p / "decoder", width + c.action_embedding, c.hidden, lstm),
+            view_attention: nn::linear(p / "view_attention", c.hidden, width, no_bias()),
+            word_attention: nn::linear(p / "word_attention", c.hidden, context, no_bias()),
+            attention_out: nn::linear(p / "attention_out", context + c.hidden, c.hidden, no_bias()),
+            candidate_attention: nn::linear(p / "candidate_attention", c.hidden, width, no_bias()),
+            critic_hidden: nn::linear(p / "critic_hidden", c.hidden, c.hidden, Default::default()),
+            critic_out: nn::linear(p / "critic_out", c.hidden, 1, Default::default()),
+            config,
+        }
+    }
+
+    pub fn config(&self) -> &FollowerConfig {
+        &self.config
+    }
+
+    /// Encodes `tokens` (`[B, L]`, right-padded) of lengths `lengths` (`[B]`, ≥ 1). The
+    /// backward direction reads each instruction's own words in reverse, as a packed
+    /// sequence would, so padding never reaches a real position.
+    pub fn encode(&self, tokens: &Tensor, lengths: &Tensor, train: bool) -> (Context, DecoderState) {
+        let (batch, max_len) = tokens.size2().expect("tokens are [B, L]");
+        let device = tokens.device();
+        let positions = Tensor::arange(max_len, (Kind::Int64, device))
+            .unsqueeze(0)
+            .expand([batch, max_len], false);
+        let lengths = lengths.unsqueeze(1);
+        let padding = positions.ge_tensor(&lengths);
+        // reversed[b, j] = len_b − 1 − j inside the instruction, j beyond it.
+        let reversed = (&lengths - 1 - &positions).where_self(&padding.logical_not(), &positions);
+        let embedded = self.embedding.forward(tokens).dropout(self.config.dropout, train);
+        let (forward, _) = self.encoder_forward.seq(&embedded);
+        let index = reversed
+            .unsqueeze(2)
+            .expand([batch, max_len, self.config.word_embedding], false);
+        let (backward_reversed, _) = self.encoder_backward.seq(&embedded.gather(1, &index, false));
+        let index_h = reversed
+            .unsqueeze(2)
+            .expand([batch, max_len, self.config.encoder_hidden], false);
+        let backward = backward_reversed.gather(1, &index_h, false);
+        let words = Tensor::cat(&[&forward, &backward], 2);
+        // Final states: forward at the last word, backward at the first.
+        let last = (&lengths - 1)
+            .unsqueeze(2)
+            .expand([batch, 1, 2 * self.config.encoder_hidden], false);
+        let summary = Tensor::cat(
+            &[
+                words
+                    .gather(1, &last, false)
+                    .squeeze_dim(1)
+                    .narrow(1, 0, self.config.encoder_hidden),
+                backward.select(1, 0),
+            ],
+            1,
+        );
+        let h_tilde = self.encoder_to_decoder.forward(&summary).tanh();
+        let cell = Tensor::zeros([batch, self.config.hidden], (Kind::Float, device));
+        let words = words.dropout(self.config.dropout, train);
+        (Context { words, padding }, DecoderState { h_tilde, cell })
+    }
+
+    /// Applies feature dropout to the visual dimensions of `[B, N, D + O]` features.
+    fn drop_visual(&self, features: &Tensor, train: bool) -> Tensor {
+        if !train || self.config.feature_dropout == 0.0 {
+            return features.shallow_clone();
+        }
+        let visual = features
+            .narrow(2, 0, self.config.feature_dim)
+            .dropout(self.config.feature_dropout, true);
+        let orientation = features.narrow(2, self.config.feature_dim, self.config.orientation);
+        Tensor::cat(&[visual, orientation], 2)
+    }
+
+    /// One decoder step: the new state and the masked candidate logits `[B, K]`.
+    pub fn step(
+        &self,
+        context: &Context,
+        state: &DecoderState,
+        input: &StepInput,
+        train: bool,
+    ) -> (DecoderState, Tensor) {
+        let d = self.config.dropout;
+        let action = self
+            .action_embedding
+            .forward(&input.previous_action)
+            .tanh()
+            .dropout(d, train);
+        let panorama = self.drop_visual(&input.panorama, train);
+        let query = self.view_attention.forward(&state.h_tilde.dropout(d, train));
+        let alpha = scores(&panorama, &query).softmax(1, Kind::Float);
+        let attended = alpha.unsqueeze(1).bmm(&panorama).squeeze_dim(1);
+        let lstm_input = Tensor::cat(&[&attended, &action], 1);
+        let lstm_state = nn::LSTMState((state.h_tilde.unsqueeze(0), state.cell.unsqueeze(0)));
+        let next = self.decoder.step(&lstm_input, &lstm_state);
+        let (h, cell) = (next.h().squeeze_dim(0), next.c().squeeze_dim(0));
+        let h_drop = h.dropout(d, train);
+        let word_scores = scores(&context.words, &self.word_attention.forward(&h_drop))
+            .masked_fill(&context.padding, f64::NEG_INFINITY);
+        let beta = word_scores.softmax(1, Kind::Float);
+        let attended_words = beta.unsqueeze(1).bmm(&context.words).squeeze_dim(1);
+        let h_tilde = self
+            .attention_out
+            .forward(&Tensor::cat(&[&attended_words, &h_drop], 1))
+            .tanh();
+        let candidates = self.drop_visual(&input.candidates, train);
+        let logits = scores(
+            &candidates,
+            &self.candidate_attention.forward(&h_tilde.dropout(d, train)),
+        )
+        .masked_fill(&input.candidate_mask.logical_not(), f64::NEG_INFINITY);
+        (DecoderState { h_tilde, cell }, logits)
+    }
+
+    /// The critic's value of a state, `[B]`.
+    pub fn value(&self, h_tilde: &Tensor, train: bool) -> Tensor {
+        self.critic_out
+            .forward(
+                &self
+                    .critic_hidden
+                    .forward(h_tilde)
+                    .relu()
+                    .dropout(self.config.dropout, train),
+            )
+            .squeeze_dim(1)
+    }
+}
