@@ -6,6 +6,8 @@
 //! gRPC or any process-level state (the device and seeds are arguments).
 
 pub mod batch;
+pub mod checkpoint;
+pub mod eval;
 pub mod follower;
 pub mod losses;
 pub mod rmsprop;

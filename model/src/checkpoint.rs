@@ -1,0 +1,137 @@
+//! Checkpoints: a folder with `model.safetensors` (keys mirror the model's struct tree,
+//! loadable from PyTorch), `optimizer.safetensors` and `manifest.json` (config,
+//! vocabulary, dataset hash, step, seeds). Written to a temporary folder, then renamed.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use tch::{Tensor, nn};
+
+use crate::follower::FollowerConfig;
+use crate::vocab::Vocab;
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Manifest {
+    pub format: u32,
+    pub follower: FollowerConfig,
+    pub vocab: Vocab,
+    /// xxh3-64 of the training split file and the feature store's key table and header.
+    pub dataset_hash: String,
+    pub feature_store: String,
+    pub iteration: u64,
+    pub seed: u64,
+    pub mode: String,
+    pub lr: f64,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: bad manifest: {source}")]
+    Manifest {
+        path: PathBuf,
+        source: serde_json::Error,
+    },
+    #[error("{path}: {source}")]
+    Tensors { path: PathBuf, source: tch::TchError },
+    #[error(
+        "{path}: checkpoint expects {expected}-d visual features but the feature store has {actual}-d ones"
+    )]
+    FeatureSize {
+        path: PathBuf,
+        expected: i64,
+        actual: i64,
+    },
+    #[error("{path}: vocabulary has {words} words but the model's embedding has {embedding}")]
+    Vocabulary {
+        path: PathBuf,
+        words: usize,
+        embedding: i64,
+    },
+}
+
+/// Writes `dir` atomically: everything goes to `dir.tmp`, which then replaces `dir`.
+pub fn save(
+    dir: &Path,
+    vs: &nn::VarStore,
+    optimizer: &[(String, Tensor)],
+    manifest: &Manifest,
+) -> Result<(), CheckpointError> {
+    let io = |path: &Path| {
+        let path = path.to_owned();
+        move |source| CheckpointError::Io { path, source }
+    };
+    let tmp = dir.with_extension("tmp");
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+    }
+    std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+    let model = tmp.join("model.safetensors");
+    vs.save(&model).map_err(|source| CheckpointError::Tensors {
+        path: model.clone(),
+        source,
+    })?;
+    let opt = tmp.join("optimizer.safetensors");
+    let named: Vec<(&str, &Tensor)> = optimizer.iter().map(|(n, t)| (n.as_str(), t)).collect();
+    Tensor::write_safetensors(&named, &opt).map_err(|source| CheckpointError::Tensors {
+        path: opt.clone(),
+        source,
+    })?;
+    let man = tmp.join("manifest.json");
+    std::fs::write(
+        &man,
+        serde_json::to_string_pretty(manifest).expect("serialisable"),
+    )
+    .map_err(io(&man))?;
+    let old = dir.with_extension("old");
+    if dir.exists() {
+        std::fs::rename(dir, &old).map_err(io(dir))?;
+    }
+    std::fs::rename(&tmp, dir).map_err(io(dir))?;
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(io(&old))?;
+    }
+    Ok(())
+}
+
+pub fn read_manifest(dir: &Path) -> Result<Manifest, CheckpointError> {
+    let path = dir.join("manifest.json");
+    let text = std::fs::read_to_string(&path).map_err(|source| CheckpointError::Io {
+        path: path.clone(),
+        source,
+    })?;
+    let mut manifest: Manifest = serde_json::from_str(&text).map_err(|source| CheckpointError::Manifest {
+        path: path.clone(),
+        source,
+    })?;
+    manifest.vocab = manifest.vocab.reindex();
+    if manifest.vocab.len() as i64 != manifest.follower.vocab_size {
+        return Err(CheckpointError::Vocabulary {
+            path,
+            words: manifest.vocab.len(),
+            embedding: manifest.follower.vocab_size,
+        });
+    }
+    Ok(manifest)
+}
+
+/// Loads weights into a var store built from the manifest's config; `feature_dim` is the
+/// store's D, which must match.
+pub fn load_weights(
+    dir: &Path,
+    vs: &mut nn::VarStore,
+    manifest: &Manifest,
+    feature_dim: i64,
+) -> Result<(), CheckpointError> {
+    if manifest.follower.feature_dim != feature_dim {
+        return Err(CheckpointError::FeatureSize {
+            path: dir.to_owned(),
+            expected: manifest.follower.feature_dim,
+            actual: feature_dim,
+        });
+    }
+    let path = dir.join("model.safetensors");
+    vs.load(&path)
+        .map_err(|source| CheckpointError::Tensors { path, source })
+}
