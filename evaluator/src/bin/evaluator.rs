@@ -1,0 +1,108 @@
+//! `evaluator`: flags → settings → `evaluator::run`.
+
+use std::path::PathBuf;
+
+use anyhow::{Result, bail};
+use clap::{Parser, Subcommand};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "evaluator",
+    version,
+    about = "Evaluate follower checkpoints on R2R splits"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Greedy navigation on one or more splits: metrics table (or JSON) and result files.
+    Run {
+        /// Checkpoint folder (e.g. runs/latest/best).
+        #[arg(long, value_name = "DIR")]
+        checkpoint: PathBuf,
+        #[arg(long, value_name = "DIR")]
+        data_dir: PathBuf,
+        /// Feature store (default: the folder's own).
+        #[arg(long, value_name = "FILE")]
+        features: Option<PathBuf>,
+        /// Splits to evaluate (repeatable).
+        #[arg(long = "split", required = true)]
+        splits: Vec<String>,
+        /// Result file (one split) or folder (default: the checkpoint folder).
+        #[arg(long, value_name = "PATH")]
+        results: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+        #[arg(long, default_value = "cpu")]
+        device: String,
+        #[arg(long, default_value_t = 64)]
+        batch: usize,
+        #[arg(long, default_value_t = 2)]
+        threads: i32,
+    },
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .init();
+    let Command::Run {
+        checkpoint,
+        data_dir,
+        features,
+        splits,
+        results,
+        json,
+        device,
+        batch,
+        threads,
+    } = cli.command;
+    tch::set_num_threads(threads);
+    let device = match device.as_str() {
+        "cpu" => tch::Device::Cpu,
+        "cuda" if tch::Cuda::is_available() => tch::Device::Cuda(0),
+        "cuda" => bail!("--device cuda: no CUDA device is available to libtorch"),
+        other => bail!("--device {other}: expected cpu or cuda"),
+    };
+    let settings = evaluator::RunSettings {
+        checkpoint,
+        data_dir,
+        features,
+        splits,
+        results,
+        device,
+        batch,
+    };
+    let scored = evaluator::run(&settings)?;
+    if json {
+        let map: serde_json::Map<String, serde_json::Value> = scored
+            .iter()
+            .map(|(name, s, _)| (name.clone(), serde_json::to_value(s).expect("serialisable")))
+            .collect();
+        println!("{}", serde_json::Value::Object(map));
+    } else {
+        println!("split            episodes     NL      NE     SR    OSR    SPL   nDTW");
+        for (name, s, file) in &scored {
+            println!(
+                "{name:<16} {:>8} {:>6.2} {:>7.2} {:>6.1} {:>6.1} {:>6.1} {:>6.1}   {}",
+                s.episodes,
+                s.nl,
+                s.ne,
+                100.0 * s.sr,
+                100.0 * s.osr,
+                100.0 * s.spl,
+                100.0 * s.ndtw,
+                file.display()
+            );
+        }
+    }
+    Ok(())
+}
