@@ -22,6 +22,9 @@ pub struct Manifest {
     pub seed: u64,
     pub mode: String,
     pub lr: f64,
+    /// The training settings of the run that wrote it (what `--resume` continues).
+    #[serde(default)]
+    pub training: serde_json::Value,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -43,6 +46,8 @@ pub enum CheckpointError {
         expected: i64,
         actual: i64,
     },
+    #[error("{path}: {reason}")]
+    Optimizer { path: PathBuf, reason: String },
     #[error("{path}: vocabulary has {words} words but the model's embedding has {embedding}")]
     Vocabulary {
         path: PathBuf,
@@ -134,4 +139,10 @@ pub fn load_weights(
     let path = dir.join("model.safetensors");
     vs.load(&path)
         .map_err(|source| CheckpointError::Tensors { path, source })
+}
+
+/// Reads `optimizer.safetensors` of a checkpoint.
+pub fn load_optimizer(dir: &Path) -> Result<Vec<(String, Tensor)>, CheckpointError> {
+    let path = dir.join("optimizer.safetensors");
+    Tensor::read_safetensors(&path).map_err(|source| CheckpointError::Tensors { path, source })
 }

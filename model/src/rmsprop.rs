@@ -78,6 +78,27 @@ impl RmsProp {
         });
     }
 
+    /// Restores state saved by [`RmsProp::state`]; every parameter must be present.
+    pub fn load_state(&mut self, saved: &[(String, Tensor)]) -> Result<(), String> {
+        let saved: std::collections::HashMap<&str, &Tensor> =
+            saved.iter().map(|(n, t)| (n.as_str(), t)).collect();
+        for (name, v) in self.names.iter().zip(self.square_avg.iter_mut()) {
+            let key = format!("square_avg.{name}");
+            let t = saved
+                .get(key.as_str())
+                .ok_or_else(|| format!("optimizer state has no `{key}`"))?;
+            if t.size() != v.size() {
+                return Err(format!(
+                    "optimizer state `{key}` has shape {:?}, the model {:?}",
+                    t.size(),
+                    v.size()
+                ));
+            }
+            tch::no_grad(|| v.copy_(t));
+        }
+        Ok(())
+    }
+
     /// The optimiser state, named after the parameters.
     /// The parameters, in name order.
     pub fn names(&self) -> &[String] {

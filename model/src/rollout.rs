@@ -47,6 +47,17 @@ impl RolloutOutput {
     }
 }
 
+/// Wall time spent in each part of rollouts, seconds (for benchmarks).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct RolloutTimings {
+    /// Environment reset and steps: observation assembly by index.
+    pub env: f64,
+    /// Building input tensors from observations and features.
+    pub featurize: f64,
+    /// The model's forward computation.
+    pub forward: f64,
+}
+
 /// Runs `starts` (with their instruction tokens) to the end. Random draws (sampling and
 /// dropout) come from libtorch's generator, which the caller seeds per rollout.
 #[allow(clippy::too_many_arguments)]
@@ -61,14 +72,49 @@ pub fn rollout(
     feedback: Feedback,
     train: bool,
 ) -> RolloutOutput {
+    rollout_timed(
+        follower,
+        env,
+        starts,
+        tokens,
+        lengths,
+        featurizer,
+        store,
+        feedback,
+        train,
+        &mut RolloutTimings::default(),
+    )
+}
+
+/// [`rollout`], adding the time spent in each part to `timings`.
+#[allow(clippy::too_many_arguments)]
+pub fn rollout_timed(
+    follower: &Follower,
+    env: &mut BatchEnv,
+    starts: &[EpisodeStart],
+    tokens: &Tensor,
+    lengths: &Tensor,
+    featurizer: &mut Featurizer,
+    store: &FeatureStore,
+    feedback: Feedback,
+    train: bool,
+    timings: &mut RolloutTimings,
+) -> RolloutOutput {
     let device = tokens.device();
+    let clock = std::time::Instant::now();
     env.reset(starts.iter().copied()).expect("episodes are validated");
+    timings.env += clock.elapsed().as_secs_f64();
+    let clock = std::time::Instant::now();
     let (context, mut state) = follower.encode(tokens, lengths, train);
+    timings.forward += clock.elapsed().as_secs_f64();
     let mut out = RolloutOutput::default();
     let batch = starts.len();
     let mut last_h = state.h_tilde.shallow_clone();
     while !env.all_done() {
+        let clock = std::time::Instant::now();
         let (input, teacher) = featurizer.step_input(env, store, device);
+        timings.featurize += clock.elapsed().as_secs_f64();
+        let clock = std::time::Instant::now();
         let (next, logits) = follower.step(&context, &state, &input, train);
         state = next;
         last_h = state.h_tilde.shallow_clone();
@@ -96,6 +142,8 @@ pub fn rollout(
         out.log_probs
             .push(log_probs.gather(1, &chosen.unsqueeze(1), false).squeeze_dim(1));
         let chosen: Vec<i64> = Vec::<i64>::try_from(chosen.to_device(Device::Cpu)).expect("indices");
+        timings.forward += clock.elapsed().as_secs_f64();
+        let clock = std::time::Instant::now();
         let actions: Vec<Action> = env
             .observations()
             .iter()
@@ -109,6 +157,7 @@ pub fn rollout(
             })
             .collect();
         env.step(&actions).expect("actions in range");
+        timings.env += clock.elapsed().as_secs_f64();
         out.valid
             .push(acting.iter().map(|&a| f32::from(u8::from(a))).collect());
         out.rewards.push(

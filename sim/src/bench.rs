@@ -81,6 +81,22 @@ pub fn peak_rss_mb() -> f64 {
         .map_or(0.0, |kb| kb / 1024.0)
 }
 
+/// Seeded random feature values shaped like ResNet features (non-negative, mostly
+/// small, below 1), filling `out`.
+pub fn random_features(seed: u64, out: &mut [f16]) {
+    let mut rng = SplitMix(seed);
+    for v in out.iter_mut() {
+        *v = f16::from_bits((rng.next() as u16) & 0x3bff);
+    }
+}
+
+/// An in-memory seeded random f16 store for every viewpoint of `world`.
+pub fn random_store(world: &World, dim: usize, seed: u64) -> FeatureStore {
+    let mut data = vec![f16::ZERO; world.total_viewpoints() * VIEWS * dim];
+    random_features(seed, &mut data);
+    FeatureStore::from_f16(world.keys(), dim, data).expect("world keys are unique")
+}
+
 fn write_random_store(
     world: &World,
     path: &Path,
@@ -88,13 +104,11 @@ fn write_random_store(
     seed: u64,
 ) -> Result<(), crate::features::StoreError> {
     let mut writer = StoreWriter::create(path, world.keys(), dim, Dtype::F16)?;
-    let mut rng = SplitMix(seed);
+    let mut row16 = vec![f16::ZERO; VIEWS * dim];
     let mut row = vec![0.0f32; VIEWS * dim];
-    for _ in 0..world.total_viewpoints() {
-        for v in row.iter_mut() {
-            // ResNet features are non-negative and mostly small.
-            *v = f32::from(f16::from_bits((rng.next() as u16) & 0x3bff));
-        }
+    for i in 0..world.total_viewpoints() as u64 {
+        random_features(seed ^ i.wrapping_mul(0x9e37_79b9_7f4a_7c15), &mut row16);
+        half::slice::HalfFloatSliceExt::convert_to_f32_slice(&row16[..], &mut row);
         writer.push_row(&row)?;
     }
     writer.finish()

@@ -1,10 +1,12 @@
-//! `learner`: flags → settings → `learner::train`.
+//! `learner`: flags (over an optional TOML config) → settings → `learner::train`;
+//! `learner bench` → `learner::bench::run`.
 
 use std::path::PathBuf;
 
-use anyhow::{Result, bail};
-use clap::Parser;
-use learner::{Mode, Settings};
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+use learner::Options;
+use learner::bench::Preset;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -12,53 +14,45 @@ use learner::{Mode, Settings};
     version,
     about = "Train the follower (IL, RL or IL+RL) on in-process rollouts"
 )]
+#[command(args_conflicts_with_subcommands = true)]
 struct Cli {
-    /// Dataset folder (default: the built-in synthetic world, generated into OUT/world).
-    #[arg(long, value_name = "DIR")]
-    data_dir: Option<PathBuf>,
-    /// Feature store (default: the folder's own).
-    #[arg(long, value_name = "FILE")]
-    features: Option<PathBuf>,
-    #[arg(long, default_value = "train")]
-    train_split: String,
-    #[arg(long, value_enum, default_value_t = Mode::Ilrl)]
-    mode: Mode,
-    #[arg(long, default_value_t = 2000)]
-    iters: u64,
-    #[arg(long, default_value_t = 64)]
-    batch: usize,
-    /// Weight of the IL loss in IL+RL.
-    #[arg(long, default_value_t = 0.2)]
-    lambda: f64,
-    #[arg(long, default_value_t = 1e-4)]
-    lr: f64,
-    #[arg(long, default_value_t = 200)]
-    eval_every: u64,
-    /// Evaluation splits (default: val_seen,val_unseen where present).
-    #[arg(long, value_delimiter = ',')]
-    eval_splits: Vec<String>,
-    /// Split whose success rate picks `best/` (default: val_unseen where present).
-    #[arg(long)]
-    select_split: Option<String>,
-    #[arg(long, default_value = "cpu")]
-    device: String,
-    #[arg(long, default_value = "runs/latest")]
-    out: PathBuf,
-    /// Overwrite an existing run in --out.
-    #[arg(long)]
-    force: bool,
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    /// libtorch threads.
-    #[arg(long, default_value_t = 2)]
-    threads: i32,
-    /// Minimum count of a word to enter the vocabulary.
-    #[arg(long, default_value_t = 5)]
-    min_count: usize,
+    #[command(subcommand)]
+    command: Option<Command>,
+    /// TOML file with any of the options below (flags override it).
+    #[arg(long, value_name = "FILE", global = true)]
+    config: Option<PathBuf>,
+    #[command(flatten)]
+    options: Options,
 }
 
-fn main() -> Result<()> {
-    let cli = Cli::parse();
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Seconds per training iteration and where they go.
+    Bench {
+        #[arg(long, value_enum, default_value_t = Preset::Paper)]
+        preset: Preset,
+        /// Real dataset folder for the paper preset (default: ../shared/data or
+        /// $ENVDROP_SHARED/data when present).
+        #[arg(long, value_name = "DIR")]
+        data_dir: Option<PathBuf>,
+        #[arg(long, default_value_t = 2)]
+        threads: i32,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn main() -> std::process::ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
@@ -66,35 +60,40 @@ fn main() -> Result<()> {
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
         .init();
-    let device = match cli.device.as_str() {
-        "cpu" => tch::Device::Cpu,
-        "cuda" if tch::Cuda::is_available() => tch::Device::Cuda(0),
-        "cuda" => bail!("--device cuda: no CUDA device is available to libtorch"),
-        other => bail!("--device {other}: expected cpu or cuda"),
-    };
-    if cli.batch == 0 || cli.iters == 0 {
-        bail!("--batch and --iters must be at least 1");
+    if let Some(Command::Bench {
+        preset,
+        data_dir,
+        threads,
+        json,
+    }) = cli.command
+    {
+        let shared = data_dir.or_else(|| {
+            let base = std::env::var_os("ENVDROP_SHARED")
+                .map(PathBuf::from)
+                .unwrap_or_else(|| PathBuf::from("../shared"));
+            Some(base.join("data")).filter(|d| d.join("connectivity").is_dir())
+        });
+        if shared.is_none() && preset == Preset::Paper {
+            tracing::warn!(
+                "no real dataset folder (../shared/data): benchmarking on the synthetic world instead"
+            );
+        }
+        let report = learner::bench::run(preset, shared.as_deref(), threads)?;
+        let text = serde_json::to_string(&report)?;
+        if json {
+            println!("{text}");
+        } else {
+            println!("{}", serde_json::to_string_pretty(&report)?);
+        }
+        return Ok(());
     }
-    let settings = Settings {
-        data_dir: cli.data_dir,
-        features: cli.features,
-        train_split: cli.train_split,
-        mode: cli.mode,
-        iters: cli.iters,
-        batch: cli.batch,
-        lambda: cli.lambda,
-        lr: cli.lr,
-        eval_every: cli.eval_every,
-        eval_splits: cli.eval_splits,
-        select_split: cli.select_split,
-        device,
-        out: cli.out,
-        force: cli.force,
-        seed: cli.seed,
-        threads: cli.threads,
-        min_count: cli.min_count,
+    let options = match &cli.config {
+        Some(path) => cli.options.over(Options::from_file(path)?),
+        None => cli.options,
     };
-    if let Some(last) = learner::train(&settings)? {
+    let settings = options.resolve()?;
+    let stop = learner::stop_flag()?;
+    if let Some(last) = learner::train(&settings, &stop)? {
         eprintln!("{}", serde_json::to_string(&last)?);
     }
     Ok(())

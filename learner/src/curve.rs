@@ -1,0 +1,88 @@
+//! `curve.png`: success rate per evaluation split over iterations.
+
+use std::path::Path;
+
+use plotters::prelude::*;
+
+use crate::EvalRecord;
+
+const FONT_PATHS: &[&str] = &[
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+];
+
+/// Registers a system font for labels once; plots have no text where none is found.
+fn font_available() -> bool {
+    static FONT: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *FONT.get_or_init(|| {
+        FONT_PATHS.iter().any(|p| {
+            std::fs::read(p).ok().is_some_and(|bytes| {
+                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+                plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok()
+            })
+        })
+    })
+}
+
+/// Draws the success-rate curves of `records` into `path`.
+pub fn plot(path: &Path, records: &[EvalRecord]) -> Result<(), String> {
+    let text = font_available();
+    let root = BitMapBackend::new(path, (800, 500)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| e.to_string())?;
+    let max_iter = records.iter().map(|r| r.iter).max().unwrap_or(1).max(1) as f64;
+    let mut builder = ChartBuilder::on(&root);
+    builder
+        .margin(20)
+        .x_label_area_size(if text { 40 } else { 5 })
+        .y_label_area_size(if text { 50 } else { 5 });
+    if text {
+        builder.caption("success rate", ("sans-serif", 22));
+    }
+    let mut chart = builder
+        .build_cartesian_2d(0f64..max_iter, 0f64..100f64)
+        .map_err(|e| e.to_string())?;
+    if text {
+        chart
+            .configure_mesh()
+            .x_desc("iteration")
+            .y_desc("SR (%)")
+            .draw()
+            .map_err(|e| e.to_string())?;
+    } else {
+        chart
+            .configure_mesh()
+            .disable_x_axis()
+            .disable_y_axis()
+            .draw()
+            .map_err(|e| e.to_string())?;
+    }
+    let splits: Vec<&String> = records
+        .first()
+        .map(|r| r.splits.keys().collect())
+        .unwrap_or_default();
+    for (i, split) in splits.into_iter().enumerate() {
+        let color = Palette99::pick(i).to_rgba();
+        let points: Vec<(f64, f64)> = records
+            .iter()
+            .filter_map(|r| r.splits.get(split).map(|m| (r.iter as f64, 100.0 * m.sr)))
+            .collect();
+        let series = chart
+            .draw_series(LineSeries::new(points, color.stroke_width(2)))
+            .map_err(|e| e.to_string())?;
+        if text {
+            series
+                .label(split.clone())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
+        }
+    }
+    if text {
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(|e| e.to_string())?;
+    }
+    root.present().map_err(|e| e.to_string())
+}

@@ -1,0 +1,198 @@
+//! Training settings: a TOML file (unknown keys rejected) that flags override, resolved
+//! into validated [`Settings`].
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    Il,
+    Rl,
+    Ilrl,
+}
+
+/// Every training option, each optional: from flags, from `--config FILE`, or both.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, clap::Args)]
+#[serde(deny_unknown_fields)]
+pub struct Options {
+    /// Dataset folder (default: the built-in synthetic world, generated into OUT/world).
+    #[arg(long, value_name = "DIR")]
+    pub data_dir: Option<PathBuf>,
+    /// Feature store (default: the folder's own).
+    #[arg(long, value_name = "FILE")]
+    pub features: Option<PathBuf>,
+    /// Training split [default: train].
+    #[arg(long)]
+    pub train_split: Option<String>,
+    /// il, rl or ilrl [default: ilrl].
+    #[arg(long, value_enum)]
+    pub mode: Option<Mode>,
+    /// Training iterations [default: 2000].
+    #[arg(long)]
+    pub iters: Option<u64>,
+    /// Episodes per rollout; IL+RL runs two rollouts per iteration [default: 64].
+    #[arg(long)]
+    pub batch: Option<usize>,
+    /// Weight λ of the IL loss in IL+RL [default: 0.2].
+    #[arg(long)]
+    pub lambda: Option<f64>,
+    /// RMSprop learning rate [default: 1e-4].
+    #[arg(long)]
+    pub lr: Option<f64>,
+    /// Evaluate every N iterations, and after the last [default: 200].
+    #[arg(long)]
+    pub eval_every: Option<u64>,
+    /// Evaluation splits, comma-separated [default: val_seen,val_unseen where present].
+    #[arg(long, value_delimiter = ',')]
+    pub eval_splits: Option<Vec<String>>,
+    /// Split whose success rate picks best/ [default: val_unseen where present, else the first].
+    #[arg(long)]
+    pub select_split: Option<String>,
+    /// cpu or cuda [default: cpu].
+    #[arg(long)]
+    pub device: Option<String>,
+    /// Run folder: best/, last/, metrics.jsonl, curve.png [default: runs/latest].
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    /// Continue the run in --out from its last/ checkpoint.
+    #[arg(long)]
+    #[serde(default)]
+    pub resume: bool,
+    /// Overwrite an existing run in --out.
+    #[arg(long)]
+    #[serde(default)]
+    pub force: bool,
+    /// Run seed [default: 0].
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// libtorch threads [default: 2].
+    #[arg(long)]
+    pub threads: Option<i32>,
+    /// Minimum count of a training word to enter the vocabulary [default: 5].
+    #[arg(long)]
+    pub min_count: Option<usize>,
+    /// Maximum actions per episode [default: 35].
+    #[arg(long)]
+    pub max_steps: Option<u16>,
+}
+
+impl Options {
+    /// Reads a TOML options file.
+    pub fn from_file(path: &Path) -> Result<Options> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        toml::from_str(&text).with_context(|| format!("{}: invalid learner config", path.display()))
+    }
+
+    /// `self` where set, else `base`.
+    pub fn over(self, base: Options) -> Options {
+        Options {
+            data_dir: self.data_dir.or(base.data_dir),
+            features: self.features.or(base.features),
+            train_split: self.train_split.or(base.train_split),
+            mode: self.mode.or(base.mode),
+            iters: self.iters.or(base.iters),
+            batch: self.batch.or(base.batch),
+            lambda: self.lambda.or(base.lambda),
+            lr: self.lr.or(base.lr),
+            eval_every: self.eval_every.or(base.eval_every),
+            eval_splits: self.eval_splits.or(base.eval_splits),
+            select_split: self.select_split.or(base.select_split),
+            device: self.device.or(base.device),
+            out: self.out.or(base.out),
+            resume: self.resume || base.resume,
+            force: self.force || base.force,
+            seed: self.seed.or(base.seed),
+            threads: self.threads.or(base.threads),
+            min_count: self.min_count.or(base.min_count),
+            max_steps: self.max_steps.or(base.max_steps),
+        }
+    }
+
+    pub fn resolve(self) -> Result<Settings> {
+        let device = match self.device.as_deref().unwrap_or("cpu") {
+            "cpu" => tch::Device::Cpu,
+            "cuda" if tch::Cuda::is_available() => tch::Device::Cuda(0),
+            "cuda" => bail!("--device cuda: no CUDA device is available to libtorch"),
+            other => bail!("--device {other}: expected cpu or cuda"),
+        };
+        let settings = Settings {
+            data_dir: self.data_dir,
+            features: self.features,
+            train_split: self.train_split.unwrap_or_else(|| "train".into()),
+            mode: self.mode.unwrap_or(Mode::Ilrl),
+            iters: self.iters.unwrap_or(2000),
+            batch: self.batch.unwrap_or(64),
+            lambda: self.lambda.unwrap_or(0.2),
+            lr: self.lr.unwrap_or(1e-4),
+            eval_every: self.eval_every.unwrap_or(200),
+            eval_splits: self.eval_splits.unwrap_or_default(),
+            select_split: self.select_split,
+            device,
+            out: self.out.unwrap_or_else(|| PathBuf::from("runs/latest")),
+            resume: self.resume,
+            force: self.force,
+            seed: self.seed.unwrap_or(0),
+            threads: self.threads.unwrap_or(2),
+            min_count: self.min_count.unwrap_or(5),
+            max_steps: self.max_steps.unwrap_or(35),
+        };
+        if settings.batch == 0 || settings.iters == 0 || settings.eval_every == 0 {
+            bail!("--batch, --iters and --eval-every must be at least 1");
+        }
+        if settings.threads < 1 {
+            bail!("--threads must be at least 1");
+        }
+        if settings.lr.is_nan() || settings.lr <= 0.0 || settings.lambda.is_nan() || settings.lambda < 0.0 {
+            bail!("--lr must be positive and --lambda non-negative");
+        }
+        if settings.resume && settings.force {
+            bail!("--resume and --force contradict each other");
+        }
+        Ok(settings)
+    }
+}
+
+/// Validated training settings.
+#[derive(Debug, Clone)]
+pub struct Settings {
+    pub data_dir: Option<PathBuf>,
+    pub features: Option<PathBuf>,
+    pub train_split: String,
+    pub mode: Mode,
+    pub iters: u64,
+    pub batch: usize,
+    pub lambda: f64,
+    pub lr: f64,
+    pub eval_every: u64,
+    pub eval_splits: Vec<String>,
+    pub select_split: Option<String>,
+    pub device: tch::Device,
+    pub out: PathBuf,
+    pub resume: bool,
+    pub force: bool,
+    pub seed: u64,
+    pub threads: i32,
+    pub min_count: usize,
+    pub max_steps: u16,
+}
+
+/// What a checkpoint records of the run, so `--resume` continues the same one.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunRecord {
+    pub data_dir: PathBuf,
+    pub features: PathBuf,
+    pub train_split: String,
+    pub mode: Mode,
+    pub batch: usize,
+    pub lambda: f64,
+    pub lr: f64,
+    pub eval_every: u64,
+    pub eval_splits: Vec<String>,
+    pub select_split: Option<String>,
+    pub seed: u64,
+    pub min_count: usize,
+    pub max_steps: u16,
+}

@@ -1,0 +1,312 @@
+//! The learner, evaluator and `r2r` binaries run on a tiny synthetic world, as processes.
+
+use std::path::Path;
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+use e2e::binary;
+
+fn run(name: &str, args: &[&str]) -> Output {
+    Command::new(binary(name))
+        .args(args)
+        .env("RUST_BACKTRACE", "0")
+        .output()
+        .expect("binary runs")
+}
+
+fn ok(out: Output) -> Output {
+    assert!(
+        out.status.success(),
+        "failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+fn s(p: &Path) -> String {
+    p.display().to_string()
+}
+
+/// A tiny synthetic world: 2 training and 1 held-out building, 16-d features.
+fn world(dir: &Path) -> String {
+    let w = dir.join("world");
+    ok(run(
+        "r2r",
+        &[
+            "synth",
+            "--seed",
+            "2",
+            "--out",
+            &s(&w),
+            "--buildings",
+            "2",
+            "--unseen-buildings",
+            "1",
+            "--feature-dim",
+            "16",
+            "--train-routes",
+            "12",
+            "--val-seen-routes",
+            "3",
+            "--val-unseen-routes",
+            "6",
+        ],
+    ));
+    s(&w)
+}
+
+fn learner(world: &str, out: &Path, iters: &str, extra: &[&str]) -> Output {
+    let mut args = vec![
+        "--data-dir",
+        world,
+        "--iters",
+        iters,
+        "--eval-every",
+        "2",
+        "--batch",
+        "6",
+        "--threads",
+        "1",
+        "--min-count",
+        "1",
+    ];
+    let out_s = s(out);
+    args.extend(["--out", out_s.as_str()]);
+    args.extend_from_slice(extra);
+    run("learner", &args)
+}
+
+#[test]
+fn resumed_run_continues_bit_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = world(dir.path());
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    ok(learner(&w, &a, "4", &[]));
+    ok(learner(&w, &b, "2", &[]));
+    ok(run(
+        "learner",
+        &["--resume", "--iters", "4", "--threads", "1", "--out", &s(&b)],
+    ));
+    let (ma, mb) = (
+        std::fs::read_to_string(a.join("metrics.jsonl")).unwrap(),
+        std::fs::read_to_string(b.join("metrics.jsonl")).unwrap(),
+    );
+    assert_eq!(ma.lines().count(), 2);
+    assert_eq!(
+        ma, mb,
+        "the resumed run's evaluations equal the uninterrupted run's"
+    );
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(b.join("last/manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["iteration"], 4);
+    for f in ["model.safetensors", "optimizer.safetensors", "manifest.json"] {
+        assert!(b.join("best").join(f).is_file(), "best/{f}");
+    }
+    assert!(a.join("curve.png").is_file());
+    // An existing run is never overwritten without --resume or --force.
+    let out = learner(&w, &a, "2", &[]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--force"));
+    ok(learner(&w, &a, "2", &["--force"]));
+}
+
+#[test]
+fn evaluator_reproduces_the_learner_and_r2r_score_reproduces_the_evaluator() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = world(dir.path());
+    let r = dir.path().join("run");
+    ok(learner(&w, &r, "2", &["--mode", "il"]));
+    let metrics = std::fs::read_to_string(r.join("metrics.jsonl")).unwrap();
+    let last: serde_json::Value = serde_json::from_str(metrics.lines().last().unwrap()).unwrap();
+    let results = dir.path().join("results");
+    let out = ok(run(
+        "evaluator",
+        &[
+            "run",
+            "--checkpoint",
+            &s(&r.join("best")),
+            "--data-dir",
+            &w,
+            "--split",
+            "val_seen",
+            "--split",
+            "val_unseen",
+            "--results",
+            &s(&results),
+            "--json",
+        ],
+    ));
+    let eval: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON document on stdout");
+    for split in ["val_seen", "val_unseen"] {
+        for field in ["nl", "ne", "sr", "osr", "spl", "ndtw"] {
+            assert_eq!(eval[split][field], last[split][field], "{split}.{field}");
+        }
+        let scored = ok(run(
+            "r2r",
+            &[
+                "score",
+                "--data-dir",
+                &w,
+                "--results",
+                &s(&results.join(format!("results_{split}.json"))),
+                "--split",
+                split,
+                "--json",
+            ],
+        ));
+        let scored: serde_json::Value = serde_json::from_slice(&scored.stdout).unwrap();
+        assert_eq!(scored, eval[split]);
+    }
+}
+
+#[test]
+fn mismatched_or_truncated_checkpoints_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = world(dir.path());
+    let r = dir.path().join("run");
+    ok(learner(&w, &r, "2", &["--mode", "il"]));
+    let wrong = dir.path().join("wrong.r2rf");
+    ok(run(
+        "r2r",
+        &[
+            "features",
+            "geometry",
+            "--data-dir",
+            &w,
+            "--output",
+            &s(&wrong),
+            "--dim",
+            "24",
+        ],
+    ));
+    let out = run(
+        "evaluator",
+        &[
+            "run",
+            "--checkpoint",
+            &s(&r.join("best")),
+            "--data-dir",
+            &w,
+            "--features",
+            &s(&wrong),
+            "--split",
+            "val_seen",
+        ],
+    );
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("16-d") && err.contains("feature store"), "{err}");
+    let model = r.join("best/model.safetensors");
+    let bytes = std::fs::read(&model).unwrap();
+    std::fs::write(&model, &bytes[..bytes.len() / 2]).unwrap();
+    let out = run(
+        "evaluator",
+        &[
+            "run",
+            "--checkpoint",
+            &s(&r.join("best")),
+            "--data-dir",
+            &w,
+            "--split",
+            "val_seen",
+        ],
+    );
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("model.safetensors"));
+    let manifest = r.join("last/manifest.json");
+    let text = std::fs::read_to_string(&manifest).unwrap();
+    std::fs::write(&manifest, text.replacen("\"<PAD>\",", "", 1)).unwrap();
+    let out = run(
+        "evaluator",
+        &[
+            "run",
+            "--checkpoint",
+            &s(&r.join("last")),
+            "--data-dir",
+            &w,
+            "--split",
+            "val_seen",
+        ],
+    );
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("vocabulary"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+#[test]
+fn sigint_finishes_the_iteration_and_writes_last() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = world(dir.path());
+    let r = dir.path().join("run");
+    let mut child = Command::new(binary("learner"))
+        .args([
+            "--data-dir",
+            &w,
+            "--iters",
+            "100000",
+            "--eval-every",
+            "100000",
+            "--batch",
+            "6",
+            "--threads",
+            "1",
+            "--out",
+            &s(&r),
+        ])
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Wait (bounded) for the first iteration's progress line.
+    let stderr = child.stderr.take().unwrap();
+    let reader = std::thread::spawn(move || {
+        use std::io::BufRead;
+        let mut lines = std::io::BufReader::new(stderr).lines();
+        let started = lines.by_ref().any(|l| l.is_ok_and(|l| l.starts_with("iter 1/")));
+        (started, lines.map_while(Result::ok).collect::<Vec<_>>())
+    });
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while !r.join("metrics.jsonl").exists() && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    let status = child.wait().unwrap();
+    let (started, _) = reader.join().unwrap();
+    assert!(started, "the learner reported its first iteration");
+    assert!(status.success(), "exits cleanly on SIGINT: {status}");
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(r.join("last/manifest.json")).unwrap()).unwrap();
+    assert!(manifest["iteration"].as_u64().unwrap() >= 1);
+}
+
+#[test]
+fn config_file_is_read_and_unknown_keys_are_rejected() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = world(dir.path());
+    let config = dir.path().join("learner.toml");
+    std::fs::write(&config, format!("data_dir = {:?}\nmode = \"il\"\niters = 2\neval_every = 2\nbatch = 4\nthreads = 1\nmin_count = 1\n", w)).unwrap();
+    let r = dir.path().join("run");
+    // The flag overrides the file: 1 iteration, not 2.
+    ok(run(
+        "learner",
+        &["--config", &s(&config), "--iters", "1", "--out", &s(&r)],
+    ));
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(r.join("last/manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["iteration"], 1);
+    assert_eq!(manifest["training"]["mode"], "il");
+    std::fs::write(&config, "iterz = 3\n").unwrap();
+    let out = run(
+        "learner",
+        &["--config", &s(&config), "--out", &s(&dir.path().join("other"))],
+    );
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("iterz") && err.contains("learner.toml"), "{err}");
+}
