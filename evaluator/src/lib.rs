@@ -12,7 +12,7 @@ use model::checkpoint::{Manifest, load_weights, read_manifest};
 use model::{Follower, Vocab};
 use sim::World;
 use sim::dataset::Split;
-use sim::features::{FeatureStore, PanoramaGather, default_store_path};
+use sim::features::{FeatureStore, default_store_path};
 use sim::metrics::Summary;
 use tch::{Device, nn};
 
@@ -78,7 +78,7 @@ pub fn run(settings: &RunSettings) -> Result<Vec<(String, Summary, PathBuf)>> {
     scans.dedup();
     let world = World::load_scans(&settings.data_dir, &scans)?;
     let orientation = agent.manifest.follower.orientation as usize;
-    let mut featurizer = Featurizer::new(PanoramaGather::new(&store, &world, orientation)?, orientation);
+    let featurizer = Featurizer::new(&store, &world, orientation, settings.device)?;
     let mut out = Vec::new();
     for name in &settings.splits {
         let split = Split::load(&settings.data_dir, name, &world)?;
@@ -86,8 +86,7 @@ pub fn run(settings: &RunSettings) -> Result<Vec<(String, Summary, PathBuf)>> {
             &agent.follower,
             agent.vocab(),
             &world,
-            &store,
-            &mut featurizer,
+            &featurizer,
             &split,
             settings.batch,
             settings.device,

@@ -14,7 +14,7 @@ use serde::Serialize;
 use sim::World;
 use sim::dataset::Split;
 use sim::env::EnvConfig;
-use sim::features::{FeatureStore, PanoramaGather};
+use sim::features::FeatureStore;
 use tch::{Device, nn};
 
 use crate::{EpisodeStream, Mix, Mode, ORIENTATION, Trainer};
@@ -86,7 +86,7 @@ pub fn run(preset: Preset, shared_data: Option<&Path>, threads: i32) -> Result<B
     let mut trainer = Trainer {
         world: &world,
         store: &store,
-        featurizer: Featurizer::new(PanoramaGather::new(&store, &world, ORIENTATION)?, ORIENTATION),
+        featurizer: Featurizer::new(&store, &world, ORIENTATION, Device::Cpu)?,
         follower,
         vocab: &vocab,
         device: Device::Cpu,

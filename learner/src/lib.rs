@@ -31,7 +31,7 @@ use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 use sim::dataset::{Episode, Split};
 use sim::env::{EnvConfig, EpisodeStart};
-use sim::features::{FeatureStore, PanoramaGather, default_store_path};
+use sim::features::{FeatureStore, default_store_path};
 use sim::{BatchEnv, World};
 use tch::{Device, Tensor, nn};
 
@@ -166,8 +166,7 @@ impl Trainer<'_> {
             &starts,
             &tokens,
             &lengths,
-            &mut self.featurizer,
-            self.store,
+            &self.featurizer,
             feedback,
             true,
             &mut self.timings,
@@ -425,7 +424,7 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
             .collect();
         tracing::info!("resuming {} at iteration {start_iter}", out.display());
     }
-    let featurizer = Featurizer::new(PanoramaGather::new(&store, &world, ORIENTATION)?, ORIENTATION);
+    let featurizer = Featurizer::new(&store, &world, ORIENTATION, settings.device)?;
     let env_config = EnvConfig {
         max_steps: record.max_steps,
         ..Default::default()
@@ -524,8 +523,7 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
                     &trainer.follower,
                     &vocab,
                     &world,
-                    &store,
-                    &mut trainer.featurizer,
+                    &trainer.featurizer,
                     split,
                     64,
                     settings.device,

@@ -4,7 +4,7 @@
 use sim::dataset::Split;
 use sim::env::{EnvConfig, EpisodeStart};
 use sim::metrics::{Report, ResultEntry, ScoreError, score_results};
-use sim::{BatchEnv, FeatureStore, World};
+use sim::{BatchEnv, World};
 use tch::Device;
 
 use crate::batch::{Featurizer, encode_instructions};
@@ -17,8 +17,7 @@ pub fn evaluate(
     follower: &Follower,
     vocab: &Vocab,
     world: &World,
-    store: &FeatureStore,
-    featurizer: &mut Featurizer,
+    featurizer: &Featurizer,
     split: &Split,
     batch: usize,
     device: Device,
@@ -37,7 +36,6 @@ pub fn evaluate(
                 &tokens,
                 &lengths,
                 featurizer,
-                store,
                 Feedback::Argmax,
                 false,
             )

@@ -78,12 +78,19 @@ pub struct DecoderState {
 pub struct StepInput {
     /// `[B, O]`: orientation feature of the agent's current heading and elevation.
     pub previous_action: Tensor,
-    /// `[B, 36, D + O]`.
-    pub panorama: Tensor,
-    /// `[B, K, D + O]`: candidates, then the all-zero stop candidate, then padding.
-    pub candidates: Tensor,
+    /// `[B, 36, D]` visual and `[B, 36, O]` orientation features of the views. The two
+    /// parts of a view's feature f = [visual; orientation] are kept apart so that
+    /// dropout touches only the visual part and nothing copies the panorama to join them.
+    pub panorama: (Tensor, Tensor),
+    /// `[B, K, D]` and `[B, K, O]`: candidates, then the all-zero stop candidate, then
+    /// padding.
+    pub candidates: (Tensor, Tensor),
     /// `[B, K]`, true for real candidates and stop.
     pub candidate_mask: Tensor,
+    /// Feature-dropout multipliers for the visual dimensions (0 or 1/(1−p)), drawn from
+    /// a seeded generator: `[B, 36, D]` and `[B, K, D]`. Without them, training steps use
+    /// libtorch's dropout.
+    pub dropout_masks: Option<(Tensor, Tensor)>,
 }
 
 /// The paper's follower, its layers named so checkpoint keys mirror the struct.
@@ -158,8 +165,64 @@ impl Follower {
 
     /// Encodes `tokens` (`[B, L]`, right-padded) of lengths `lengths` (`[B]`, ≥ 1). The
     /// backward direction reads each instruction's own words in reverse, as a packed
-    /// sequence would, so padding never reaches a real position.
+    /// sequence would, so padding never reaches a real position. Large batches are
+    /// encoded in groups of similar length (sorted), each padded only to its own longest
+    /// instruction: the same result for a fraction of the padded work.
     pub fn encode(&self, tokens: &Tensor, lengths: &Tensor, train: bool) -> (Context, DecoderState) {
+        const GROUP: i64 = 16;
+        let (batch, max_len) = tokens.size2().expect("tokens are [B, L]");
+        if batch <= GROUP {
+            return self.encode_group(tokens, lengths, train);
+        }
+        let device = tokens.device();
+        let order = lengths.argsort(0, true);
+        let sorted_lengths =
+            Vec::<i64>::try_from(lengths.index_select(0, &order).to_device(tch::Device::Cpu))
+                .expect("lengths");
+        let mut words = Vec::new();
+        let mut paddings = Vec::new();
+        let mut h = Vec::new();
+        let mut c = Vec::new();
+        let mut start = 0;
+        while start < batch {
+            let n = GROUP.min(batch - start);
+            let index = order.narrow(0, start, n);
+            let group_len = sorted_lengths[start as usize];
+            let group_tokens = tokens.index_select(0, &index).narrow(1, 0, group_len);
+            let (context, state) = self.encode_group(&group_tokens, &lengths.index_select(0, &index), train);
+            let pad = max_len - group_len;
+            words.push(if pad > 0 {
+                context.words.constant_pad_nd([0, 0, 0, pad])
+            } else {
+                context.words
+            });
+            paddings.push(if pad > 0 {
+                Tensor::cat(
+                    &[context.padding, Tensor::ones([n, pad], (Kind::Bool, device))],
+                    1,
+                )
+            } else {
+                context.padding
+            });
+            h.push(state.h_tilde);
+            c.push(state.cell);
+            start += n;
+        }
+        let inverse = order.argsort(0, false);
+        let gather = |parts: Vec<Tensor>| Tensor::cat(&parts, 0).index_select(0, &inverse.to_device(device));
+        (
+            Context {
+                words: gather(words),
+                padding: gather(paddings),
+            },
+            DecoderState {
+                h_tilde: gather(h),
+                cell: gather(c),
+            },
+        )
+    }
+
+    fn encode_group(&self, tokens: &Tensor, lengths: &Tensor, train: bool) -> (Context, DecoderState) {
         let (batch, max_len) = tokens.size2().expect("tokens are [B, L]");
         let device = tokens.device();
         let positions = Tensor::arange(max_len, (Kind::Int64, device))
@@ -200,16 +263,22 @@ impl Follower {
         (Context { words, padding }, DecoderState { h_tilde, cell })
     }
 
-    /// Applies feature dropout to the visual dimensions of `[B, N, D + O]` features.
-    fn drop_visual(&self, features: &Tensor, train: bool) -> Tensor {
+    /// Feature dropout on visual features, with `mask` (0 or 1/(1−p) per value) when given.
+    fn drop_visual(&self, visual: &Tensor, mask: Option<&Tensor>, train: bool) -> Tensor {
         if !train || self.config.feature_dropout == 0.0 {
-            return features.shallow_clone();
+            return visual.shallow_clone();
         }
-        let visual = features
-            .narrow(2, 0, self.config.feature_dim)
-            .dropout(self.config.feature_dropout, true);
-        let orientation = features.narrow(2, self.config.feature_dim, self.config.orientation);
-        Tensor::cat(&[visual, orientation], 2)
+        match mask {
+            Some(m) => visual * m,
+            None => visual.dropout(self.config.feature_dropout, true),
+        }
+    }
+
+    /// Scores `[B, N]` of features f = [visual; orientation] against a projected query
+    /// q = [q_v; q_o]: f·q = visual·q_v + orientation·q_o.
+    fn split_scores(&self, visual: &Tensor, orientation: &Tensor, query: &Tensor) -> Tensor {
+        let (d, o) = (self.config.feature_dim, self.config.orientation);
+        scores(visual, &query.narrow(1, 0, d)) + scores(orientation, &query.narrow(1, d, o))
     }
 
     /// One decoder step: the new state and the masked candidate logits `[B, K]`.
@@ -226,11 +295,17 @@ impl Follower {
             .forward(&input.previous_action)
             .tanh()
             .dropout(d, train);
-        let panorama = self.drop_visual(&input.panorama, train);
+        let masks = input.dropout_masks.as_ref();
+        let visual = self.drop_visual(&input.panorama.0, masks.map(|m| &m.0), train);
+        let orientation = &input.panorama.1;
         let query = self.view_attention.forward(&state.h_tilde.dropout(d, train));
-        let alpha = scores(&panorama, &query).softmax(1, Kind::Float);
-        let attended = alpha.unsqueeze(1).bmm(&panorama).squeeze_dim(1);
-        let lstm_input = Tensor::cat(&[&attended, &action], 1);
+        let alpha = self
+            .split_scores(&visual, orientation, &query)
+            .softmax(1, Kind::Float)
+            .unsqueeze(1);
+        let attended_visual = alpha.bmm(&visual).squeeze_dim(1);
+        let attended_orientation = alpha.bmm(orientation).squeeze_dim(1);
+        let lstm_input = Tensor::cat(&[&attended_visual, &attended_orientation, &action], 1);
         let lstm_state = nn::LSTMState((state.h_tilde.unsqueeze(0), state.cell.unsqueeze(0)));
         let next = self.decoder.step(&lstm_input, &lstm_state);
         let (h, cell) = (next.h().squeeze_dim(0), next.c().squeeze_dim(0));
@@ -243,12 +318,11 @@ impl Follower {
             .attention_out
             .forward(&Tensor::cat(&[&attended_words, &h_drop], 1))
             .tanh();
-        let candidates = self.drop_visual(&input.candidates, train);
-        let logits = scores(
-            &candidates,
-            &self.candidate_attention.forward(&h_tilde.dropout(d, train)),
-        )
-        .masked_fill(&input.candidate_mask.logical_not(), f64::NEG_INFINITY);
+        let candidate_visual = self.drop_visual(&input.candidates.0, masks.map(|m| &m.1), train);
+        let query = self.candidate_attention.forward(&h_tilde.dropout(d, train));
+        let logits = self
+            .split_scores(&candidate_visual, &input.candidates.1, &query)
+            .masked_fill(&input.candidate_mask.logical_not(), f64::NEG_INFINITY);
         (DecoderState { h_tilde, cell }, logits)
     }
 

@@ -2,12 +2,12 @@
 //! per-step outputs the losses need. When actor and learner share a process, this
 //! rollout (with gradients) is the loss's forward pass.
 
+use sim::BatchEnv;
 use sim::env::{Action, EpisodeStart};
-use sim::{BatchEnv, FeatureStore};
 use tch::{Device, Kind, Tensor};
 
 use crate::batch::Featurizer;
-use crate::follower::Follower;
+use crate::follower::{Context, DecoderState, Follower};
 
 /// How actions are chosen.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -58,8 +58,9 @@ pub struct RolloutTimings {
     pub forward: f64,
 }
 
-/// Runs `starts` (with their instruction tokens) to the end. Random draws (sampling and
-/// dropout) come from libtorch's generator, which the caller seeds per rollout.
+/// Runs `starts` (with their instruction tokens) to the end. Finished episodes leave
+/// the batch: each step computes only the episodes still acting. Random draws (sampling
+/// and dropout) come from libtorch's generator, which the caller seeds per rollout.
 #[allow(clippy::too_many_arguments)]
 pub fn rollout(
     follower: &Follower,
@@ -67,8 +68,7 @@ pub fn rollout(
     starts: &[EpisodeStart],
     tokens: &Tensor,
     lengths: &Tensor,
-    featurizer: &mut Featurizer,
-    store: &FeatureStore,
+    featurizer: &Featurizer,
     feedback: Feedback,
     train: bool,
 ) -> RolloutOutput {
@@ -79,11 +79,15 @@ pub fn rollout(
         tokens,
         lengths,
         featurizer,
-        store,
         feedback,
         train,
         &mut RolloutTimings::default(),
     )
+}
+
+/// Scatters `[alive]` values into a `[batch]` tensor of zeros (differentiably).
+fn scatter(values: &Tensor, alive: &Tensor, batch: i64) -> Tensor {
+    Tensor::zeros([batch], (Kind::Float, values.device())).index_copy(0, alive, values)
 }
 
 /// [`rollout`], adding the time spent in each part to `timings`.
@@ -94,8 +98,7 @@ pub fn rollout_timed(
     starts: &[EpisodeStart],
     tokens: &Tensor,
     lengths: &Tensor,
-    featurizer: &mut Featurizer,
-    store: &FeatureStore,
+    featurizer: &Featurizer,
     feedback: Feedback,
     train: bool,
     timings: &mut RolloutTimings,
@@ -104,30 +107,31 @@ pub fn rollout_timed(
     let clock = std::time::Instant::now();
     env.reset(starts.iter().copied()).expect("episodes are validated");
     timings.env += clock.elapsed().as_secs_f64();
+    // Feature-dropout masks come from a seed drawn from libtorch's (seeded) generator.
+    let mask_seed = Tensor::randint(i64::MAX, [1], (Kind::Int64, Device::Cpu)).int64_value(&[0]) as u64;
+    featurizer.set_dropout(train.then_some(mask_seed), follower.config().feature_dropout);
     let clock = std::time::Instant::now();
-    let (context, mut state) = follower.encode(tokens, lengths, train);
+    let (mut context, mut state) = follower.encode(tokens, lengths, train);
     timings.forward += clock.elapsed().as_secs_f64();
     let mut out = RolloutOutput::default();
     let batch = starts.len();
-    let mut last_h = state.h_tilde.shallow_clone();
-    while !env.all_done() {
+    let b = batch as i64;
+    let mut alive: Vec<usize> = (0..batch).filter(|&i| !env.observations()[i].done).collect();
+    let mut last_value = vec![0.0f32; batch];
+    while !alive.is_empty() {
         let clock = std::time::Instant::now();
-        let (input, teacher) = featurizer.step_input(env, store, device);
+        let (input, teacher) = featurizer.step_input(env, &alive);
+        let alive_index =
+            Tensor::from_slice(&alive.iter().map(|&i| i as i64).collect::<Vec<_>>()).to_device(device);
         timings.featurize += clock.elapsed().as_secs_f64();
         let clock = std::time::Instant::now();
         let (next, logits) = follower.step(&context, &state, &input, train);
         state = next;
-        last_h = state.h_tilde.shallow_clone();
         let log_probs = logits.log_softmax(1, Kind::Float);
-        let acting: Vec<bool> = env.observations().iter().map(|o| !o.done).collect();
-        let safe_teacher = teacher.clamp_min(0);
-        out.teacher_log_probs.push(
-            log_probs
-                .gather(1, &safe_teacher.unsqueeze(1), false)
-                .squeeze_dim(1),
-        );
+        let teacher_lp = log_probs.gather(1, &teacher.unsqueeze(1), false).squeeze_dim(1);
+        out.teacher_log_probs.push(scatter(&teacher_lp, &alive_index, b));
         let chosen = match feedback {
-            Feedback::Teacher => safe_teacher,
+            Feedback::Teacher => teacher,
             Feedback::Argmax => logits.argmax(1, false),
             Feedback::Sample => log_probs.exp().multinomial(1, true).squeeze_dim(1),
         };
@@ -136,43 +140,65 @@ pub fn rollout_timed(
             // 0 · (−∞) is NaN at masked candidates: count only real ones.
             let plogp = (&probs * log_probs.masked_fill(&input.candidate_mask.logical_not(), 0.0))
                 .sum_dim_intlist(1, false, Kind::Float);
-            out.entropies.push(-plogp);
-            out.values.push(follower.value(&state.h_tilde, train));
+            out.entropies.push(scatter(&(-plogp), &alive_index, b));
+            let values = follower.value(&state.h_tilde, train);
+            let detached = Vec::<f32>::try_from(values.detach().to_device(Device::Cpu)).expect("values");
+            for (&i, v) in alive.iter().zip(detached) {
+                last_value[i] = v;
+            }
+            out.values.push(scatter(&values, &alive_index, b));
         }
-        out.log_probs
-            .push(log_probs.gather(1, &chosen.unsqueeze(1), false).squeeze_dim(1));
+        out.log_probs.push(scatter(
+            &log_probs.gather(1, &chosen.unsqueeze(1), false).squeeze_dim(1),
+            &alive_index,
+            b,
+        ));
         let chosen: Vec<i64> = Vec::<i64>::try_from(chosen.to_device(Device::Cpu)).expect("indices");
         timings.forward += clock.elapsed().as_secs_f64();
         let clock = std::time::Instant::now();
-        let actions: Vec<Action> = env
-            .observations()
-            .iter()
-            .zip(&chosen)
-            .map(|(o, &k)| {
-                if o.done {
-                    Action::Stop
-                } else {
-                    Action::from_index(k as usize, o.candidate_count as usize).unwrap_or(Action::Stop)
-                }
-            })
-            .collect();
+        let mut actions = vec![Action::Stop; batch];
+        for (&i, &k) in alive.iter().zip(&chosen) {
+            let count = env.observations()[i].candidate_count as usize;
+            actions[i] = Action::from_index(k as usize, count).unwrap_or(Action::Stop);
+        }
         env.step(&actions).expect("actions in range");
+        let mut valid = vec![0.0f32; batch];
+        let mut rewards = vec![0.0f32; batch];
+        for &i in &alive {
+            valid[i] = 1.0;
+            rewards[i] = env.rewards()[i];
+        }
+        out.valid.push(valid);
+        out.rewards.push(rewards);
+        // Episodes that just finished leave the batch.
+        let keep: Vec<i64> = alive
+            .iter()
+            .enumerate()
+            .filter(|(_, i)| !env.observations()[**i].done)
+            .map(|(slot, _)| slot as i64)
+            .collect();
+        if keep.len() < alive.len() {
+            alive = keep.iter().map(|&slot| alive[slot as usize]).collect();
+            if !alive.is_empty() {
+                let keep = Tensor::from_slice(&keep).to_device(device);
+                state = DecoderState {
+                    h_tilde: state.h_tilde.index_select(0, &keep),
+                    cell: state.cell.index_select(0, &keep),
+                };
+                context = Context {
+                    words: context.words.index_select(0, &keep),
+                    padding: context.padding.index_select(0, &keep),
+                };
+            }
+        }
         timings.env += clock.elapsed().as_secs_f64();
-        out.valid
-            .push(acting.iter().map(|&a| f32::from(u8::from(a))).collect());
-        out.rewards.push(
-            env.rewards()
-                .iter()
-                .zip(&acting)
-                .map(|(&r, &a)| if a { r } else { 0.0 })
-                .collect(),
-        );
     }
+    featurizer.set_dropout(None, 0.0);
+    // Episodes cut at the step limit are bootstrapped with the critic's value of their
+    // last state (as the released code does); stopped ones are not.
     out.bootstrap = if feedback == Feedback::Sample {
-        let last = Vec::<f32>::try_from(follower.value(&last_h, false).detach().to_device(Device::Cpu))
-            .expect("values");
         (0..batch)
-            .map(|i| if env.stopped(i) { 0.0 } else { last[i] })
+            .map(|i| if env.stopped(i) { 0.0 } else { last_value[i] })
             .collect()
     } else {
         vec![0.0; batch]

@@ -7,7 +7,7 @@ use model::rollout::{Feedback, RolloutOutput, rollout};
 use model::{Follower, FollowerConfig, Vocab};
 use sim::dataset::Split;
 use sim::env::{EnvConfig, EpisodeStart};
-use sim::features::{FeatureStore, PanoramaGather};
+use sim::features::FeatureStore;
 use sim::synth::{SynthConfig, write_world};
 use sim::{BatchEnv, World};
 use tch::{Device, Kind, Tensor, nn};
@@ -72,7 +72,7 @@ fn masking_makes_non_candidates_impossible() {
     let t = tiny();
     let vs = nn::VarStore::new(Device::Cpu);
     let follower = Follower::new(&vs.root(), small_config(&t.vocab, 0.0));
-    let mut featurizer = Featurizer::new(PanoramaGather::new(&t.store, &t.world, 16).unwrap(), 16);
+    let featurizer = Featurizer::new(&t.store, &t.world, 16, Device::Cpu).unwrap();
     let mut env = BatchEnv::new(&t.world, EnvConfig::default());
     let starts = starts(&t.split);
     env.reset(starts.iter().copied()).unwrap();
@@ -82,7 +82,7 @@ fn masking_makes_non_candidates_impossible() {
         Device::Cpu,
     );
     let (context, state) = follower.encode(&tokens, &lengths, false);
-    let (input, _) = featurizer.step_input(&env, &t.store, Device::Cpu);
+    let (input, _) = featurizer.step_input(&env, &(0..env.observations().len()).collect::<Vec<_>>());
     let (_, logits) = follower.step(&context, &state, &input, false);
     let probs = logits.softmax(1, Kind::Float);
     let masked = probs.masked_select(&input.candidate_mask.logical_not());
@@ -96,8 +96,10 @@ fn masking_makes_non_candidates_impossible() {
     // The stop candidate is real and carries an all-zero feature.
     for (i, o) in env.observations().iter().enumerate() {
         assert!(bool::try_from(input.candidate_mask.get(i as i64).get(o.candidate_count as i64)).unwrap());
-        let stop = input.candidates.get(i as i64).get(o.candidate_count as i64);
-        assert_eq!(stop.abs().sum(Kind::Float).double_value(&[]), 0.0);
+        for part in [&input.candidates.0, &input.candidates.1] {
+            let stop = part.get(i as i64).get(o.candidate_count as i64);
+            assert_eq!(stop.abs().sum(Kind::Float).double_value(&[]), 0.0);
+        }
     }
 }
 
@@ -125,7 +127,7 @@ fn padding_does_not_change_an_instructions_encoding() {
 fn il_rollout(
     t: &Tiny,
     follower: &Follower,
-    featurizer: &mut Featurizer,
+    featurizer: &Featurizer,
     train: bool,
 ) -> (Tensor, RolloutOutput) {
     let mut env = BatchEnv::new(&t.world, EnvConfig::default());
@@ -141,7 +143,6 @@ fn il_rollout(
         &tokens,
         &lengths,
         featurizer,
-        &t.store,
         Feedback::Teacher,
         train,
     );
@@ -158,14 +159,14 @@ fn one_il_update_lowers_the_loss_on_a_fixed_batch() {
     let t = tiny();
     let vs = nn::VarStore::new(Device::Cpu);
     let follower = Follower::new(&vs.root(), small_config(&t.vocab, 0.0));
-    let mut featurizer = Featurizer::new(PanoramaGather::new(&t.store, &t.world, 16).unwrap(), 16);
+    let featurizer = Featurizer::new(&t.store, &t.world, 16, Device::Cpu).unwrap();
     let mut optimizer = RmsProp::new(vs.variables(), 1e-4);
-    let (before, _) = il_rollout(&t, &follower, &mut featurizer, false);
+    let (before, _) = il_rollout(&t, &follower, &featurizer, false);
     optimizer.zero_grad();
     before.backward();
     optimizer.clip_grad_norm(40.0);
     optimizer.step();
-    let (after, _) = il_rollout(&t, &follower, &mut featurizer, false);
+    let (after, _) = il_rollout(&t, &follower, &featurizer, false);
     let (b, a) = (before.double_value(&[]), after.double_value(&[]));
     assert!(a < b, "loss {b} → {a}");
 }
@@ -175,10 +176,10 @@ fn il_on_a_tiny_world_reaches_full_success_on_its_training_episodes() {
     let t = tiny();
     let vs = nn::VarStore::new(Device::Cpu);
     let follower = Follower::new(&vs.root(), small_config(&t.vocab, 0.1));
-    let mut featurizer = Featurizer::new(PanoramaGather::new(&t.store, &t.world, 16).unwrap(), 16);
+    let featurizer = Featurizer::new(&t.store, &t.world, 16, Device::Cpu).unwrap();
     let mut optimizer = RmsProp::new(vs.variables(), 3e-3);
     for _ in 0..150 {
-        let (loss, _) = il_rollout(&t, &follower, &mut featurizer, true);
+        let (loss, _) = il_rollout(&t, &follower, &featurizer, true);
         optimizer.zero_grad();
         loss.backward();
         optimizer.clip_grad_norm(40.0);
@@ -197,8 +198,7 @@ fn il_on_a_tiny_world_reaches_full_success_on_its_training_episodes() {
             &starts(&t.split),
             &tokens,
             &lengths,
-            &mut featurizer,
-            &t.store,
+            &featurizer,
             Feedback::Argmax,
             false,
         )
