@@ -198,16 +198,7 @@ impl Trainer<'_> {
             &returns,
             &out.valid_tensor(self.device),
         );
-        // The last non-zero reward of an episode is its stop reward: positive on success.
-        let successes = (0..episodes.len())
-            .filter(|&i| {
-                out.rewards
-                    .iter()
-                    .rev()
-                    .find(|r| r[i] != 0.0)
-                    .is_some_and(|r| r[i] >= 2.0)
-            })
-            .count();
+        let successes = out.success.iter().filter(|&&s| s).count();
         (loss, successes as f64 / episodes.len() as f64)
     }
 

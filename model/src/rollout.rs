@@ -32,6 +32,8 @@ pub struct RolloutOutput {
     pub rewards: Vec<Vec<f32>>,
     /// Critic value of each episode's last state when it was cut at the step limit.
     pub bootstrap: Vec<f32>,
+    /// Whether each episode stopped within the success radius of its goal.
+    pub success: Vec<bool>,
 }
 
 impl RolloutOutput {
@@ -170,6 +172,8 @@ pub fn rollout_timed(
         }
         out.valid.push(valid);
         out.rewards.push(rewards);
+        timings.env += clock.elapsed().as_secs_f64();
+        let clock = std::time::Instant::now();
         // Episodes that just finished leave the batch.
         let keep: Vec<i64> = alive
             .iter()
@@ -191,8 +195,12 @@ pub fn rollout_timed(
                 };
             }
         }
-        timings.env += clock.elapsed().as_secs_f64();
+        timings.forward += clock.elapsed().as_secs_f64();
     }
+    let radius = env.config().success_radius;
+    out.success = (0..batch)
+        .map(|i| env.stopped(i) && env.observations()[i].distance < radius)
+        .collect();
     featurizer.set_dropout(None, 0.0);
     // Episodes cut at the step limit are bootstrapped with the critic's value of their
     // last state (as the released code does); stopped ones are not.
