@@ -112,12 +112,8 @@ impl Options {
     }
 
     pub fn resolve(self) -> Result<Settings> {
-        let device = match self.device.as_deref().unwrap_or("cpu") {
-            "cpu" => tch::Device::Cpu,
-            "cuda" if tch::Cuda::is_available() => tch::Device::Cuda(0),
-            "cuda" => bail!("--device cuda: no CUDA device is available to libtorch"),
-            other => bail!("--device {other}: expected cpu or cuda"),
-        };
+        let device =
+            model::parse_device(self.device.as_deref().unwrap_or("cpu")).map_err(anyhow::Error::msg)?;
         let settings = Settings {
             data_dir: self.data_dir,
             features: self.features,

@@ -41,16 +41,7 @@ pub fn evaluate(
             )
         });
         for (i, e) in chunk.iter().enumerate() {
-            let scan = world.scan(e.scan);
-            let trajectory = env
-                .trajectory(i)
-                .iter()
-                .map(|p| (scan.viewpoint_id(p.viewpoint).to_owned(), p.heading, p.elevation))
-                .collect();
-            results.push(ResultEntry {
-                instr_id: e.instr_id.clone(),
-                trajectory,
-            });
+            results.push(env.result_entry(i, &e.instr_id));
         }
     }
     let report = score_results(world, split, &results, false, false)?;

@@ -16,3 +16,13 @@ pub mod vocab;
 
 pub use follower::{Follower, FollowerConfig};
 pub use vocab::Vocab;
+
+/// `cpu` or `cuda` (the first CUDA device, when libtorch sees one).
+pub fn parse_device(name: &str) -> Result<tch::Device, String> {
+    match name {
+        "cpu" => Ok(tch::Device::Cpu),
+        "cuda" if tch::Cuda::is_available() => Ok(tch::Device::Cuda(0)),
+        "cuda" => Err("--device cuda: no CUDA device is available to libtorch".into()),
+        other => Err(format!("--device {other}: expected cpu or cuda")),
+    }
+}

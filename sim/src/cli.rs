@@ -10,7 +10,7 @@ use serde_json::json;
 use crate::dataset::{R2rPath, Split};
 use crate::env::{Action, BatchEnv, EnvConfig};
 use crate::features::{Dtype, FeatureStore};
-use crate::metrics::{ResultEntry, Summary};
+use crate::metrics::Summary;
 use crate::panorama::ViewIndex;
 use crate::world::{World, split_path};
 
@@ -223,8 +223,9 @@ fn emit(json: bool, value: &serde_json::Value, text: impl FnOnce() -> String) {
     }
 }
 
-pub fn main(allocations: &dyn Fn() -> u64) -> std::process::ExitCode {
-    let cli = Cli::parse();
+/// Logs to stderr (`RUST_LOG` filters, default info), coloured only on a terminal: the
+/// set-up every binary of the workspace shares.
+pub fn init_tracing() {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
@@ -232,6 +233,11 @@ pub fn main(allocations: &dyn Fn() -> u64) -> std::process::ExitCode {
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
         .init();
+}
+
+pub fn main(allocations: &dyn Fn() -> u64) -> std::process::ExitCode {
+    let cli = Cli::parse();
+    init_tracing();
     match run(cli, allocations) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
@@ -641,8 +647,7 @@ fn demo(out: &Path, seed: u64, json: bool) -> Result<()> {
                         .observations()
                         .iter()
                         .map(|o| match agent {
-                            "teacher" => Action::from_index(o.teacher as usize, o.candidate_count as usize)
-                                .expect("teacher in range"),
+                            "teacher" => o.teacher_action(),
                             // The random walker takes five random moves, then stops.
                             _ if o.steps >= 5 || o.candidate_count == 0 => Action::Stop,
                             _ => Action::Move(rand::Rng::random_range(&mut rng, 0..o.candidate_count)),
@@ -651,16 +656,7 @@ fn demo(out: &Path, seed: u64, json: bool) -> Result<()> {
                     env.step(&actions)?;
                 }
                 for (i, e) in batch.iter().enumerate() {
-                    let scan = world.scan(e.scan);
-                    let trajectory = env
-                        .trajectory(i)
-                        .iter()
-                        .map(|p| (scan.viewpoint_id(p.viewpoint).to_owned(), p.heading, p.elevation))
-                        .collect();
-                    results.push(ResultEntry {
-                        instr_id: e.instr_id.clone(),
-                        trajectory,
-                    });
+                    results.push(env.result_entry(i, &e.instr_id));
                 }
             }
             let file = out.join(format!("results_{split_name}_{agent}.json"));

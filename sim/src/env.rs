@@ -83,6 +83,17 @@ pub struct EpisodeStart {
     pub heading: f64,
 }
 
+impl From<&crate::dataset::Route> for EpisodeStart {
+    fn from(r: &crate::dataset::Route) -> Self {
+        EpisodeStart {
+            scan: r.scan,
+            start: r.start(),
+            goal: r.goal(),
+            heading: r.heading,
+        }
+    }
+}
+
 impl From<&Episode> for EpisodeStart {
     fn from(e: &Episode) -> Self {
         EpisodeStart {
@@ -112,6 +123,13 @@ pub struct Observation {
     pub distance: f64,
     pub steps: u16,
     pub done: bool,
+}
+
+impl Observation {
+    /// The teacher's action as an [`Action`].
+    pub fn teacher_action(&self) -> Action {
+        Action::from_index(self.teacher as usize, self.candidate_count as usize).expect("teacher is in range")
+    }
 }
 
 /// A point of a trajectory as written to result files.
@@ -340,6 +358,19 @@ impl<'w> BatchEnv<'w> {
     }
     pub fn trajectory(&self, i: usize) -> &[TrajectoryPoint] {
         &self.slots[i].trajectory
+    }
+
+    /// Episode `i`'s trajectory as an entry of an official result file.
+    pub fn result_entry(&self, i: usize, instr_id: &str) -> crate::metrics::ResultEntry {
+        let scan = self.world.scan(self.observations[i].scan);
+        crate::metrics::ResultEntry {
+            instr_id: instr_id.to_owned(),
+            trajectory: self.slots[i]
+                .trajectory
+                .iter()
+                .map(|p| (scan.viewpoint_id(p.viewpoint).to_owned(), p.heading, p.elevation))
+                .collect(),
+        }
     }
     /// The candidates of episode `i`'s current viewpoint (stop not included).
     pub fn candidates(&self, i: usize) -> &'w [Candidate] {

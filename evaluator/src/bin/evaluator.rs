@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Result, bail};
+use anyhow::Result;
 use clap::{Parser, Subcommand};
 
 #[derive(Debug, Parser)]
@@ -56,13 +56,7 @@ fn main() -> std::process::ExitCode {
 }
 
 fn run(cli: Cli) -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .init();
+    sim::cli::init_tracing();
     let Command::Run {
         checkpoint,
         data_dir,
@@ -75,12 +69,7 @@ fn run(cli: Cli) -> Result<()> {
         threads,
     } = cli.command;
     tch::set_num_threads(threads);
-    let device = match device.as_str() {
-        "cpu" => tch::Device::Cpu,
-        "cuda" if tch::Cuda::is_available() => tch::Device::Cuda(0),
-        "cuda" => bail!("--device cuda: no CUDA device is available to libtorch"),
-        other => bail!("--device {other}: expected cpu or cuda"),
-    };
+    let device = model::parse_device(&device).map_err(anyhow::Error::msg)?;
     let settings = evaluator::RunSettings {
         checkpoint,
         data_dir,

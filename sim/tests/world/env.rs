@@ -5,10 +5,7 @@ use sim::env::{Action, BatchEnv, EnvConfig, EnvError, EpisodeStart, RewardKind};
 use crate::fixture::{self, A, C, D, E};
 
 fn teacher(env: &BatchEnv) -> Vec<Action> {
-    env.observations()
-        .iter()
-        .map(|o| Action::from_index(o.teacher as usize, o.candidate_count as usize).unwrap())
-        .collect()
+    env.observations().iter().map(|o| o.teacher_action()).collect()
 }
 
 /// E→A→C→D with the teacher: rewards are the distance decreases 3, 2.5, 2√2, then +3.

@@ -131,25 +131,12 @@ fn real_annotations_are_consistent_with_the_graphs() {
         }
         // The teacher, stepped in the batch environment, reaches every goal in exactly
         // the annotated number of moves and then stops.
-        let episodes: Vec<EpisodeStart> = split
-            .routes
-            .iter()
-            .map(|r| EpisodeStart {
-                scan: r.scan,
-                start: r.start(),
-                goal: r.goal(),
-                heading: r.heading,
-            })
-            .collect();
+        let episodes: Vec<EpisodeStart> = split.routes.iter().map(EpisodeStart::from).collect();
         for (chunk_index, chunk) in episodes.chunks(64).enumerate() {
             let mut env = BatchEnv::new(&world, EnvConfig::default());
             env.reset(chunk.iter().copied()).unwrap();
             while !env.all_done() {
-                let actions: Vec<Action> = env
-                    .observations()
-                    .iter()
-                    .map(|o| Action::from_index(o.teacher as usize, o.candidate_count as usize).unwrap())
-                    .collect();
+                let actions: Vec<Action> = env.observations().iter().map(|o| o.teacher_action()).collect();
                 env.step(&actions).unwrap();
             }
             for i in 0..chunk.len() {

@@ -97,24 +97,11 @@ fn written_world_passes_the_real_data_loaders_and_invariants() {
             }
             assert_eq!(r.instructions.len(), if name == "aug" { 0 } else { 3 });
         }
-        let starts: Vec<EpisodeStart> = split
-            .routes
-            .iter()
-            .map(|r| EpisodeStart {
-                scan: r.scan,
-                start: r.start(),
-                goal: r.goal(),
-                heading: r.heading,
-            })
-            .collect();
+        let starts: Vec<EpisodeStart> = split.routes.iter().map(EpisodeStart::from).collect();
         let mut env = BatchEnv::new(&world, EnvConfig::default());
         env.reset(starts.iter().copied()).unwrap();
         while !env.all_done() {
-            let a: Vec<Action> = env
-                .observations()
-                .iter()
-                .map(|o| Action::from_index(o.teacher as usize, o.candidate_count as usize).unwrap())
-                .collect();
+            let a: Vec<Action> = env.observations().iter().map(|o| o.teacher_action()).collect();
             env.step(&a).unwrap();
         }
         for (i, r) in split.routes.iter().enumerate() {
