@@ -154,6 +154,48 @@ fn il_rollout(
     (loss, out)
 }
 
+/// Large batches are encoded in length-sorted groups: each instruction's encoding must
+/// equal its encoding alone.
+#[test]
+fn grouped_encoding_of_a_large_batch_equals_encoding_each_alone() {
+    let t = tiny();
+    let vs = nn::VarStore::new(Device::Cpu);
+    let follower = Follower::new(&vs.root(), small_config(&t.vocab, 0.0));
+    let texts: Vec<&str> = t
+        .split
+        .episodes
+        .iter()
+        .map(|e| e.instruction.as_str())
+        .take(20)
+        .collect();
+    assert!(texts.len() > 16, "the batch must be large enough to be grouped");
+    let (tokens, lengths) = encode_instructions(&t.vocab, texts.iter().copied(), Device::Cpu);
+    let (batch_context, batch_state) = follower.encode(&tokens, &lengths, false);
+    for (i, text) in texts.iter().enumerate() {
+        let (one, one_len) = encode_instructions(&t.vocab, [*text], Device::Cpu);
+        let (context, state) = follower.encode(&one, &one_len, false);
+        let n = one.size()[1];
+        let i = i as i64;
+        assert!(
+            batch_context
+                .words
+                .get(i)
+                .narrow(0, 0, n)
+                .allclose(&context.words.get(0), 1e-5, 1e-6, false),
+            "words of {i}"
+        );
+        assert!(
+            batch_state
+                .h_tilde
+                .get(i)
+                .allclose(&state.h_tilde.get(0), 1e-5, 1e-6, false),
+            "state of {i}"
+        );
+        let padding = Vec::<bool>::try_from(batch_context.padding.get(i)).unwrap();
+        assert_eq!(padding.iter().filter(|p| !**p).count() as i64, n);
+    }
+}
+
 #[test]
 fn one_il_update_lowers_the_loss_on_a_fixed_batch() {
     let t = tiny();

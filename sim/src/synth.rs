@@ -814,18 +814,28 @@ impl Turn {
     }
 }
 
-/// The turns of a route: heading changes between successive moves, the first one from
-/// the start heading snapped as the simulator snaps it.
-pub fn route_turns(scan: &Scan, path: &[u32], heading: f64) -> Vec<Turn> {
+/// The heading changes of a route as the agent perceives them: each move's direction
+/// relative to the heading the agent faces before it, which is the start heading snapped
+/// as the simulator snaps it, and after a move the heading of the view that move was
+/// taken from (the nearest 30° step).
+pub fn route_heading_changes(scan: &Scan, path: &[u32], heading: f64) -> Vec<f64> {
     let mut facing = ViewIndex::start(heading).heading();
     path.windows(2)
         .map(|w| {
             let (p, q) = (scan.position(w[0]), scan.position(w[1]));
             let towards = wrap_tau((q[0] - p[0]).atan2(q[1] - p[1]));
-            let t = Turn::of(wrap_pi(towards - facing));
-            facing = towards;
-            t
+            let change = wrap_pi(towards - facing);
+            facing = ViewIndex::start(towards).heading();
+            change
         })
+        .collect()
+}
+
+/// The turns of a route (see [`route_heading_changes`]).
+pub fn route_turns(scan: &Scan, path: &[u32], heading: f64) -> Vec<Turn> {
+    route_heading_changes(scan, path, heading)
+        .into_iter()
+        .map(Turn::of)
         .collect()
 }
 
@@ -1048,7 +1058,7 @@ fn instruction(
             *landmark = None;
         }
         let slight = matches!(turn, Turn::SlightLeft | Turn::SlightRight);
-        let turn_text = if !slight || rng.random_bool(0.6) {
+        let turn_text = if !slight || rng.random_bool(0.95) {
             turn_phrase(rng, *turn)
         } else {
             None
@@ -1057,11 +1067,11 @@ fn instruction(
             // People rarely spell out a plain walk: a turn alone says it, and a straight
             // stretch before another act is often left out.
             match &turn_text {
-                Some(t) if rng.random_bool(0.6) => {
+                Some(t) if rng.random_bool(0.3) => {
                     clauses.push(t.clone());
                     continue;
                 }
-                None if !last && rng.random_bool(0.5) => continue,
+                None if !last && rng.random_bool(0.1) => continue,
                 _ => {}
             }
         }
@@ -1246,16 +1256,9 @@ pub fn turn_only_uniqueness(world: &World, routes: &[(u32, Vec<u32>, f64)]) -> f
     let mut unique = 0usize;
     for (scan_index, path, heading) in routes {
         let scan = world.scan(*scan_index);
-        let mut facing = ViewIndex::start(*heading).heading();
-        let turns: Vec<i8> = path
-            .windows(2)
-            .map(|w| {
-                let (p, q) = (scan.position(w[0]), scan.position(w[1]));
-                let towards = wrap_tau((q[0] - p[0]).atan2(q[1] - p[1]));
-                let t = coarse_turn(wrap_pi(towards - facing));
-                facing = towards;
-                t
-            })
+        let turns: Vec<i8> = route_heading_changes(scan, path, *heading)
+            .into_iter()
+            .map(coarse_turn)
             .collect();
         // Frontier of (viewpoint, facing) after each move.
         let mut frontier: Vec<(u32, f64)> = vec![(path[0], ViewIndex::start(*heading).heading())];
@@ -1267,7 +1270,7 @@ pub fn turn_only_uniqueness(world: &World, routes: &[(u32, Vec<u32>, f64)]) -> f
                     let q = scan.position(u);
                     let towards = wrap_tau((q[0] - p[0]).atan2(q[1] - p[1]));
                     if coarse_turn(wrap_pi(towards - facing)) == t {
-                        next.push((u, towards));
+                        next.push((u, ViewIndex::start(towards).heading()));
                     }
                 }
             }
