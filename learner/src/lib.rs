@@ -41,22 +41,13 @@ pub const GAMMA: f32 = 0.9;
 pub const ORIENTATION: usize = 128;
 pub const GRAD_CLIP: f64 = 40.0;
 
-/// One line of `metrics.jsonl`: the iteration and, per split, the official metrics.
+/// One line of `metrics.jsonl`: the iteration and, per split, the official metrics
+/// (`nl, ne, sr, osr, spl, ndtw`, with `episodes` and `sdtw`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct EvalRecord {
     pub iter: u64,
     #[serde(flatten)]
-    pub splits: BTreeMap<String, SplitMetrics>,
-}
-
-#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
-pub struct SplitMetrics {
-    pub nl: f64,
-    pub ne: f64,
-    pub sr: f64,
-    pub osr: f64,
-    pub spl: f64,
-    pub ndtw: f64,
+    pub splits: BTreeMap<String, sim::metrics::Summary>,
 }
 
 /// Seed of iteration `iter` of a run: every random draw of that iteration comes from it.
@@ -520,17 +511,7 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
                     settings.device,
                 )?;
                 let s = r.summary;
-                evaluation.splits.insert(
-                    split.name.clone(),
-                    SplitMetrics {
-                        nl: s.nl,
-                        ne: s.ne,
-                        sr: s.sr,
-                        osr: s.osr,
-                        spl: s.spl,
-                        ndtw: s.ndtw,
-                    },
-                );
+                evaluation.splits.insert(split.name.clone(), s);
                 bar.suspend(|| tracing::info!(iter, split = %split.name, sr = s.sr, spl = s.spl, ne = s.ne, "evaluation"));
             }
             writeln!(metrics_file, "{}", serde_json::to_string(&evaluation)?)?;

@@ -235,16 +235,21 @@ pub fn init_tracing() {
         .init();
 }
 
-pub fn main(allocations: &dyn Fn() -> u64) -> std::process::ExitCode {
-    let cli = Cli::parse();
-    init_tracing();
-    match run(cli, allocations) {
+/// A binary's exit: the error and its causes on stderr, status 1.
+pub fn exit(result: Result<()>) -> std::process::ExitCode {
+    match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
             std::process::ExitCode::FAILURE
         }
     }
+}
+
+pub fn main(allocations: &dyn Fn() -> u64) -> std::process::ExitCode {
+    let cli = Cli::parse();
+    init_tracing();
+    exit(run(cli, allocations))
 }
 
 /// Splits present in a folder: every `R2R_<split>.json`, sorted.
@@ -263,7 +268,8 @@ pub fn splits_in(data_dir: &Path) -> Result<Vec<String>> {
     Ok(splits)
 }
 
-fn summary_text(name: &str, s: &Summary) -> String {
+/// One row of the metrics table under [`SUMMARY_HEADER`].
+pub fn summary_text(name: &str, s: &Summary) -> String {
     format!(
         "{name:<22} {:>6} {:>7.2} {:>7.2} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>6.1}",
         s.episodes,
@@ -277,7 +283,8 @@ fn summary_text(name: &str, s: &Summary) -> String {
     )
 }
 
-const SUMMARY_HEADER: &str =
+/// Header of the metrics table every binary prints.
+pub const SUMMARY_HEADER: &str =
     "split                  episodes     NL      NE     SR    OSR    SPL   nDTW   SDTW";
 
 pub fn run(cli: Cli, allocations: &dyn Fn() -> u64) -> Result<()> {

@@ -46,13 +46,7 @@ enum Command {
 }
 
 fn main() -> std::process::ExitCode {
-    match run(Cli::parse()) {
-        Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            std::process::ExitCode::FAILURE
-        }
-    }
+    sim::cli::exit(run(Cli::parse()))
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -87,19 +81,9 @@ fn run(cli: Cli) -> Result<()> {
             .collect();
         println!("{}", serde_json::Value::Object(map));
     } else {
-        println!("split            episodes     NL      NE     SR    OSR    SPL   nDTW");
-        for (name, s, file) in &scored {
-            println!(
-                "{name:<16} {:>8} {:>6.2} {:>7.2} {:>6.1} {:>6.1} {:>6.1} {:>6.1}   {}",
-                s.episodes,
-                s.nl,
-                s.ne,
-                100.0 * s.sr,
-                100.0 * s.osr,
-                100.0 * s.spl,
-                100.0 * s.ndtw,
-                file.display()
-            );
+        println!("{}", sim::cli::SUMMARY_HEADER);
+        for (name, summary, file) in &scored {
+            println!("{}   {}", sim::cli::summary_text(name, summary), file.display());
         }
     }
     Ok(())
