@@ -85,7 +85,6 @@ pub fn run(preset: Preset, shared_data: Option<&Path>, threads: i32) -> Result<B
     let mut optimizer = RmsProp::new(vs.variables(), 1e-4);
     let mut trainer = Trainer {
         world: &world,
-        store: &store,
         featurizer: Featurizer::new(&store, &world, ORIENTATION, Device::Cpu)?,
         follower,
         vocab: &vocab,

@@ -114,7 +114,6 @@ fn dataset_hash(train_file: &Path, store: &FeatureStore) -> Result<String> {
 #[derive(Debug)]
 pub struct Trainer<'a> {
     pub world: &'a World,
-    pub store: &'a FeatureStore,
     pub featurizer: Featurizer,
     pub follower: Follower,
     pub vocab: &'a Vocab,
@@ -413,7 +412,6 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
     };
     let mut trainer = Trainer {
         world: &world,
-        store: &store,
         featurizer,
         follower,
         vocab: &vocab,
