@@ -483,10 +483,15 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
             .as_ref()
             .and_then(|r| select.as_ref().and_then(|s| r.splits.get(s)))
             .map_or(String::from("-"), |m| format!("{:.1}%", 100.0 * m.sr));
+        // IL-only runs have no sampled rollout to report.
+        let sampled = if report.sampled_sr.is_nan() {
+            String::new()
+        } else {
+            format!("  sampled SR {:.1}%", 100.0 * report.sampled_sr)
+        };
         let message = format!(
-            "loss {:.3}  sampled SR {:.1}%  eval SR {last_sr}  {rate:.0} ep/s",
-            report.loss,
-            100.0 * report.sampled_sr
+            "loss {:.3}{sampled}  eval SR {last_sr}  {rate:.0} ep/s",
+            report.loss
         );
         bar.set_position(iter);
         bar.set_message(message.clone());

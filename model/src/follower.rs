@@ -111,11 +111,47 @@ pub struct Follower {
     critic_out: nn::Linear,
 }
 
-fn no_bias() -> nn::LinearConfig {
-    nn::LinearConfig {
-        bias: false,
-        ..Default::default()
-    }
+/// A linear layer initialised as PyTorch initialises one (the paper's code relies on it):
+/// weight and bias uniform in ±1/√fan_in. tch's default weight bound is √6 times larger,
+/// which makes the bilinear candidate scores start far too confident.
+fn linear(p: nn::Path, input: i64, output: i64, bias: bool) -> nn::Linear {
+    let bound = 1.0 / (input as f64).sqrt();
+    let init = nn::Init::Uniform {
+        lo: -bound,
+        up: bound,
+    };
+    nn::linear(
+        p,
+        input,
+        output,
+        nn::LinearConfig {
+            ws_init: init,
+            bs_init: Some(init),
+            bias,
+        },
+    )
+}
+
+/// A batch-first LSTM initialised as PyTorch's: every weight and bias uniform in ±1/√hidden.
+fn lstm(p: nn::Path, input: i64, hidden: i64) -> nn::LSTM {
+    let bound = 1.0 / (hidden as f64).sqrt();
+    let init = nn::Init::Uniform {
+        lo: -bound,
+        up: bound,
+    };
+    nn::lstm(
+        p,
+        input,
+        hidden,
+        nn::RNNConfig {
+            batch_first: true,
+            w_ih_init: init,
+            w_hh_init: init,
+            b_ih_init: Some(init),
+            b_hh_init: Some(init),
+            ..Default::default()
+        },
+    )
 }
 
 /// Dot-product attention scores `keys · (W query)`: `[B, N]`.
@@ -128,10 +164,6 @@ impl Follower {
         let c = &config;
         let context = 2 * c.encoder_hidden;
         let width = c.feature_width();
-        let lstm = nn::RNNConfig {
-            batch_first: true,
-            ..Default::default()
-        };
         Follower {
             embedding: nn::embedding(
                 p / "embedding",
@@ -139,22 +171,17 @@ impl Follower {
                 c.word_embedding,
                 Default::default(),
             ),
-            encoder_forward: nn::lstm(p / "encoder_forward", c.word_embedding, c.encoder_hidden, lstm),
-            encoder_backward: nn::lstm(p / "encoder_backward", c.word_embedding, c.encoder_hidden, lstm),
-            encoder_to_decoder: nn::linear(p / "encoder_to_decoder", context, c.hidden, Default::default()),
-            action_embedding: nn::linear(
-                p / "action_embedding",
-                c.orientation,
-                c.action_embedding,
-                Default::default(),
-            ),
-            decoder: nn::lstm(p / "decoder", width + c.action_embedding, c.hidden, lstm),
-            view_attention: nn::linear(p / "view_attention", c.hidden, width, no_bias()),
-            word_attention: nn::linear(p / "word_attention", c.hidden, context, no_bias()),
-            attention_out: nn::linear(p / "attention_out", context + c.hidden, c.hidden, no_bias()),
-            candidate_attention: nn::linear(p / "candidate_attention", c.hidden, width, no_bias()),
-            critic_hidden: nn::linear(p / "critic_hidden", c.hidden, c.hidden, Default::default()),
-            critic_out: nn::linear(p / "critic_out", c.hidden, 1, Default::default()),
+            encoder_forward: lstm(p / "encoder_forward", c.word_embedding, c.encoder_hidden),
+            encoder_backward: lstm(p / "encoder_backward", c.word_embedding, c.encoder_hidden),
+            encoder_to_decoder: linear(p / "encoder_to_decoder", context, c.hidden, true),
+            action_embedding: linear(p / "action_embedding", c.orientation, c.action_embedding, true),
+            decoder: lstm(p / "decoder", width + c.action_embedding, c.hidden),
+            view_attention: linear(p / "view_attention", c.hidden, width, false),
+            word_attention: linear(p / "word_attention", c.hidden, context, false),
+            attention_out: linear(p / "attention_out", context + c.hidden, c.hidden, false),
+            candidate_attention: linear(p / "candidate_attention", c.hidden, width, false),
+            critic_hidden: linear(p / "critic_hidden", c.hidden, c.hidden, true),
+            critic_out: linear(p / "critic_out", c.hidden, 1, true),
             config,
         }
     }
