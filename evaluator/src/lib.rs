@@ -82,15 +82,12 @@ pub fn run(settings: &RunSettings) -> Result<Vec<(String, Summary, PathBuf)>> {
     let mut out = Vec::new();
     for name in &settings.splits {
         let split = Split::load(&settings.data_dir, name, &world)?;
-        let (results, report) = model::eval::evaluate(
-            &agent.follower,
-            agent.vocab(),
-            &world,
-            &featurizer,
-            &split,
-            settings.batch,
-            settings.device,
-        )?;
+        let policy = actor::Policy {
+            follower: &agent.follower,
+            featurizer: &featurizer,
+            vocab: agent.vocab(),
+        };
+        let (results, report) = actor::eval::evaluate(policy, &world, &split, settings.batch)?;
         let file = match &settings.results {
             Some(p) if settings.splits.len() == 1 && p.extension().is_some_and(|e| e == "json") => p.clone(),
             Some(dir) => dir.join(format!("results_{name}.json")),

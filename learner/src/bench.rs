@@ -5,10 +5,10 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use actor::RolloutTimings;
 use anyhow::{Context, Result};
 use model::batch::Featurizer;
 use model::rmsprop::RmsProp;
-use model::rollout::RolloutTimings;
 use model::{Follower, FollowerConfig, Vocab};
 use serde::Serialize;
 use sim::World;
@@ -17,7 +17,7 @@ use sim::env::EnvConfig;
 use sim::features::FeatureStore;
 use tch::{Device, nn};
 
-use crate::{EpisodeStream, Mix, Mode, ORIENTATION, Trainer};
+use crate::{Mix, Mode, ORIENTATION, Trainer};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -83,38 +83,38 @@ pub fn run(preset: Preset, shared_data: Option<&Path>, threads: i32) -> Result<B
         FollowerConfig::paper(vocab.len() as i64, store.dim() as i64),
     );
     let mut optimizer = RmsProp::new(vs.variables(), 1e-4);
-    let mut trainer = Trainer {
-        world: &world,
-        featurizer: Featurizer::new(&store, &world, ORIENTATION, Device::Cpu)?,
+    let mut trainer = Trainer::new(
+        &world,
+        Featurizer::new(&store, &world, ORIENTATION, Device::Cpu)?,
         follower,
-        vocab: &vocab,
-        device: Device::Cpu,
-        env_config: EnvConfig::default(),
-        timings: RolloutTimings::default(),
-    };
-    let mut stream = EpisodeStream::new(split.episodes.len(), 0);
+        &vocab,
+        EnvConfig::default(),
+        Mode::Ilrl,
+        split.episodes.len(),
+        0,
+    );
     let mut per_iter = Vec::with_capacity(TIMED);
     let (mut total, mut backward) = (0.0, 0.0);
     let mut timed_backward = 0.0;
     let mut timings_at_start = RolloutTimings::default();
     for i in 0..WARMUP + TIMED {
         if i == WARMUP {
-            timings_at_start = trainer.timings;
+            timings_at_start = trainer.timings();
             timed_backward = backward;
         }
-        tch::manual_seed(crate::iteration_seed(0, i as u64 + 1) as i64);
         let clock = Instant::now();
         trainer.iteration(
             &mut optimizer,
-            &mut stream,
             &split,
             Mix {
                 mode: Mode::Ilrl,
                 batch: 64,
                 lambda: 0.2,
             },
+            i as u64 + 1,
+            0,
             &mut backward,
-        );
+        )?;
         let seconds = clock.elapsed().as_secs_f64();
         if i >= WARMUP {
             per_iter.push(seconds);
@@ -123,7 +123,7 @@ pub fn run(preset: Preset, shared_data: Option<&Path>, threads: i32) -> Result<B
     }
     let _ = std::fs::remove_dir_all(&scratch);
     per_iter.sort_by(f64::total_cmp);
-    let t = trainer.timings;
+    let t = trainer.timings();
     let share = |x: f64| x / total;
     Ok(BenchReport {
         preset,

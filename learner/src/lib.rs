@@ -17,20 +17,19 @@ use std::io::Write;
 use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{Receiver, Sender};
 use std::time::Instant;
 
+use actor::{Actor, Delivery, Feedback, Graph, Policy, RolloutTimings, derive_seed, replay};
 use anyhow::{Context, Result, bail};
-use model::batch::{Featurizer, encode_instructions};
+use model::batch::Featurizer;
 use model::checkpoint::{self, Manifest};
 use model::losses::{a2c_loss, discounted_returns, il_loss};
 use model::rmsprop::RmsProp;
-use model::rollout::{Feedback, RolloutOutput, RolloutTimings, rollout_timed};
 use model::{Follower, FollowerConfig, Vocab};
-use rand::SeedableRng;
-use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
-use sim::dataset::{Episode, Split};
-use sim::env::{EnvConfig, EpisodeStart};
+use sim::dataset::Split;
+use sim::env::EnvConfig;
 use sim::features::{FeatureStore, default_store_path};
 use sim::{BatchEnv, World};
 use tch::{Device, Tensor, nn};
@@ -52,50 +51,7 @@ pub struct EvalRecord {
 
 /// Seed of iteration `iter` of a run: every random draw of that iteration comes from it.
 pub fn iteration_seed(run_seed: u64, iter: u64) -> u64 {
-    xxhash_rust::xxh3::xxh3_64(&[run_seed.to_le_bytes(), iter.to_le_bytes()].concat())
-}
-
-/// An endless, seeded stream of training episodes: a fresh permutation per epoch. Its
-/// position after n batches depends only on (seed, batch size, n), so a resumed run
-/// replays it.
-#[derive(Debug)]
-pub struct EpisodeStream {
-    order: Vec<usize>,
-    position: usize,
-    epoch: u64,
-    seed: u64,
-}
-
-impl EpisodeStream {
-    pub fn new(len: usize, seed: u64) -> EpisodeStream {
-        let mut s = EpisodeStream {
-            order: (0..len).collect(),
-            position: 0,
-            epoch: 0,
-            seed,
-        };
-        s.shuffle();
-        s
-    }
-    fn shuffle(&mut self) {
-        let mut rng =
-            rand_chacha::ChaCha8Rng::seed_from_u64(iteration_seed(self.seed, u64::MAX - self.epoch));
-        self.order.sort_unstable();
-        self.order.shuffle(&mut rng);
-    }
-    pub fn next_batch(&mut self, n: usize) -> Vec<usize> {
-        let mut out = Vec::with_capacity(n);
-        while out.len() < n {
-            if self.position == self.order.len() {
-                self.epoch += 1;
-                self.position = 0;
-                self.shuffle();
-            }
-            out.push(self.order[self.position]);
-            self.position += 1;
-        }
-        out
-    }
+    derive_seed(run_seed, iter)
 }
 
 fn dataset_hash(train_file: &Path, store: &FeatureStore) -> Result<String> {
@@ -110,7 +66,7 @@ fn dataset_hash(train_file: &Path, store: &FeatureStore) -> Result<String> {
     Ok(format!("{:016x}", h.digest()))
 }
 
-/// The follower with what its rollouts need.
+/// The follower, its features, and the in-process actors that feed it.
 #[derive(Debug)]
 pub struct Trainer<'a> {
     pub world: &'a World,
@@ -118,8 +74,15 @@ pub struct Trainer<'a> {
     pub follower: Follower,
     pub vocab: &'a Vocab,
     pub device: Device,
-    pub env_config: EnvConfig,
-    pub timings: RolloutTimings,
+    /// One actor per rollout of an iteration: a teacher-forced one for IL, a sampling one
+    /// for RL, both for IL+RL (each on its own batch).
+    pub actors: Vec<Actor<'a>>,
+    /// The learner's queue: in-process actors deliver their rollouts here, and records
+    /// from other processes are delivered the same way.
+    sender: Sender<Delivery>,
+    queue: Receiver<Delivery>,
+    replay_env: BatchEnv<'a>,
+    replay_timings: RolloutTimings,
 }
 
 /// What one iteration trains on: which losses, batch size per rollout, λ.
@@ -139,92 +102,147 @@ pub struct IterationReport {
     pub episodes: usize,
 }
 
-impl Trainer<'_> {
-    fn rollout(&mut self, episodes: &[&Episode], feedback: Feedback) -> RolloutOutput {
-        let clock = Instant::now();
-        let starts: Vec<EpisodeStart> = episodes.iter().map(|e| EpisodeStart::from(*e)).collect();
-        let (tokens, lengths) = encode_instructions(
-            self.vocab,
-            episodes.iter().map(|e| e.instruction.as_str()),
-            self.device,
-        );
-        self.timings.featurize += clock.elapsed().as_secs_f64();
-        let mut env = BatchEnv::new(self.world, self.env_config);
-        rollout_timed(
-            &self.follower,
-            &mut env,
-            &starts,
-            &tokens,
-            &lengths,
-            &self.featurizer,
-            feedback,
-            true,
-            &mut self.timings,
-        )
+impl<'a> Trainer<'a> {
+    /// A trainer whose actors suit `mode`, their episode streams over `episodes` training
+    /// episodes seeded from `seed`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        world: &'a World,
+        featurizer: Featurizer,
+        follower: Follower,
+        vocab: &'a Vocab,
+        env_config: EnvConfig,
+        mode: Mode,
+        episodes: usize,
+        seed: u64,
+    ) -> Trainer<'a> {
+        let feedbacks: &[Feedback] = match mode {
+            Mode::Il => &[Feedback::Teacher],
+            Mode::Rl => &[Feedback::Sample],
+            Mode::Ilrl => &[Feedback::Teacher, Feedback::Sample],
+        };
+        let actors = feedbacks
+            .iter()
+            .enumerate()
+            .map(|(id, &f)| Actor::new(id as u32, f, world, env_config, episodes, seed))
+            .collect();
+        let (sender, queue) = std::sync::mpsc::channel();
+        Trainer {
+            world,
+            device: featurizer.device(),
+            featurizer,
+            follower,
+            vocab,
+            actors,
+            sender,
+            queue,
+            replay_env: BatchEnv::new(world, env_config),
+            replay_timings: RolloutTimings::default(),
+        }
     }
 
-    /// L_IL on a batch (teacher forcing).
-    pub fn il(&mut self, episodes: &[&Episode]) -> Tensor {
-        let out = self.rollout(episodes, Feedback::Teacher);
-        il_loss(
-            &RolloutOutput::stack(&out.teacher_log_probs),
-            &out.valid_tensor(self.device),
-            episodes.len() as i64,
-        )
+    /// A sender into the learner's queue.
+    pub fn sender(&self) -> Sender<Delivery> {
+        self.sender.clone()
     }
 
-    /// L_RL (A2C on sampled actions) on a batch, and the batch's success rate.
-    pub fn rl(&mut self, episodes: &[&Episode]) -> (Tensor, f64) {
-        let out = self.rollout(episodes, Feedback::Sample);
-        let returns = discounted_returns(&out.rewards, &out.bootstrap, GAMMA);
-        let (t, b) = (returns.len() as i64, episodes.len() as i64);
-        let returns = Tensor::from_slice(&returns.concat())
-            .view([t, b])
-            .to_device(self.device);
-        let loss = a2c_loss(
-            &RolloutOutput::stack(&out.log_probs),
-            &RolloutOutput::stack(&out.values),
-            &RolloutOutput::stack(&out.entropies),
-            &returns,
-            &out.valid_tensor(self.device),
-        );
-        let successes = out.success.iter().filter(|&&s| s).count();
-        (loss, successes as f64 / episodes.len() as f64)
+    pub fn policy(&self) -> Policy<'_> {
+        Policy {
+            follower: &self.follower,
+            featurizer: &self.featurizer,
+            vocab: self.vocab,
+        }
     }
 
-    /// One iteration: rollouts (whose forward pass is the loss's), backward, clip, step.
+    /// Time spent in rollouts (all actors and replays), by part.
+    pub fn timings(&self) -> RolloutTimings {
+        let mut t = self.replay_timings;
+        for a in &self.actors {
+            t.env += a.timings.env;
+            t.featurize += a.timings.featurize;
+            t.forward += a.timings.forward;
+        }
+        t
+    }
+
+    /// The loss of one delivery, `il_weight`·L_IL for a teacher-forced rollout or L_RL for
+    /// a sampled one, and the sampled rollout's success rate. A record is replayed first.
+    pub fn loss(&mut self, delivery: Delivery, il_weight: f64) -> Result<(Tensor, Option<f64>, usize)> {
+        let rollout = match delivery {
+            Delivery::Live(r) => r,
+            Delivery::Record(t) => {
+                let policy = Policy {
+                    follower: &self.follower,
+                    featurizer: &self.featurizer,
+                    vocab: self.vocab,
+                };
+                replay(policy, &mut self.replay_env, &t, &mut self.replay_timings)
+                    .with_context(|| format!("replaying a trajectory of actor {}", t.actor))?
+            }
+        };
+        let n = rollout.trajectory.episodes.len();
+        let valid = rollout.valid(self.device);
+        match rollout.trajectory.feedback {
+            Feedback::Teacher => {
+                let loss = il_loss(&Graph::stack(&rollout.graph.teacher_log_probs), &valid, n as i64);
+                Ok((loss * il_weight, None, n))
+            }
+            Feedback::Sample => {
+                let t = &rollout.trajectory;
+                let returns = discounted_returns(&t.rewards(), &t.bootstrap(), GAMMA);
+                let returns = actor::rollout::matrix(&returns, n, self.device);
+                let g = &rollout.graph;
+                let loss = a2c_loss(
+                    &Graph::stack(&g.log_probs),
+                    &Graph::stack(&g.values),
+                    &Graph::stack(&g.entropies),
+                    &returns,
+                    &valid,
+                );
+                Ok((loss, Some(t.success_rate()), n))
+            }
+            Feedback::Argmax => bail!("a greedy rollout carries no training signal"),
+        }
+    }
+
+    /// Iteration `iter` of a run seeded `run_seed`: each actor's rollout (whose forward
+    /// pass is the loss's) through the queue, then backward, clip and step.
     pub fn iteration(
         &mut self,
         optimizer: &mut RmsProp,
-        stream: &mut EpisodeStream,
         split: &Split,
         mix: Mix,
+        iter: u64,
+        run_seed: u64,
         backward_seconds: &mut f64,
-    ) -> IterationReport {
-        let Mix { mode, batch, lambda } = mix;
+    ) -> Result<IterationReport> {
+        let seed = iteration_seed(run_seed, iter);
+        let policy = Policy {
+            follower: &self.follower,
+            featurizer: &self.featurizer,
+            vocab: self.vocab,
+        };
+        for a in &mut self.actors {
+            let rollout = a.act(
+                policy,
+                split,
+                mix.batch,
+                iter - 1,
+                derive_seed(seed, u64::from(a.id)),
+            );
+            self.sender
+                .send(Delivery::Live(rollout))
+                .expect("the trainer holds the queue");
+        }
+        let il_weight = if mix.mode == Mode::Ilrl { mix.lambda } else { 1.0 };
         let mut loss = Tensor::zeros([], (tch::Kind::Float, self.device));
         let mut sampled_sr = f64::NAN;
         let mut episodes = 0;
-        if matches!(mode, Mode::Il | Mode::Ilrl) {
-            let b: Vec<&Episode> = stream
-                .next_batch(batch)
-                .into_iter()
-                .map(|i| &split.episodes[i])
-                .collect();
-            let weight = if mode == Mode::Ilrl { lambda } else { 1.0 };
-            loss += self.il(&b) * weight;
-            episodes += b.len();
-        }
-        if matches!(mode, Mode::Rl | Mode::Ilrl) {
-            let b: Vec<&Episode> = stream
-                .next_batch(batch)
-                .into_iter()
-                .map(|i| &split.episodes[i])
-                .collect();
-            let (rl, sr) = self.rl(&b);
-            loss += rl;
-            sampled_sr = sr;
-            episodes += b.len();
+        while let Ok(delivery) = self.queue.try_recv() {
+            let (l, sr, n) = self.loss(delivery, il_weight)?;
+            loss += l;
+            sampled_sr = sr.unwrap_or(sampled_sr);
+            episodes += n;
         }
         let clock = Instant::now();
         optimizer.zero_grad();
@@ -232,11 +250,11 @@ impl Trainer<'_> {
         optimizer.clip_grad_norm(GRAD_CLIP);
         optimizer.step();
         *backward_seconds += clock.elapsed().as_secs_f64();
-        IterationReport {
+        Ok(IterationReport {
             loss: loss.double_value(&[]),
             sampled_sr,
             episodes,
-        }
+        })
     }
 }
 
@@ -385,8 +403,6 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
     tch::manual_seed(record.seed as i64);
     let follower = Follower::new(&vs.root(), config.clone());
     let mut optimizer = RmsProp::new(vs.variables(), record.lr);
-    let mut stream = EpisodeStream::new(train_split.episodes.len(), record.seed);
-    let per_iteration = if record.mode == Mode::Ilrl { 2 } else { 1 };
     let mut metrics: Vec<EvalRecord> = Vec::new();
     let mut start_iter = 1;
     if let Some(m) = &resumed {
@@ -395,9 +411,6 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
         optimizer
             .load_state(&checkpoint::load_optimizer(&last)?)
             .map_err(|reason| anyhow::anyhow!("{}: {reason}", last.display()))?;
-        for _ in 0..m.iteration * per_iteration {
-            stream.next_batch(record.batch);
-        }
         start_iter = m.iteration + 1;
         metrics = read_metrics(&out.join("metrics.jsonl"))?
             .into_iter()
@@ -410,15 +423,19 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
         max_steps: record.max_steps,
         ..Default::default()
     };
-    let mut trainer = Trainer {
-        world: &world,
+    let mut trainer = Trainer::new(
+        &world,
         featurizer,
         follower,
-        vocab: &vocab,
-        device: settings.device,
+        &vocab,
         env_config,
-        timings: RolloutTimings::default(),
-    };
+        record.mode,
+        train_split.episodes.len(),
+        record.seed,
+    );
+    for a in &mut trainer.actors {
+        a.skip(start_iter - 1, record.batch);
+    }
     let manifest_for = |iteration: u64| Manifest {
         format: 1,
         follower: config.clone(),
@@ -474,8 +491,14 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
     let mut last_eval = metrics.last().cloned();
     let mut completed = start_iter - 1;
     for iter in start_iter..=settings.iters {
-        tch::manual_seed(iteration_seed(record.seed, iter) as i64);
-        let report = trainer.iteration(&mut optimizer, &mut stream, &train_split, mix, &mut backward);
+        let report = trainer.iteration(
+            &mut optimizer,
+            &train_split,
+            mix,
+            iter,
+            record.seed,
+            &mut backward,
+        )?;
         completed = iter;
         episodes_done += report.episodes;
         let rate = episodes_done as f64 / started.elapsed().as_secs_f64();
@@ -504,15 +527,7 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
                 splits: BTreeMap::new(),
             };
             for split in &evals {
-                let (_, r) = model::eval::evaluate(
-                    &trainer.follower,
-                    &vocab,
-                    &world,
-                    &trainer.featurizer,
-                    split,
-                    64,
-                    settings.device,
-                )?;
+                let (_, r) = actor::eval::evaluate(trainer.policy(), &world, split, 64)?;
                 let s = r.summary;
                 evaluation.splits.insert(split.name.clone(), s);
                 bar.suspend(|| tracing::info!(iter, split = %split.name, sr = s.sr, spl = s.spl, ne = s.ne, "evaluation"));
@@ -556,4 +571,72 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
     }
     // Evaluations after the checkpointed iteration are dropped from metrics on resume.
     Ok(last_eval)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A record from another process is replayed into the same loss, with gradients, as
+    /// the live rollout it was made from.
+    #[test]
+    fn a_delivered_record_gives_the_live_rollouts_loss() {
+        tch::set_num_threads(1);
+        let dir = tempfile::tempdir().unwrap();
+        let config = sim::synth::SynthConfig {
+            seed: 4,
+            buildings: 1,
+            unseen_buildings: 0,
+            feature_dim: 16,
+            train_routes_per_building: 6,
+            val_seen_routes_per_building: 0,
+            val_unseen_routes_per_building: 0,
+            aug_routes_per_building: 0,
+            ..Default::default()
+        };
+        sim::synth::write_world(&config, dir.path()).unwrap();
+        let world = World::load(dir.path()).unwrap();
+        let store = FeatureStore::open(&dir.path().join("features/default.r2rf")).unwrap();
+        let split = Split::load(dir.path(), "train", &world).unwrap();
+        let vocab = Vocab::build(split.episodes.iter().map(|e| e.instruction.as_str()), 1);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let mut follower_config = FollowerConfig::paper(vocab.len() as i64, 16);
+        (follower_config.hidden, follower_config.encoder_hidden) = (32, 16);
+        let follower = Follower::new(&vs.root(), follower_config);
+        let featurizer = Featurizer::new(&store, &world, ORIENTATION, Device::Cpu).unwrap();
+        let mut trainer = Trainer::new(
+            &world,
+            featurizer,
+            follower,
+            &vocab,
+            EnvConfig::default(),
+            Mode::Ilrl,
+            split.episodes.len(),
+            3,
+        );
+        assert_eq!(trainer.actors.len(), 2);
+        for id in 0..2 {
+            let (actor_id, feedback) = (trainer.actors[id].id, trainer.actors[id].feedback);
+            let mut actor = Actor::new(
+                actor_id,
+                feedback,
+                &world,
+                EnvConfig::default(),
+                split.episodes.len(),
+                3,
+            );
+            let live = actor.act(trainer.policy(), &split, 8, 0, 77);
+            let record = live.trajectory.clone();
+            let (live_loss, live_sr, n) = trainer.loss(Delivery::Live(live), 0.2).unwrap();
+            let (replayed_loss, replayed_sr, m) = trainer.loss(Delivery::Record(record), 0.2).unwrap();
+            assert_eq!((n, m), (8, 8));
+            assert_eq!(live_sr, replayed_sr);
+            assert!(replayed_loss.requires_grad());
+            assert_eq!(
+                live_loss.double_value(&[]),
+                replayed_loss.double_value(&[]),
+                "actor {id}"
+            );
+        }
+    }
 }

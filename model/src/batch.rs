@@ -24,9 +24,14 @@ pub fn encode_instructions<'a>(
     device: Device,
 ) -> (Tensor, Tensor) {
     let encoded: Vec<Vec<i64>> = texts.into_iter().map(|t| vocab.encode(t).tokens).collect();
+    pad_tokens(&encoded, device)
+}
+
+/// `[B, L]` right-padded tokens and `[B]` lengths from token sequences.
+pub fn pad_tokens(encoded: &[Vec<i64>], device: Device) -> (Tensor, Tensor) {
     let max_len = encoded.iter().map(Vec::len).max().unwrap_or(1);
     let mut flat = Vec::with_capacity(encoded.len() * max_len);
-    for e in &encoded {
+    for e in encoded {
         flat.extend_from_slice(e);
         flat.extend(std::iter::repeat_n(PAD, max_len - e.len()));
     }
@@ -57,7 +62,7 @@ pub struct Featurizer {
 
 /// SplitMix64: a fast generator for dropout masks; its whole state is one u64, so a
 /// rollout's masks are reproducible from the seed it starts with.
-fn splitmix(state: &mut u64) -> u64 {
+pub fn splitmix(state: &mut u64) -> u64 {
     *state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
     let mut z = *state;
     z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
@@ -109,6 +114,35 @@ fn dropout_mask(state: &mut u64, keep: f64, n: usize) -> Vec<f32> {
         });
     }
     out
+}
+
+/// Dropout inside the model from a seeded host generator rather than libtorch's global
+/// one: a rollout's masks follow from its seed alone, whatever else the process runs, so
+/// a replay elsewhere draws the same ones.
+#[derive(Debug)]
+pub struct Noise {
+    state: std::cell::Cell<u64>,
+}
+
+impl Noise {
+    pub fn new(seed: u64) -> Noise {
+        Noise {
+            state: std::cell::Cell::new(seed),
+        }
+    }
+
+    /// `x` with each value zeroed with probability `p` and the rest scaled by 1/(1−p).
+    pub fn dropout(&self, x: &Tensor, p: f64) -> Tensor {
+        if p == 0.0 {
+            return x.shallow_clone();
+        }
+        let mut state = self.state.get();
+        let mask = dropout_mask(&mut state, 1.0 - p, x.numel());
+        self.state.set(state);
+        x * Tensor::from_slice(&mask)
+            .view(x.size().as_slice())
+            .to_device(x.device())
+    }
 }
 
 impl Featurizer {
@@ -175,6 +209,11 @@ impl Featurizer {
     /// none with `None`.
     pub fn set_dropout(&self, seed: Option<u64>, p: f64) {
         self.dropout.set(seed.filter(|_| p > 0.0).map(|s| (s, 1.0 - p)));
+    }
+
+    /// The device the features (and so the policy's inputs) live on.
+    pub fn device(&self) -> Device {
+        self.device
     }
 
     /// Values per view or candidate: D + O.

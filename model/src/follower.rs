@@ -11,11 +11,14 @@
 //! ```
 //! Attention scores are computed as f·(W h), never (f W)·h. The critic reads h̃_t.
 //! Feature dropout applies to the visual dimensions of view and candidate features
-//! only; dropout elsewhere.
+//! only; dropout elsewhere. Training steps take a [`Noise`] (seeded dropout masks);
+//! without one the model runs deterministically (evaluation, serving).
 
 use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module, RNN};
 use tch::{Kind, Tensor};
+
+use crate::batch::Noise;
 
 /// Every size of the follower; travels with its checkpoint.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -88,8 +91,8 @@ pub struct StepInput {
     /// `[B, K]`, true for real candidates and stop.
     pub candidate_mask: Tensor,
     /// Feature-dropout multipliers for the visual dimensions (0 or 1/(1−p)), drawn from
-    /// a seeded generator: `[B, 36, D]` and `[B, K, D]`. Without them, training steps use
-    /// libtorch's dropout.
+    /// a seeded generator: `[B, 36, D]` and `[B, K, D]`. Without them, training steps draw
+    /// them from the step's [`Noise`].
     pub dropout_masks: Option<(Tensor, Tensor)>,
 }
 
@@ -154,6 +157,14 @@ fn lstm(p: nn::Path, input: i64, hidden: i64) -> nn::LSTM {
     )
 }
 
+/// Dropout with `noise`'s seeded masks in training; the identity without noise.
+fn drop(x: &Tensor, p: f64, noise: Option<&Noise>) -> Tensor {
+    match noise {
+        Some(n) => n.dropout(x, p),
+        None => x.shallow_clone(),
+    }
+}
+
 /// Dot-product attention scores `keys · (W query)`: `[B, N]`.
 fn scores(keys: &Tensor, projected_query: &Tensor) -> Tensor {
     keys.bmm(&projected_query.unsqueeze(2)).squeeze_dim(2)
@@ -195,11 +206,16 @@ impl Follower {
     /// sequence would, so padding never reaches a real position. Large batches are
     /// encoded in groups of similar length (sorted), each padded only to its own longest
     /// instruction: the same result for a fraction of the padded work.
-    pub fn encode(&self, tokens: &Tensor, lengths: &Tensor, train: bool) -> (Context, DecoderState) {
+    pub fn encode(
+        &self,
+        tokens: &Tensor,
+        lengths: &Tensor,
+        noise: Option<&Noise>,
+    ) -> (Context, DecoderState) {
         const GROUP: i64 = 16;
         let (batch, max_len) = tokens.size2().expect("tokens are [B, L]");
         if batch <= GROUP {
-            return self.encode_group(tokens, lengths, train);
+            return self.encode_group(tokens, lengths, noise);
         }
         let device = tokens.device();
         let order = lengths.argsort(0, true);
@@ -216,7 +232,7 @@ impl Follower {
             let index = order.narrow(0, start, n);
             let group_len = sorted_lengths[start as usize];
             let group_tokens = tokens.index_select(0, &index).narrow(1, 0, group_len);
-            let (context, state) = self.encode_group(&group_tokens, &lengths.index_select(0, &index), train);
+            let (context, state) = self.encode_group(&group_tokens, &lengths.index_select(0, &index), noise);
             let pad = max_len - group_len;
             words.push(if pad > 0 {
                 context.words.constant_pad_nd([0, 0, 0, pad])
@@ -249,7 +265,12 @@ impl Follower {
         )
     }
 
-    fn encode_group(&self, tokens: &Tensor, lengths: &Tensor, train: bool) -> (Context, DecoderState) {
+    fn encode_group(
+        &self,
+        tokens: &Tensor,
+        lengths: &Tensor,
+        noise: Option<&Noise>,
+    ) -> (Context, DecoderState) {
         let (batch, max_len) = tokens.size2().expect("tokens are [B, L]");
         let device = tokens.device();
         let positions = Tensor::arange(max_len, (Kind::Int64, device))
@@ -259,7 +280,7 @@ impl Follower {
         let padding = positions.ge_tensor(&lengths);
         // reversed[b, j] = len_b − 1 − j inside the instruction, j beyond it.
         let reversed = (&lengths - 1 - &positions).where_self(&padding.logical_not(), &positions);
-        let embedded = self.embedding.forward(tokens).dropout(self.config.dropout, train);
+        let embedded = drop(&self.embedding.forward(tokens), self.config.dropout, noise);
         let (forward, _) = self.encoder_forward.seq(&embedded);
         let index = reversed
             .unsqueeze(2)
@@ -286,18 +307,16 @@ impl Follower {
         );
         let h_tilde = self.encoder_to_decoder.forward(&summary).tanh();
         let cell = Tensor::zeros([batch, self.config.hidden], (Kind::Float, device));
-        let words = words.dropout(self.config.dropout, train);
+        let words = drop(&words, self.config.dropout, noise);
         (Context { words, padding }, DecoderState { h_tilde, cell })
     }
 
     /// Feature dropout on visual features, with `mask` (0 or 1/(1−p) per value) when given.
-    fn drop_visual(&self, visual: &Tensor, mask: Option<&Tensor>, train: bool) -> Tensor {
-        if !train || self.config.feature_dropout == 0.0 {
-            return visual.shallow_clone();
-        }
-        match mask {
-            Some(m) => visual * m,
-            None => visual.dropout(self.config.feature_dropout, true),
+    fn drop_visual(&self, visual: &Tensor, mask: Option<&Tensor>, noise: Option<&Noise>) -> Tensor {
+        match (noise, mask) {
+            (None, _) => visual.shallow_clone(),
+            (Some(_), Some(m)) => visual * m,
+            (Some(n), None) => n.dropout(visual, self.config.feature_dropout),
         }
     }
 
@@ -314,18 +333,18 @@ impl Follower {
         context: &Context,
         state: &DecoderState,
         input: &StepInput,
-        train: bool,
+        noise: Option<&Noise>,
     ) -> (DecoderState, Tensor) {
         let d = self.config.dropout;
-        let action = self
-            .action_embedding
-            .forward(&input.previous_action)
-            .tanh()
-            .dropout(d, train);
+        let action = drop(
+            &self.action_embedding.forward(&input.previous_action).tanh(),
+            d,
+            noise,
+        );
         let masks = input.dropout_masks.as_ref();
-        let visual = self.drop_visual(&input.panorama.0, masks.map(|m| &m.0), train);
+        let visual = self.drop_visual(&input.panorama.0, masks.map(|m| &m.0), noise);
         let orientation = &input.panorama.1;
-        let query = self.view_attention.forward(&state.h_tilde.dropout(d, train));
+        let query = self.view_attention.forward(&drop(&state.h_tilde, d, noise));
         let alpha = self
             .split_scores(&visual, orientation, &query)
             .softmax(1, Kind::Float)
@@ -336,7 +355,7 @@ impl Follower {
         let lstm_state = nn::LSTMState((state.h_tilde.unsqueeze(0), state.cell.unsqueeze(0)));
         let next = self.decoder.step(&lstm_input, &lstm_state);
         let (h, cell) = (next.h().squeeze_dim(0), next.c().squeeze_dim(0));
-        let h_drop = h.dropout(d, train);
+        let h_drop = drop(&h, d, noise);
         let word_scores = scores(&context.words, &self.word_attention.forward(&h_drop))
             .masked_fill(&context.padding, f64::NEG_INFINITY);
         let beta = word_scores.softmax(1, Kind::Float);
@@ -345,8 +364,8 @@ impl Follower {
             .attention_out
             .forward(&Tensor::cat(&[&attended_words, &h_drop], 1))
             .tanh();
-        let candidate_visual = self.drop_visual(&input.candidates.0, masks.map(|m| &m.1), train);
-        let query = self.candidate_attention.forward(&h_tilde.dropout(d, train));
+        let candidate_visual = self.drop_visual(&input.candidates.0, masks.map(|m| &m.1), noise);
+        let query = self.candidate_attention.forward(&drop(&h_tilde, d, noise));
         let logits = self
             .split_scores(&candidate_visual, &input.candidates.1, &query)
             .masked_fill(&input.candidate_mask.logical_not(), f64::NEG_INFINITY);
@@ -354,15 +373,10 @@ impl Follower {
     }
 
     /// The critic's value of a state, `[B]`.
-    pub fn value(&self, h_tilde: &Tensor, train: bool) -> Tensor {
+    pub fn value(&self, h_tilde: &Tensor, noise: Option<&Noise>) -> Tensor {
+        let hidden = self.critic_hidden.forward(h_tilde).relu();
         self.critic_out
-            .forward(
-                &self
-                    .critic_hidden
-                    .forward(h_tilde)
-                    .relu()
-                    .dropout(self.config.dropout, train),
-            )
+            .forward(&drop(&hidden, self.config.dropout, noise))
             .squeeze_dim(1)
     }
 }

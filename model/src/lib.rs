@@ -1,17 +1,15 @@
 //! tch models and losses of the paper: the R2R vocabulary, the follower (§3.2) with its
 //! critic, the IL and A2C losses and their mixture (§3.2, eq. 10–12), RMSprop with saved
-//! state, and the batched rollout that feeds them.
+//! state and checkpoints. The rollout that drives the follower lives in `actor`.
 //!
 //! Depends on `sim` for the world and on libtorch through tch; must not depend on tokio,
 //! gRPC or any process-level state (the device and seeds are arguments).
 
 pub mod batch;
 pub mod checkpoint;
-pub mod eval;
 pub mod follower;
 pub mod losses;
 pub mod rmsprop;
-pub mod rollout;
 pub mod vocab;
 
 pub use follower::{Follower, FollowerConfig};

@@ -1,9 +1,12 @@
-//! The follower on tiny synthetic worlds, one libtorch thread.
+//! The follower and its rollouts on tiny synthetic worlds, one libtorch thread.
 
+use actor::{
+    EpisodeInput, Feedback, Graph, Policy, RecordError, Rollout, RolloutSeeds, RolloutSpec, RolloutTimings,
+    Trajectory, replay, rollout,
+};
 use model::batch::{Featurizer, encode_instructions};
 use model::losses::il_loss;
 use model::rmsprop::RmsProp;
-use model::rollout::{Feedback, RolloutOutput, rollout};
 use model::{Follower, FollowerConfig, Vocab};
 use sim::dataset::Split;
 use sim::env::{EnvConfig, EpisodeStart};
@@ -81,9 +84,9 @@ fn masking_makes_non_candidates_impossible() {
         t.split.episodes.iter().map(|e| e.instruction.as_str()),
         Device::Cpu,
     );
-    let (context, state) = follower.encode(&tokens, &lengths, false);
+    let (context, state) = follower.encode(&tokens, &lengths, None);
     let (input, _) = featurizer.step_input(&env, &(0..env.observations().len()).collect::<Vec<_>>());
-    let (_, logits) = follower.step(&context, &state, &input, false);
+    let (_, logits) = follower.step(&context, &state, &input, None);
     let probs = logits.softmax(1, Kind::Float);
     let masked = probs.masked_select(&input.candidate_mask.logical_not());
     assert_eq!(
@@ -113,8 +116,8 @@ fn padding_does_not_change_an_instructions_encoding() {
     let (alone, alone_len) = encode_instructions(&t.vocab, [short], Device::Cpu);
     let (both, both_len) = encode_instructions(&t.vocab, [short, long], Device::Cpu);
     assert!(both.size()[1] > alone.size()[1]);
-    let (a, sa) = follower.encode(&alone, &alone_len, false);
-    let (b, sb) = follower.encode(&both, &both_len, false);
+    let (a, sa) = follower.encode(&alone, &alone_len, None);
+    let (b, sb) = follower.encode(&both, &both_len, None);
     let n = alone.size()[1];
     assert!(
         a.words
@@ -124,31 +127,45 @@ fn padding_does_not_change_an_instructions_encoding() {
     assert!(sa.h_tilde.get(0).allclose(&sb.h_tilde.get(0), 1e-5, 1e-6, false));
 }
 
+fn inputs(t: &Tiny) -> Vec<EpisodeInput> {
+    t.split
+        .episodes
+        .iter()
+        .map(|e| EpisodeInput::new(e, &t.vocab))
+        .collect()
+}
+
+fn spec(feedback: Feedback, train: bool, seed: u64) -> RolloutSpec {
+    RolloutSpec {
+        feedback,
+        train,
+        seeds: RolloutSeeds::derive(seed),
+        actor: 3,
+        policy_version: 9,
+    }
+}
+
+fn run(t: &Tiny, follower: &Follower, featurizer: &Featurizer, spec: RolloutSpec) -> Rollout {
+    let mut env = BatchEnv::new(&t.world, EnvConfig::default());
+    let policy = Policy {
+        follower,
+        featurizer,
+        vocab: &t.vocab,
+    };
+    rollout(policy, &mut env, &inputs(t), spec, &mut RolloutTimings::default())
+}
+
 fn il_rollout(
     t: &Tiny,
     follower: &Follower,
     featurizer: &Featurizer,
     train: bool,
-) -> (Tensor, RolloutOutput) {
-    let mut env = BatchEnv::new(&t.world, EnvConfig::default());
-    let (tokens, lengths) = encode_instructions(
-        &t.vocab,
-        t.split.episodes.iter().map(|e| e.instruction.as_str()),
-        Device::Cpu,
-    );
-    let out = rollout(
-        follower,
-        &mut env,
-        &starts(&t.split),
-        &tokens,
-        &lengths,
-        featurizer,
-        Feedback::Teacher,
-        train,
-    );
+    seed: u64,
+) -> (Tensor, Rollout) {
+    let out = run(t, follower, featurizer, spec(Feedback::Teacher, train, seed));
     let loss = il_loss(
-        &RolloutOutput::stack(&out.teacher_log_probs),
-        &out.valid_tensor(Device::Cpu),
+        &Graph::stack(&out.graph.teacher_log_probs),
+        &out.valid(Device::Cpu),
         t.split.episodes.len() as i64,
     );
     (loss, out)
@@ -170,10 +187,10 @@ fn grouped_encoding_of_a_large_batch_equals_encoding_each_alone() {
         .collect();
     assert!(texts.len() > 16, "the batch must be large enough to be grouped");
     let (tokens, lengths) = encode_instructions(&t.vocab, texts.iter().copied(), Device::Cpu);
-    let (batch_context, batch_state) = follower.encode(&tokens, &lengths, false);
+    let (batch_context, batch_state) = follower.encode(&tokens, &lengths, None);
     for (i, text) in texts.iter().enumerate() {
         let (one, one_len) = encode_instructions(&t.vocab, [*text], Device::Cpu);
-        let (context, state) = follower.encode(&one, &one_len, false);
+        let (context, state) = follower.encode(&one, &one_len, None);
         let n = one.size()[1];
         let i = i as i64;
         assert!(
@@ -203,12 +220,12 @@ fn one_il_update_lowers_the_loss_on_a_fixed_batch() {
     let follower = Follower::new(&vs.root(), small_config(&t.vocab, 0.0));
     let featurizer = Featurizer::new(&t.store, &t.world, 16, Device::Cpu).unwrap();
     let mut optimizer = RmsProp::new(vs.variables(), 1e-4);
-    let (before, _) = il_rollout(&t, &follower, &featurizer, false);
+    let (before, _) = il_rollout(&t, &follower, &featurizer, false, 0);
     optimizer.zero_grad();
     before.backward();
     optimizer.clip_grad_norm(40.0);
     optimizer.step();
-    let (after, _) = il_rollout(&t, &follower, &featurizer, false);
+    let (after, _) = il_rollout(&t, &follower, &featurizer, false, 0);
     let (b, a) = (before.double_value(&[]), after.double_value(&[]));
     assert!(a < b, "loss {b} → {a}");
 }
@@ -220,29 +237,26 @@ fn il_on_a_tiny_world_reaches_full_success_on_its_training_episodes() {
     let follower = Follower::new(&vs.root(), small_config(&t.vocab, 0.1));
     let featurizer = Featurizer::new(&t.store, &t.world, 16, Device::Cpu).unwrap();
     let mut optimizer = RmsProp::new(vs.variables(), 3e-3);
-    for _ in 0..150 {
-        let (loss, _) = il_rollout(&t, &follower, &featurizer, true);
+    for i in 0..150 {
+        let (loss, _) = il_rollout(&t, &follower, &featurizer, true, i);
         optimizer.zero_grad();
         loss.backward();
         optimizer.clip_grad_norm(40.0);
         optimizer.step();
     }
     let mut env = BatchEnv::new(&t.world, EnvConfig::default());
-    let (tokens, lengths) = encode_instructions(
-        &t.vocab,
-        t.split.episodes.iter().map(|e| e.instruction.as_str()),
-        Device::Cpu,
-    );
-    tch::no_grad(|| {
+    let policy = Policy {
+        follower: &follower,
+        featurizer: &featurizer,
+        vocab: &t.vocab,
+    };
+    let out = tch::no_grad(|| {
         rollout(
-            &follower,
+            policy,
             &mut env,
-            &starts(&t.split),
-            &tokens,
-            &lengths,
-            &featurizer,
-            Feedback::Argmax,
-            false,
+            &inputs(&t),
+            RolloutSpec::greedy(),
+            &mut RolloutTimings::default(),
         )
     });
     let mut successes = 0;
@@ -251,10 +265,88 @@ fn il_on_a_tiny_world_reaches_full_success_on_its_training_episodes() {
         let visited: Vec<u32> = env.trajectory(i).iter().map(|p| p.viewpoint).collect();
         let m = sim::metrics::score_path(scan, &t.split.route_of(e).path, &visited);
         successes += usize::from(m.success);
+        assert_eq!(
+            out.trajectory.episodes[i].success, m.success,
+            "the record agrees with the scorer"
+        );
     }
     assert_eq!(
         successes,
         t.split.episodes.len(),
         "greedy success on the training episodes"
+    );
+}
+
+/// A sampled training rollout (dropout and feature dropout on), sent as JSON and replayed
+/// by a model loaded from the saved weights, gives back the same log-probabilities, now
+/// with gradients, and the same rewards.
+#[test]
+fn a_record_replayed_by_a_fresh_model_gives_the_same_log_probs() {
+    let t = tiny();
+    let vs = nn::VarStore::new(Device::Cpu);
+    let follower = Follower::new(&vs.root(), small_config(&t.vocab, 0.5));
+    let featurizer = Featurizer::new(&t.store, &t.world, 16, Device::Cpu).unwrap();
+    let live = run(&t, &follower, &featurizer, spec(Feedback::Sample, true, 5));
+    let again = run(&t, &follower, &featurizer, spec(Feedback::Sample, true, 5));
+    assert_eq!(live.trajectory, again.trajectory, "same seeds, same rollout");
+    let other = run(&t, &follower, &featurizer, spec(Feedback::Sample, true, 6));
+    assert_ne!(live.trajectory, other.trajectory, "another seed, another rollout");
+    assert!(live.trajectory.episodes.iter().any(|e| e.actions.len() > 1));
+
+    let dir = tempfile::tempdir().unwrap();
+    let weights = dir.path().join("model.safetensors");
+    vs.save(&weights).unwrap();
+    let wire = serde_json::to_string(&live.trajectory).unwrap();
+    let record: Trajectory = serde_json::from_str(&wire).unwrap();
+    assert_eq!(record, live.trajectory);
+
+    let mut fresh = nn::VarStore::new(Device::Cpu);
+    tch::manual_seed(1234); // different initial weights, replaced by the loaded ones
+    let replica = Follower::new(&fresh.root(), small_config(&t.vocab, 0.5));
+    fresh.load(&weights).unwrap();
+    let policy = Policy {
+        follower: &replica,
+        featurizer: &featurizer,
+        vocab: &t.vocab,
+    };
+    let mut env = BatchEnv::new(&t.world, EnvConfig::default());
+    let replayed = replay(policy, &mut env, &record, &mut RolloutTimings::default()).unwrap();
+    assert_eq!(
+        replayed.trajectory, record,
+        "actions, log-probs, rewards and success"
+    );
+    for (a, b) in replayed.graph.log_probs.iter().zip(&live.graph.log_probs) {
+        assert!(a.requires_grad());
+        assert!(a.equal(b), "log-probs bit-exact");
+    }
+    for (a, b) in replayed.graph.values.iter().zip(&live.graph.values) {
+        assert!(a.equal(b), "values bit-exact");
+    }
+}
+
+#[test]
+fn a_record_that_does_not_fit_the_world_is_refused_by_name() {
+    let t = tiny();
+    let vs = nn::VarStore::new(Device::Cpu);
+    let follower = Follower::new(&vs.root(), small_config(&t.vocab, 0.0));
+    let featurizer = Featurizer::new(&t.store, &t.world, 16, Device::Cpu).unwrap();
+    let mut record = run(&t, &follower, &featurizer, spec(Feedback::Teacher, false, 1)).trajectory;
+    let policy = Policy {
+        follower: &follower,
+        featurizer: &featurizer,
+        vocab: &t.vocab,
+    };
+    let mut env = BatchEnv::new(&t.world, EnvConfig::default());
+    let mut timings = RolloutTimings::default();
+    let mut bad = record.clone();
+    bad.episodes[1].start = "nowhere".into();
+    let err = replay(policy, &mut env, &bad, &mut timings).unwrap_err();
+    assert!(matches!(err, RecordError::UnknownViewpoint { ref viewpoint, .. } if viewpoint == "nowhere"));
+    assert!(err.to_string().contains(&bad.episodes[1].instr_id));
+    record.episodes[0].rewards.pop();
+    let err = replay(policy, &mut env, &record, &mut timings).unwrap_err();
+    assert!(
+        matches!(err, RecordError::Length { field: "rewards", .. }),
+        "{err}"
     );
 }

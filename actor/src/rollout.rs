@@ -1,0 +1,401 @@
+//! One batched rollout of the follower through the batch environment. It returns the
+//! trajectory record and, alongside, the per-step tensors the losses need: when actor and
+//! learner share a process this rollout (with gradients) is the loss's forward pass, and
+//! a learner given only the record rebuilds the same tensors with [`replay`].
+//!
+//! Every random draw is seeded by the record's [`RolloutSeeds`] and made on the host, never
+//! from libtorch's global generator: dropout inside the model from one seed, feature
+//! dropout from a second, action sampling from a third, so that replaying the recorded
+//! actions (which samples nothing) leaves the dropout draws where they were, and nothing
+//! else running in the process changes them.
+
+use model::batch::{Featurizer, Noise, pad_tokens, splitmix};
+use model::follower::{Context, DecoderState, Follower};
+use model::vocab::Vocab;
+use sim::BatchEnv;
+use sim::dataset::Episode;
+use sim::env::{Action, EpisodeStart};
+use tch::{Device, Kind, Tensor};
+
+use crate::trajectory::{EpisodeRecord, Feedback, RecordError, RolloutSeeds, Trajectory};
+
+/// What acts: the follower, the features it reads and its vocabulary.
+#[derive(Debug, Clone, Copy)]
+pub struct Policy<'a> {
+    pub follower: &'a Follower,
+    pub featurizer: &'a Featurizer,
+    pub vocab: &'a Vocab,
+}
+
+impl Policy<'_> {
+    pub fn device(&self) -> Device {
+        self.featurizer.device()
+    }
+}
+
+/// One episode to run: its id, start and instruction tokens.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeInput {
+    pub instr_id: String,
+    pub start: EpisodeStart,
+    pub tokens: Vec<i64>,
+}
+
+impl EpisodeInput {
+    pub fn new(episode: &Episode, vocab: &Vocab) -> EpisodeInput {
+        EpisodeInput {
+            instr_id: episode.instr_id.clone(),
+            start: EpisodeStart::from(episode),
+            tokens: vocab.encode(&episode.instruction).tokens,
+        }
+    }
+}
+
+/// How a rollout runs and whose it is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RolloutSpec {
+    pub feedback: Feedback,
+    /// Training mode: dropout on.
+    pub train: bool,
+    pub seeds: RolloutSeeds,
+    pub actor: u32,
+    pub policy_version: u64,
+}
+
+impl RolloutSpec {
+    /// Greedy, deterministic navigation (evaluation, serving).
+    pub fn greedy() -> RolloutSpec {
+        RolloutSpec {
+            feedback: Feedback::Argmax,
+            train: false,
+            seeds: RolloutSeeds::derive(0),
+            actor: 0,
+            policy_version: 0,
+        }
+    }
+}
+
+/// Per-step tensors, `T` entries of `[B]` (zero where an episode no longer acts).
+#[derive(Debug, Default)]
+pub struct Graph {
+    /// Log-probability of the teacher's action.
+    pub teacher_log_probs: Vec<Tensor>,
+    /// Log-probability of the action taken.
+    pub log_probs: Vec<Tensor>,
+    /// Policy entropy (sampled rollouts only).
+    pub entropies: Vec<Tensor>,
+    /// Critic values (sampled rollouts only).
+    pub values: Vec<Tensor>,
+}
+
+impl Graph {
+    pub fn stack(steps: &[Tensor]) -> Tensor {
+        Tensor::stack(steps, 0)
+    }
+}
+
+/// A rollout: the record and the tensors of the forward pass that produced it.
+#[derive(Debug)]
+pub struct Rollout {
+    pub trajectory: Trajectory,
+    pub graph: Graph,
+}
+
+impl Rollout {
+    /// `[T, B]` mask of the steps episodes acted.
+    pub fn valid(&self, device: Device) -> Tensor {
+        matrix(&self.trajectory.valid(), self.trajectory.episodes.len(), device)
+    }
+}
+
+/// `[T, B]` tensor from rows.
+pub fn matrix(rows: &[Vec<f32>], batch: usize, device: Device) -> Tensor {
+    Tensor::from_slice(&rows.concat())
+        .view([rows.len() as i64, batch as i64])
+        .to_device(device)
+}
+
+/// Wall time spent in each part of rollouts, seconds (for benchmarks).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct RolloutTimings {
+    /// Environment reset and steps: observation assembly by index.
+    pub env: f64,
+    /// Building input tensors from observations and features.
+    pub featurize: f64,
+    /// The model's forward computation.
+    pub forward: f64,
+}
+
+/// Runs `episodes` to the end as `spec` says.
+pub fn rollout(
+    policy: Policy<'_>,
+    env: &mut BatchEnv,
+    episodes: &[EpisodeInput],
+    spec: RolloutSpec,
+    timings: &mut RolloutTimings,
+) -> Rollout {
+    run(policy, env, episodes, spec, None, timings)
+}
+
+/// Runs a recorded trajectory again with its seeds, taking its recorded actions: the
+/// same weights give the same log-probabilities, now with their autograd graph.
+pub fn replay(
+    policy: Policy<'_>,
+    env: &mut BatchEnv,
+    trajectory: &Trajectory,
+    timings: &mut RolloutTimings,
+) -> Result<Rollout, RecordError> {
+    let starts = trajectory.starts_in(env.world())?;
+    let episodes: Vec<EpisodeInput> = trajectory
+        .episodes
+        .iter()
+        .zip(starts)
+        .map(|(e, start)| EpisodeInput {
+            instr_id: e.instr_id.clone(),
+            start,
+            tokens: e.tokens.clone(),
+        })
+        .collect();
+    let spec = RolloutSpec {
+        feedback: trajectory.feedback,
+        train: trajectory.train,
+        seeds: trajectory.seeds,
+        actor: trajectory.actor,
+        policy_version: trajectory.policy_version,
+    };
+    let recorded: Vec<&[u16]> = trajectory.episodes.iter().map(|e| e.actions.as_slice()).collect();
+    let out = run(policy, env, &episodes, spec, Some(&recorded), timings);
+    // The environment must have ended each episode where the record did.
+    for (e, r) in trajectory.episodes.iter().zip(&out.trajectory.episodes) {
+        if r.actions.len() != e.actions.len() {
+            return Err(RecordError::Length {
+                instr_id: e.instr_id.clone(),
+                field: "actions (replayed)",
+                got: r.actions.len(),
+                steps: e.actions.len(),
+            });
+        }
+    }
+    Ok(out)
+}
+
+/// Scatters `[alive]` values into a `[batch]` tensor of zeros (differentiably).
+fn scatter(values: &Tensor, alive: &Tensor, batch: i64) -> Tensor {
+    Tensor::zeros([batch], (Kind::Float, values.device())).index_copy(0, alive, values)
+}
+
+/// A uniform draw in [0, 1) with 53 bits.
+fn uniform(state: &mut u64) -> f64 {
+    (splitmix(state) >> 11) as f64 / (1u64 << 53) as f64
+}
+
+/// Inverse-CDF sample from one row of probabilities over `count` real entries.
+fn sample_row(probs: &[f32], count: usize, state: &mut u64) -> usize {
+    let u = uniform(state);
+    let mut total = 0.0f64;
+    for (k, &p) in probs[..count].iter().enumerate() {
+        total += f64::from(p);
+        if u < total {
+            return k;
+        }
+    }
+    // Rounding left u above the sum: take the last entry with mass.
+    probs[..count].iter().rposition(|&p| p > 0.0).unwrap_or(count - 1)
+}
+
+fn run(
+    policy: Policy<'_>,
+    env: &mut BatchEnv,
+    episodes: &[EpisodeInput],
+    spec: RolloutSpec,
+    recorded: Option<&[&[u16]]>,
+    timings: &mut RolloutTimings,
+) -> Rollout {
+    let Policy {
+        follower, featurizer, ..
+    } = policy;
+    let device = featurizer.device();
+    let feedback = spec.feedback;
+    let clock = std::time::Instant::now();
+    env.reset(episodes.iter().map(|e| e.start))
+        .expect("episodes are validated");
+    let tokens: Vec<Vec<i64>> = episodes.iter().map(|e| e.tokens.clone()).collect();
+    let (tokens, lengths) = pad_tokens(&tokens, device);
+    timings.env += clock.elapsed().as_secs_f64();
+    let noise = spec.train.then(|| Noise::new(spec.seeds.model));
+    let noise = noise.as_ref();
+    featurizer.set_dropout(
+        spec.train.then_some(spec.seeds.features),
+        follower.config().feature_dropout,
+    );
+    let mut sampler = spec.seeds.sampling;
+    let clock = std::time::Instant::now();
+    let (mut context, mut state) = follower.encode(&tokens, &lengths, noise);
+    timings.forward += clock.elapsed().as_secs_f64();
+    let mut graph = Graph::default();
+    let batch = episodes.len();
+    let b = batch as i64;
+    let mut records: Vec<EpisodeRecord> = episodes
+        .iter()
+        .map(|e| {
+            let scan = env.world().scan(e.start.scan);
+            EpisodeRecord {
+                instr_id: e.instr_id.clone(),
+                scan: scan.name().to_owned(),
+                start: scan.viewpoint_id(e.start.start).to_owned(),
+                goal: scan.viewpoint_id(e.start.goal).to_owned(),
+                heading: e.start.heading,
+                tokens: e.tokens.clone(),
+                actions: Vec::new(),
+                log_probs: Vec::new(),
+                rewards: Vec::new(),
+                bootstrap: 0.0,
+                success: false,
+            }
+        })
+        .collect();
+    let mut alive: Vec<usize> = (0..batch).filter(|&i| !env.observations()[i].done).collect();
+    let mut last_value = vec![0.0f32; batch];
+    let mut step = 0usize;
+    while !alive.is_empty() {
+        let clock = std::time::Instant::now();
+        let (input, teacher) = featurizer.step_input(env, &alive);
+        let alive_index =
+            Tensor::from_slice(&alive.iter().map(|&i| i as i64).collect::<Vec<_>>()).to_device(device);
+        timings.featurize += clock.elapsed().as_secs_f64();
+        let clock = std::time::Instant::now();
+        let (next, logits) = follower.step(&context, &state, &input, noise);
+        state = next;
+        let log_probs = logits.log_softmax(1, Kind::Float);
+        let teacher_lp = log_probs.gather(1, &teacher.unsqueeze(1), false).squeeze_dim(1);
+        graph
+            .teacher_log_probs
+            .push(scatter(&teacher_lp, &alive_index, b));
+        let counts: Vec<usize> = alive
+            .iter()
+            .map(|&i| env.observations()[i].candidate_count as usize + 1)
+            .collect();
+        let chosen: Vec<i64> = match (recorded, feedback) {
+            (Some(actions), _) => alive.iter().map(|&i| i64::from(actions[i][step])).collect(),
+            (None, Feedback::Teacher) => {
+                Vec::<i64>::try_from(teacher.to_device(Device::Cpu)).expect("teacher")
+            }
+            (None, Feedback::Argmax) => {
+                Vec::<i64>::try_from(logits.argmax(1, false).to_device(Device::Cpu)).expect("argmax")
+            }
+            (None, Feedback::Sample) => {
+                let k = logits.size()[1] as usize;
+                let probs = Vec::<f32>::try_from(log_probs.exp().detach().to_device(Device::Cpu).view([-1]))
+                    .expect("probabilities");
+                counts
+                    .iter()
+                    .enumerate()
+                    .map(|(slot, &count)| {
+                        sample_row(&probs[slot * k..(slot + 1) * k], count, &mut sampler) as i64
+                    })
+                    .collect()
+            }
+        };
+        let chosen_tensor = Tensor::from_slice(&chosen).to_device(device);
+        if feedback == Feedback::Sample {
+            let probs = log_probs.exp();
+            // 0 · (−∞) is NaN at masked candidates: count only real ones.
+            let plogp = (&probs * log_probs.masked_fill(&input.candidate_mask.logical_not(), 0.0))
+                .sum_dim_intlist(1, false, Kind::Float);
+            graph.entropies.push(scatter(&(-plogp), &alive_index, b));
+            let values = follower.value(&state.h_tilde, noise);
+            let detached = Vec::<f32>::try_from(values.detach().to_device(Device::Cpu)).expect("values");
+            for (&i, v) in alive.iter().zip(detached) {
+                last_value[i] = v;
+            }
+            graph.values.push(scatter(&values, &alive_index, b));
+        }
+        let chosen_lp = log_probs
+            .gather(1, &chosen_tensor.unsqueeze(1), false)
+            .squeeze_dim(1);
+        let chosen_lp_host =
+            Vec::<f32>::try_from(chosen_lp.detach().to_device(Device::Cpu)).expect("log-probs");
+        graph.log_probs.push(scatter(&chosen_lp, &alive_index, b));
+        timings.forward += clock.elapsed().as_secs_f64();
+        let clock = std::time::Instant::now();
+        let mut actions = vec![Action::Stop; batch];
+        for (slot, &i) in alive.iter().enumerate() {
+            let count = env.observations()[i].candidate_count as usize;
+            actions[i] = Action::from_index(chosen[slot] as usize, count).unwrap_or(Action::Stop);
+        }
+        env.step(&actions).expect("actions in range");
+        for (slot, &i) in alive.iter().enumerate() {
+            let r = &mut records[i];
+            r.actions.push(chosen[slot] as u16);
+            r.log_probs.push(chosen_lp_host[slot]);
+            r.rewards.push(env.rewards()[i]);
+        }
+        timings.env += clock.elapsed().as_secs_f64();
+        let clock = std::time::Instant::now();
+        // Episodes that just finished leave the batch.
+        let keep: Vec<i64> = alive
+            .iter()
+            .enumerate()
+            .filter(|(_, i)| !env.observations()[**i].done)
+            .map(|(slot, _)| slot as i64)
+            .collect();
+        if keep.len() < alive.len() {
+            alive = keep.iter().map(|&slot| alive[slot as usize]).collect();
+            if !alive.is_empty() {
+                let keep = Tensor::from_slice(&keep).to_device(device);
+                state = DecoderState {
+                    h_tilde: state.h_tilde.index_select(0, &keep),
+                    cell: state.cell.index_select(0, &keep),
+                };
+                context = Context {
+                    words: context.words.index_select(0, &keep),
+                    padding: context.padding.index_select(0, &keep),
+                };
+            }
+        }
+        step += 1;
+        timings.forward += clock.elapsed().as_secs_f64();
+    }
+    featurizer.set_dropout(None, 0.0);
+    let radius = env.config().success_radius;
+    for (i, r) in records.iter_mut().enumerate() {
+        r.success = env.stopped(i) && env.observations()[i].distance < radius;
+        // Episodes cut at the step limit are bootstrapped with the critic's value of
+        // their last state (as the released code does); stopped ones are not.
+        if feedback == Feedback::Sample && !env.stopped(i) {
+            r.bootstrap = last_value[i];
+        }
+    }
+    Rollout {
+        trajectory: Trajectory {
+            actor: spec.actor,
+            policy_version: spec.policy_version,
+            feedback,
+            train: spec.train,
+            seeds: spec.seeds,
+            episodes: records,
+        },
+        graph,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sampling_follows_the_probabilities_and_skips_padding() {
+        let probs = [0.2f32, 0.0, 0.8, 0.5];
+        let mut state = 7;
+        let mut counts = [0usize; 3];
+        for _ in 0..100_000 {
+            counts[sample_row(&probs, 3, &mut state)] += 1;
+        }
+        assert_eq!(counts[1], 0, "zero mass is never drawn");
+        let share = counts[2] as f64 / 100_000.0;
+        assert!((share - 0.8).abs() < 0.01, "share {share}");
+        // u above a sum that rounding left short of 1 falls on the last entry with mass.
+        assert_eq!(sample_row(&[0.0, 0.0], 2, &mut state), 1);
+        assert_eq!(sample_row(&[0.5, 0.0], 2, &mut 0), 0);
+    }
+}
