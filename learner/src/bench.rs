@@ -40,6 +40,8 @@ pub struct BenchReport {
     pub peak_rss_mb: f64,
     pub data: String,
     pub episodes: usize,
+    /// Mean decoder steps per timed iteration (IL rollout + RL rollout).
+    pub decoder_steps: f64,
     pub batch: usize,
     pub feature_dim: usize,
     pub hidden: i64,
@@ -97,13 +99,14 @@ pub fn run(preset: Preset, shared_data: Option<&Path>, threads: i32) -> Result<B
     let (mut total, mut backward) = (0.0, 0.0);
     let mut timed_backward = 0.0;
     let mut timings_at_start = RolloutTimings::default();
+    let mut steps = 0usize;
     for i in 0..WARMUP + TIMED {
         if i == WARMUP {
             timings_at_start = trainer.timings();
             timed_backward = backward;
         }
         let clock = Instant::now();
-        trainer.iteration(
+        let report = trainer.iteration(
             &mut optimizer,
             &split,
             Mix {
@@ -118,6 +121,7 @@ pub fn run(preset: Preset, shared_data: Option<&Path>, threads: i32) -> Result<B
         let seconds = clock.elapsed().as_secs_f64();
         if i >= WARMUP {
             per_iter.push(seconds);
+            steps += report.steps;
             total += seconds;
         }
     }
@@ -135,6 +139,7 @@ pub fn run(preset: Preset, shared_data: Option<&Path>, threads: i32) -> Result<B
         peak_rss_mb: sim::bench::peak_rss_mb(),
         data,
         episodes: split.episodes.len(),
+        decoder_steps: steps as f64 / TIMED as f64,
         batch: 64,
         feature_dim: store.dim(),
         hidden: 512,

@@ -20,7 +20,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, Sender};
 use std::time::Instant;
 
-use actor::{Actor, Delivery, Feedback, Graph, Policy, RolloutTimings, derive_seed, replay};
+use actor::{Actor, Delivery, Feedback, Graph, Policy, RolloutTimings, Trajectory, derive_seed, replay};
 use anyhow::{Context, Result, bail};
 use model::batch::Featurizer;
 use model::checkpoint::{self, Manifest};
@@ -83,6 +83,8 @@ pub struct Trainer<'a> {
     queue: Receiver<Delivery>,
     replay_env: BatchEnv<'a>,
     replay_timings: RolloutTimings,
+    /// The record of the rollout whose loss was taken last.
+    last: Option<Trajectory>,
 }
 
 /// What one iteration trains on: which losses, batch size per rollout, λ.
@@ -100,6 +102,8 @@ pub struct IterationReport {
     /// Success rate of the sampled (RL) rollout; NaN without one.
     pub sampled_sr: f64,
     pub episodes: usize,
+    /// Decoder steps over the iteration's rollouts (each as long as its longest episode).
+    pub steps: usize,
 }
 
 impl<'a> Trainer<'a> {
@@ -138,6 +142,7 @@ impl<'a> Trainer<'a> {
             queue,
             replay_env: BatchEnv::new(world, env_config),
             replay_timings: RolloutTimings::default(),
+            last: None,
         }
     }
 
@@ -167,7 +172,7 @@ impl<'a> Trainer<'a> {
 
     /// The loss of one delivery, `il_weight`·L_IL for a teacher-forced rollout or L_RL for
     /// a sampled one, and the sampled rollout's success rate. A record is replayed first.
-    pub fn loss(&mut self, delivery: Delivery, il_weight: f64) -> Result<(Tensor, Option<f64>, usize)> {
+    pub fn loss(&mut self, delivery: Delivery, il_weight: f64) -> Result<(Tensor, Option<f64>, &Trajectory)> {
         let rollout = match delivery {
             Delivery::Live(r) => r,
             Delivery::Record(t) => {
@@ -182,13 +187,14 @@ impl<'a> Trainer<'a> {
         };
         let n = rollout.trajectory.episodes.len();
         let valid = rollout.valid(self.device);
-        match rollout.trajectory.feedback {
+        self.last = Some(rollout.trajectory);
+        let t = self.last.as_ref().expect("just set");
+        match t.feedback {
             Feedback::Teacher => {
                 let loss = il_loss(&Graph::stack(&rollout.graph.teacher_log_probs), &valid, n as i64);
-                Ok((loss * il_weight, None, n))
+                Ok((loss * il_weight, None, t))
             }
             Feedback::Sample => {
-                let t = &rollout.trajectory;
                 let returns = discounted_returns(&t.rewards(), &t.bootstrap(), GAMMA);
                 let returns = actor::rollout::matrix(&returns, n, self.device);
                 let g = &rollout.graph;
@@ -199,7 +205,7 @@ impl<'a> Trainer<'a> {
                     &returns,
                     &valid,
                 );
-                Ok((loss, Some(t.success_rate()), n))
+                Ok((loss, Some(t.success_rate()), t))
             }
             Feedback::Argmax => bail!("a greedy rollout carries no training signal"),
         }
@@ -237,12 +243,13 @@ impl<'a> Trainer<'a> {
         let il_weight = if mix.mode == Mode::Ilrl { mix.lambda } else { 1.0 };
         let mut loss = Tensor::zeros([], (tch::Kind::Float, self.device));
         let mut sampled_sr = f64::NAN;
-        let mut episodes = 0;
+        let (mut episodes, mut steps) = (0, 0);
         while let Ok(delivery) = self.queue.try_recv() {
-            let (l, sr, n) = self.loss(delivery, il_weight)?;
+            let (l, sr, t) = self.loss(delivery, il_weight)?;
+            episodes += t.episodes.len();
+            steps += t.steps();
             loss += l;
             sampled_sr = sr.unwrap_or(sampled_sr);
-            episodes += n;
         }
         let clock = Instant::now();
         optimizer.zero_grad();
@@ -254,6 +261,7 @@ impl<'a> Trainer<'a> {
             loss: loss.double_value(&[]),
             sampled_sr,
             episodes,
+            steps,
         })
     }
 }
@@ -627,9 +635,11 @@ mod tests {
             );
             let live = actor.act(trainer.policy(), &split, 8, 0, 77);
             let record = live.trajectory.clone();
-            let (live_loss, live_sr, n) = trainer.loss(Delivery::Live(live), 0.2).unwrap();
-            let (replayed_loss, replayed_sr, m) = trainer.loss(Delivery::Record(record), 0.2).unwrap();
-            assert_eq!((n, m), (8, 8));
+            let (live_loss, live_sr, t) = trainer.loss(Delivery::Live(live), 0.2).unwrap();
+            assert_eq!(t.episodes.len(), 8);
+            let (replayed_loss, replayed_sr, t) =
+                trainer.loss(Delivery::Record(record.clone()), 0.2).unwrap();
+            assert_eq!(*t, record);
             assert_eq!(live_sr, replayed_sr);
             assert!(replayed_loss.requires_grad());
             assert_eq!(
