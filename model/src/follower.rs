@@ -105,7 +105,7 @@ pub struct Follower {
     encoder_backward: nn::LSTM,
     encoder_to_decoder: nn::Linear,
     action_embedding: nn::Linear,
-    decoder: nn::LSTM,
+    decoder: LstmCell,
     view_attention: nn::Linear,
     word_attention: nn::Linear,
     attention_out: nn::Linear,
@@ -157,6 +157,46 @@ fn lstm(p: nn::Path, input: i64, hidden: i64) -> nn::LSTM {
     )
 }
 
+/// One LSTM cell, stepped with ATen's `lstm_cell` (two matrix products and the gates).
+/// `nn::LSTM::step` runs a whole-sequence RNN kernel for one step, which re-lays out the
+/// weights on every call; this is the same function with the same parameter names
+/// (`weight_ih_l0`, `weight_hh_l0`, `bias_ih_l0`, `bias_hh_l0`), so checkpoints match.
+#[derive(Debug)]
+struct LstmCell {
+    w_ih: Tensor,
+    w_hh: Tensor,
+    b_ih: Tensor,
+    b_hh: Tensor,
+}
+
+impl LstmCell {
+    /// Initialised as PyTorch's: every weight and bias uniform in ±1/√hidden.
+    fn new(p: nn::Path, input: i64, hidden: i64) -> LstmCell {
+        let bound = 1.0 / (hidden as f64).sqrt();
+        let init = nn::Init::Uniform {
+            lo: -bound,
+            up: bound,
+        };
+        LstmCell {
+            w_ih: p.var("weight_ih_l0", &[4 * hidden, input], init),
+            w_hh: p.var("weight_hh_l0", &[4 * hidden, hidden], init),
+            b_ih: p.var("bias_ih_l0", &[4 * hidden], init),
+            b_hh: p.var("bias_hh_l0", &[4 * hidden], init),
+        }
+    }
+
+    /// `(h, c)` after reading `x`.
+    fn step(&self, x: &Tensor, h: &Tensor, c: &Tensor) -> (Tensor, Tensor) {
+        x.lstm_cell(
+            &[h, c],
+            &self.w_ih,
+            &self.w_hh,
+            Some(&self.b_ih),
+            Some(&self.b_hh),
+        )
+    }
+}
+
 /// Dropout with `noise`'s seeded masks in training; the identity without noise.
 fn drop(x: &Tensor, p: f64, noise: Option<&Noise>) -> Tensor {
     match noise {
@@ -186,7 +226,7 @@ impl Follower {
             encoder_backward: lstm(p / "encoder_backward", c.word_embedding, c.encoder_hidden),
             encoder_to_decoder: linear(p / "encoder_to_decoder", context, c.hidden, true),
             action_embedding: linear(p / "action_embedding", c.orientation, c.action_embedding, true),
-            decoder: lstm(p / "decoder", width + c.action_embedding, c.hidden),
+            decoder: LstmCell::new(p / "decoder", width + c.action_embedding, c.hidden),
             view_attention: linear(p / "view_attention", c.hidden, width, false),
             word_attention: linear(p / "word_attention", c.hidden, context, false),
             attention_out: linear(p / "attention_out", context + c.hidden, c.hidden, false),
@@ -352,9 +392,7 @@ impl Follower {
         let attended_visual = alpha.bmm(&visual).squeeze_dim(1);
         let attended_orientation = alpha.bmm(orientation).squeeze_dim(1);
         let lstm_input = Tensor::cat(&[&attended_visual, &attended_orientation, &action], 1);
-        let lstm_state = nn::LSTMState((state.h_tilde.unsqueeze(0), state.cell.unsqueeze(0)));
-        let next = self.decoder.step(&lstm_input, &lstm_state);
-        let (h, cell) = (next.h().squeeze_dim(0), next.c().squeeze_dim(0));
+        let (h, cell) = self.decoder.step(&lstm_input, &state.h_tilde, &state.cell);
         let h_drop = drop(&h, d, noise);
         let word_scores = scores(&context.words, &self.word_attention.forward(&h_drop))
             .masked_fill(&context.padding, f64::NEG_INFINITY);
