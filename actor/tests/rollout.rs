@@ -350,3 +350,29 @@ fn a_record_that_does_not_fit_the_world_is_refused_by_name() {
         "{err}"
     );
 }
+
+/// On the CPU the featurizer gathers, converts and drops out features in one host pass;
+/// the accelerator's path (a device table, masks multiplied in the model) must give the
+/// same rollout bit for bit.
+#[test]
+fn the_host_and_device_feature_paths_give_the_same_rollout() {
+    let t = tiny();
+    let vs = nn::VarStore::new(Device::Cpu);
+    let follower = Follower::new(&vs.root(), small_config(&t.vocab, 0.5));
+    let host = Featurizer::new(&t.store, &t.world, 16, Device::Cpu).unwrap();
+    let device = Featurizer::new(&t.store, &t.world, 16, Device::Cpu)
+        .unwrap()
+        .on_device_table();
+    for (feedback, train) in [
+        (Feedback::Sample, true),
+        (Feedback::Teacher, true),
+        (Feedback::Argmax, false),
+    ] {
+        let a = run(&t, &follower, &host, spec(feedback, train, 21));
+        let b = run(&t, &follower, &device, spec(feedback, train, 21));
+        assert_eq!(a.trajectory, b.trajectory, "{feedback:?}");
+        for (x, y) in a.graph.teacher_log_probs.iter().zip(&b.graph.teacher_log_probs) {
+            assert!(x.equal(y), "{feedback:?}: teacher log-probs bit-exact");
+        }
+    }
+}

@@ -2,16 +2,19 @@
 //! panoramas `[B, 36, D + O]`, candidates `[B, K, D + O]` with the all-zero stop
 //! candidate after the real ones, masks and teacher targets.
 //!
-//! The visual features live in one tensor on the model's device, `[viewpoints·36 + 1, D]`
-//! in the world's global order (the last row is zero: stop and padding); a step gathers
-//! rows by index and never copies a panorama through host memory.
+//! The visual features are one table `[viewpoints·36 + 1, D]` in the world's global order
+//! (the last row is zero: stop and padding). On an accelerator it is a device tensor and a
+//! step gathers rows by index there, never copying a panorama through host memory. On the
+//! CPU it stays a host array and a step gathers, converts (f16 → f32) and applies feature
+//! dropout in one pass: the same values as the tensor path, bit for bit, in a third of
+//! the memory traffic.
 
 use sim::features::{Dtype, FeatureStore, StoreError};
 use sim::panorama::{VIEWS, ViewOrientationTable, orientation_feature};
 use sim::{BatchEnv, ViewIndex, World};
 use tch::{Device, Kind, Tensor};
 
-use crate::follower::StepInput;
+use crate::follower::{StepInput, VisualDropout};
 use crate::vocab::{PAD, Vocab};
 
 /// Target index for episodes that no longer act.
@@ -48,7 +51,7 @@ pub fn pad_tokens(encoded: &[Vec<i64>], device: Device) -> (Tensor, Tensor) {
 #[derive(Debug)]
 pub struct Featurizer {
     /// `[viewpoints·36 + 1, D]`, f16 or f32, global viewpoint order; last row zero.
-    visual: Tensor,
+    visual: Table,
     /// `[36 current views, 36 views, O]`.
     orientation_table: Tensor,
     dim: usize,
@@ -74,46 +77,136 @@ pub fn splitmix(state: &mut u64) -> u64 {
 /// threads fill them.
 const MASK_CHUNK: usize = 1 << 18;
 
-/// `n` multipliers: 1/keep with probability `keep` (32-bit resolution), else 0. Draws
-/// one value from `state`; chunks of the mask are filled on all cores from seeds derived
-/// from it.
-fn dropout_mask(state: &mut u64, keep: f64, n: usize) -> Vec<f32> {
-    let base = splitmix(state);
-    let threshold = (keep * 4_294_967_296.0) as u64;
+/// How a chunk of a mask is used: written as multipliers, or multiplied into values
+/// already there.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum MaskUse {
+    Write,
+    Apply,
+}
+
+/// The multipliers of chunk `chunk_index` of a mask drawn from `base`: 1/keep with
+/// probability `keep` (16-bit resolution: keep is rounded to a multiple of 1/65536), else
+/// 0; four values per draw.
+fn mask_chunk(base: u64, chunk_index: usize, keep: f64, chunk: &mut [f32], how: MaskUse) {
+    match how {
+        MaskUse::Write => mask_chunk_as::<false>(base, chunk_index, keep, chunk),
+        MaskUse::Apply => mask_chunk_as::<true>(base, chunk_index, keep, chunk),
+    }
+}
+
+fn mask_chunk_as<const APPLY: bool>(base: u64, chunk_index: usize, keep: f64, chunk: &mut [f32]) {
+    let threshold = (keep * 65536.0).round() as u64;
     let scale = (1.0 / keep) as f32;
-    let mut out = vec![0.0f32; n];
-    let fill = |chunk_index: usize, chunk: &mut [f32]| {
-        let mut s = base ^ (chunk_index as u64).wrapping_mul(0xd1b5_4a32_d192_ed03);
-        for pair in chunk.chunks_mut(2) {
-            let r = splitmix(&mut s);
-            for (slot, half) in pair.iter_mut().zip([r & 0xffff_ffff, r >> 32]) {
-                *slot = scale * f32::from(u8::from(half < threshold));
+    let mut s = base ^ (chunk_index as u64).wrapping_mul(0xd1b5_4a32_d192_ed03);
+    let lanes = |r: u64| -> [f32; 4] {
+        std::array::from_fn(|lane| {
+            if (r >> (16 * lane)) & 0xffff < threshold {
+                scale
+            } else {
+                0.0
             }
-        }
+        })
     };
+    let mut quads = chunk.chunks_exact_mut(4);
+    for quad in &mut quads {
+        let m = lanes(splitmix(&mut s));
+        for (slot, m) in quad.iter_mut().zip(m) {
+            *slot = if APPLY { *slot * m } else { m };
+        }
+    }
+    let rest = quads.into_remainder();
+    if !rest.is_empty() {
+        let m = lanes(splitmix(&mut s));
+        for (slot, m) in rest.iter_mut().zip(m) {
+            *slot = if APPLY { *slot * m } else { m };
+        }
+    }
+}
+
+/// Runs `fill(chunk_index, chunk)` over the [`MASK_CHUNK`]-sized chunks of `out`, on all
+/// cores when there are several chunks.
+fn for_each_chunk(out: &mut [f32], fill: impl Fn(usize, &mut [f32]) + Sync) {
     let workers = std::thread::available_parallelism()
         .map_or(1, |n| n.get())
-        .min(n.div_ceil(MASK_CHUNK));
+        .min(out.len().div_ceil(MASK_CHUNK));
     if workers <= 1 {
         for (i, chunk) in out.chunks_mut(MASK_CHUNK).enumerate() {
             fill(i, chunk);
         }
-    } else {
-        let chunks: Vec<(usize, &mut [f32])> = out.chunks_mut(MASK_CHUNK).enumerate().collect();
-        let per_worker = chunks.len().div_ceil(workers);
-        let mut chunks = chunks.into_iter();
-        std::thread::scope(|scope| {
-            for _ in 0..workers {
-                let mine: Vec<(usize, &mut [f32])> = chunks.by_ref().take(per_worker).collect();
-                scope.spawn(move || {
-                    for (i, chunk) in mine {
-                        fill(i, chunk);
+        return;
+    }
+    let chunks: Vec<(usize, &mut [f32])> = out.chunks_mut(MASK_CHUNK).enumerate().collect();
+    let per_worker = chunks.len().div_ceil(workers);
+    let mut chunks = chunks.into_iter();
+    let fill = &fill;
+    std::thread::scope(|scope| {
+        for _ in 0..workers {
+            let mine: Vec<(usize, &mut [f32])> = chunks.by_ref().take(per_worker).collect();
+            scope.spawn(move || {
+                for (i, chunk) in mine {
+                    fill(i, chunk);
+                }
+            });
+        }
+    });
+}
+
+/// `n` multipliers: 1/keep with probability `keep`, else 0. Draws one value from
+/// `state`; chunks of the mask are filled on all cores from seeds derived from it.
+fn dropout_mask(state: &mut u64, keep: f64, n: usize) -> Vec<f32> {
+    let base = splitmix(state);
+    let mut out = vec![0.0f32; n];
+    for_each_chunk(&mut out, |i, chunk| {
+        mask_chunk(base, i, keep, chunk, MaskUse::Write)
+    });
+    out
+}
+
+/// The feature table kept in host memory (CPU device).
+#[derive(Debug)]
+enum HostTable {
+    F16(Vec<half::f16>),
+    F32(Vec<f32>),
+}
+
+impl HostTable {
+    /// Rows `index` as f32, `[index.len(), dim]`; with `dropout`, multiplied by the mask
+    /// that [`dropout_mask`] draws from the same state (one draw from it), chunk by chunk.
+    fn gather(&self, index: &[i64], dim: usize, dropout: Option<(&mut u64, f64)>) -> Vec<f32> {
+        let mut out = vec![0.0f32; index.len() * dim];
+        let mask = dropout.map(|(state, keep)| (splitmix(state), keep));
+        for_each_chunk(&mut out, |chunk_index, chunk| {
+            // Copy the row segments that fall in this chunk.
+            let start = chunk_index * MASK_CHUNK;
+            let mut done = 0;
+            while done < chunk.len() {
+                let flat = start + done;
+                let (row, col) = (index[flat / dim] as usize, flat % dim);
+                let len = (dim - col).min(chunk.len() - done);
+                let target = &mut chunk[done..done + len];
+                let from = row * dim + col;
+                match self {
+                    HostTable::F16(data) => {
+                        half::slice::HalfFloatSliceExt::convert_to_f32_slice(&data[from..from + len], target)
                     }
-                });
+                    HostTable::F32(data) => target.copy_from_slice(&data[from..from + len]),
+                }
+                done += len;
+            }
+            if let Some((base, keep)) = mask {
+                mask_chunk(base, chunk_index, keep, chunk, MaskUse::Apply);
             }
         });
+        out
     }
-    out
+}
+
+/// Where the feature table lives.
+#[derive(Debug)]
+enum Table {
+    Host(HostTable),
+    Device(Tensor),
 }
 
 /// Dropout inside the model from a seeded host generator rather than libtorch's global
@@ -165,7 +258,7 @@ impl Featurizer {
                     out.extend_from_slice(&data[r as usize * VIEWS * dim..(r as usize + 1) * VIEWS * dim]);
                 }
                 out.extend(std::iter::repeat_n(half::f16::ZERO, dim));
-                Tensor::from_slice(&out)
+                HostTable::F16(out)
             }
             Dtype::F32 => {
                 let data = store.as_f32().expect("f32 store");
@@ -174,11 +267,19 @@ impl Featurizer {
                     out.extend_from_slice(&data[r as usize * VIEWS * dim..(r as usize + 1) * VIEWS * dim]);
                 }
                 out.extend(std::iter::repeat_n(0.0f32, dim));
-                Tensor::from_slice(&out)
+                HostTable::F32(out)
             }
-        }
-        .view([(count + 1) as i64, dim as i64])
-        .to_device(device);
+        };
+        let visual = match (device, visual) {
+            (Device::Cpu, host) => Table::Host(host),
+            (_, host) => {
+                let tensor = match &host {
+                    HostTable::F16(v) => Tensor::from_slice(v),
+                    HostTable::F32(v) => Tensor::from_slice(v),
+                };
+                Table::Device(tensor.view([(count + 1) as i64, dim as i64]).to_device(device))
+            }
+        };
         let table = ViewOrientationTable::default();
         let mut orient = Vec::with_capacity(VIEWS * VIEWS * orientation);
         let mut buf = vec![0.0f32; orientation];
@@ -221,9 +322,80 @@ impl Featurizer {
         self.dim + self.orientation
     }
 
-    fn visual_rows(&self, index: &[i64]) -> Tensor {
-        let index = Tensor::from_slice(index).to_device(self.device);
-        self.visual.index_select(0, &index).to_kind(Kind::Float)
+    /// Features kept on the device even on the CPU (the accelerator's path), for tests
+    /// that hold the two paths to the same values.
+    pub fn on_device_table(mut self) -> Featurizer {
+        if let Table::Host(host) = &self.visual {
+            let tensor = match host {
+                HostTable::F16(v) => Tensor::from_slice(v),
+                HostTable::F32(v) => Tensor::from_slice(v),
+            };
+            self.visual = Table::Device(tensor.view([-1, self.dim as i64]));
+        }
+        self
+    }
+
+    /// Rows `index` of the device table as f32.
+    fn device_rows(table: &Tensor, index: &[i64], device: Device) -> Tensor {
+        let index = Tensor::from_slice(index).to_device(device);
+        table.index_select(0, &index).to_kind(Kind::Float)
+    }
+
+    /// The visual features of the panorama and candidate rows, `[B, 36, D]` and
+    /// `[B, K, D]`, and how feature dropout reaches them.
+    fn visual_inputs(
+        &self,
+        panorama_index: &[i64],
+        candidate_index: &[i64],
+        b: i64,
+        k: i64,
+    ) -> (Tensor, Tensor, VisualDropout) {
+        let d = self.dim as i64;
+        let views = VIEWS as i64;
+        let dropout = self.dropout.get();
+        match &self.visual {
+            Table::Host(host) => {
+                let (panorama, candidates) = match dropout {
+                    Some((mut state, keep)) => {
+                        let p = host.gather(panorama_index, self.dim, Some((&mut state, keep)));
+                        let c = host.gather(candidate_index, self.dim, Some((&mut state, keep)));
+                        self.dropout.set(Some((state, keep)));
+                        (p, c)
+                    }
+                    None => (
+                        host.gather(panorama_index, self.dim, None),
+                        host.gather(candidate_index, self.dim, None),
+                    ),
+                };
+                let applied = if dropout.is_some() {
+                    VisualDropout::Applied
+                } else {
+                    VisualDropout::FromNoise
+                };
+                (
+                    Tensor::from_slice(&panorama).view([b, views, d]),
+                    Tensor::from_slice(&candidates).view([b, k, d]),
+                    applied,
+                )
+            }
+            Table::Device(table) => {
+                let panorama = Self::device_rows(table, panorama_index, self.device).view([b, views, d]);
+                let candidates = Self::device_rows(table, candidate_index, self.device).view([b, k, d]);
+                let masks = match dropout {
+                    Some((mut state, keep)) => {
+                        let p = dropout_mask(&mut state, keep, panorama_index.len() * self.dim);
+                        let c = dropout_mask(&mut state, keep, candidate_index.len() * self.dim);
+                        self.dropout.set(Some((state, keep)));
+                        VisualDropout::Masks(
+                            Tensor::from_slice(&p).view([b, views, d]).to_device(self.device),
+                            Tensor::from_slice(&c).view([b, k, d]).to_device(self.device),
+                        )
+                    }
+                    None => VisualDropout::FromNoise,
+                };
+                (panorama, candidates, masks)
+            }
+        }
     }
 
     /// The step input for the episodes `alive` (indices into the environment's batch) and
@@ -267,33 +439,19 @@ impl Featurizer {
             );
             teacher.push(if o.done { IGNORE } else { o.teacher as i64 });
         }
-        let (bt, kt, d, o) = (b as i64, k as i64, self.dim as i64, self.orientation as i64);
+        let (bt, kt, o) = (b as i64, k as i64, self.orientation as i64);
         let views = Tensor::from_slice(&views).to_device(self.device);
-        let panorama = (
-            self.visual_rows(&panorama_index).view([bt, VIEWS as i64, d]),
-            self.orientation_table.index_select(0, &views),
-        );
+        let (panorama_visual, candidate_visual, visual_dropout) =
+            self.visual_inputs(&panorama_index, &candidate_index, bt, kt);
+        let panorama = (panorama_visual, self.orientation_table.index_select(0, &views));
         let candidates = (
-            self.visual_rows(&candidate_index).view([bt, kt, d]),
+            candidate_visual,
             Tensor::from_slice(&candidate_orientation)
                 .view([bt, kt, o])
                 .to_device(self.device),
         );
-        let dropout_masks = self.dropout.get().map(|(mut state, keep)| {
-            let panorama_mask = dropout_mask(&mut state, keep, b * VIEWS * self.dim);
-            let candidate_mask = dropout_mask(&mut state, keep, b * k * self.dim);
-            self.dropout.set(Some((state, keep)));
-            (
-                Tensor::from_slice(&panorama_mask)
-                    .view([bt, VIEWS as i64, d])
-                    .to_device(self.device),
-                Tensor::from_slice(&candidate_mask)
-                    .view([bt, kt, d])
-                    .to_device(self.device),
-            )
-        });
         let input = StepInput {
-            dropout_masks,
+            visual_dropout,
             previous_action: Tensor::from_slice(&previous).view([bt, o]).to_device(self.device),
             panorama,
             candidates,
@@ -306,6 +464,37 @@ impl Featurizer {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The fused host gather equals gathering rows and multiplying by the separately drawn
+    /// mask, across chunk boundaries that split rows and over several threads.
+    #[test]
+    fn host_gather_with_dropout_equals_gather_then_mask() {
+        let dim = 7; // MASK_CHUNK is not a multiple of it: chunks split rows
+        let rows = 50;
+        let data: Vec<f32> = (0..rows * dim).map(|i| i as f32 * 0.25 - 3.0).collect();
+        let f16: Vec<half::f16> = data.iter().map(|&x| half::f16::from_f32(x)).collect();
+        let index: Vec<i64> = (0..(3 * MASK_CHUNK / dim + 5) as i64)
+            .map(|i| (i * 31) % rows as i64)
+            .collect();
+        let expected_rows: Vec<f32> = index
+            .iter()
+            .flat_map(|&r| data[r as usize * dim..(r as usize + 1) * dim].iter().copied())
+            .collect();
+        for table in [HostTable::F32(data.clone()), HostTable::F16(f16)] {
+            assert_eq!(table.gather(&index, dim, None), expected_rows);
+            let (mut a, mut b) = (99u64, 99u64);
+            let fused = table.gather(&index, dim, Some((&mut a, 0.7)));
+            let mask = dropout_mask(&mut b, 0.7, index.len() * dim);
+            assert_eq!(a, b, "one draw from the state either way");
+            let expected: Vec<f32> = expected_rows.iter().zip(&mask).map(|(v, m)| v * m).collect();
+            assert!(
+                fused
+                    .iter()
+                    .zip(&expected)
+                    .all(|(x, y)| x.to_bits() == y.to_bits())
+            );
+        }
+    }
 
     #[test]
     fn dropout_masks_keep_the_rate_and_scale() {

@@ -90,10 +90,19 @@ pub struct StepInput {
     pub candidates: (Tensor, Tensor),
     /// `[B, K]`, true for real candidates and stop.
     pub candidate_mask: Tensor,
-    /// Feature-dropout multipliers for the visual dimensions (0 or 1/(1−p)), drawn from
-    /// a seeded generator: `[B, 36, D]` and `[B, K, D]`. Without them, training steps draw
-    /// them from the step's [`Noise`].
-    pub dropout_masks: Option<(Tensor, Tensor)>,
+    /// How feature dropout reaches the visual dimensions in training steps.
+    pub visual_dropout: VisualDropout,
+}
+
+/// Feature dropout of a step's visual features (training steps only; evaluation ignores it).
+#[derive(Debug)]
+pub enum VisualDropout {
+    /// Draw it from the step's [`Noise`].
+    FromNoise,
+    /// Multiply by these masks (0 or 1/(1−p)): `[B, 36, D]` and `[B, K, D]`.
+    Masks(Tensor, Tensor),
+    /// The featurizer has applied it already.
+    Applied,
 }
 
 /// The paper's follower, its layers named so checkpoint keys mirror the struct.
@@ -352,11 +361,17 @@ impl Follower {
     }
 
     /// Feature dropout on visual features, with `mask` (0 or 1/(1−p) per value) when given.
-    fn drop_visual(&self, visual: &Tensor, mask: Option<&Tensor>, noise: Option<&Noise>) -> Tensor {
-        match (noise, mask) {
-            (None, _) => visual.shallow_clone(),
-            (Some(_), Some(m)) => visual * m,
-            (Some(n), None) => n.dropout(visual, self.config.feature_dropout),
+    fn drop_visual(
+        &self,
+        visual: &Tensor,
+        how: &VisualDropout,
+        part: usize,
+        noise: Option<&Noise>,
+    ) -> Tensor {
+        match (noise, how) {
+            (None, _) | (Some(_), VisualDropout::Applied) => visual.shallow_clone(),
+            (Some(_), VisualDropout::Masks(panorama, candidates)) => visual * [panorama, candidates][part],
+            (Some(n), VisualDropout::FromNoise) => n.dropout(visual, self.config.feature_dropout),
         }
     }
 
@@ -381,8 +396,7 @@ impl Follower {
             d,
             noise,
         );
-        let masks = input.dropout_masks.as_ref();
-        let visual = self.drop_visual(&input.panorama.0, masks.map(|m| &m.0), noise);
+        let visual = self.drop_visual(&input.panorama.0, &input.visual_dropout, 0, noise);
         let orientation = &input.panorama.1;
         let query = self.view_attention.forward(&drop(&state.h_tilde, d, noise));
         let alpha = self
@@ -402,7 +416,7 @@ impl Follower {
             .attention_out
             .forward(&Tensor::cat(&[&attended_words, &h_drop], 1))
             .tanh();
-        let candidate_visual = self.drop_visual(&input.candidates.0, masks.map(|m| &m.1), noise);
+        let candidate_visual = self.drop_visual(&input.candidates.0, &input.visual_dropout, 1, noise);
         let query = self.candidate_attention.forward(&drop(&h_tilde, d, noise));
         let logits = self
             .split_scores(&candidate_visual, &input.candidates.1, &query)
