@@ -123,15 +123,20 @@ pub struct Follower {
     critic_out: nn::Linear,
 }
 
+/// PyTorch's default initialisation: uniform in ±1/√`fan`.
+fn uniform(fan: i64) -> nn::Init {
+    let bound = 1.0 / (fan as f64).sqrt();
+    nn::Init::Uniform {
+        lo: -bound,
+        up: bound,
+    }
+}
+
 /// A linear layer initialised as PyTorch initialises one (the paper's code relies on it):
 /// weight and bias uniform in ±1/√fan_in. tch's default weight bound is √6 times larger,
 /// which makes the bilinear candidate scores start far too confident.
 fn linear(p: nn::Path, input: i64, output: i64, bias: bool) -> nn::Linear {
-    let bound = 1.0 / (input as f64).sqrt();
-    let init = nn::Init::Uniform {
-        lo: -bound,
-        up: bound,
-    };
+    let init = uniform(input);
     nn::linear(
         p,
         input,
@@ -146,11 +151,7 @@ fn linear(p: nn::Path, input: i64, output: i64, bias: bool) -> nn::Linear {
 
 /// A batch-first LSTM initialised as PyTorch's: every weight and bias uniform in ±1/√hidden.
 fn lstm(p: nn::Path, input: i64, hidden: i64) -> nn::LSTM {
-    let bound = 1.0 / (hidden as f64).sqrt();
-    let init = nn::Init::Uniform {
-        lo: -bound,
-        up: bound,
-    };
+    let init = uniform(hidden);
     nn::lstm(
         p,
         input,
@@ -181,11 +182,7 @@ struct LstmCell {
 impl LstmCell {
     /// Initialised as PyTorch's: every weight and bias uniform in ±1/√hidden.
     fn new(p: nn::Path, input: i64, hidden: i64) -> LstmCell {
-        let bound = 1.0 / (hidden as f64).sqrt();
-        let init = nn::Init::Uniform {
-            lo: -bound,
-            up: bound,
-        };
+        let init = uniform(hidden);
         LstmCell {
             w_ih: p.var("weight_ih_l0", &[4 * hidden, input], init),
             w_hh: p.var("weight_hh_l0", &[4 * hidden, hidden], init),
