@@ -85,6 +85,8 @@ pub struct Trainer<'a> {
     replay_timings: RolloutTimings,
     /// The record of the rollout whose loss was taken last.
     last: Option<Trajectory>,
+    /// Records dropped because they did not fit the world or the model.
+    pub rejected: u64,
 }
 
 /// What one iteration trains on: which losses, batch size per rollout, λ.
@@ -143,6 +145,7 @@ impl<'a> Trainer<'a> {
             replay_env: BatchEnv::new(world, env_config),
             replay_timings: RolloutTimings::default(),
             last: None,
+            rejected: 0,
         }
     }
 
@@ -245,7 +248,17 @@ impl<'a> Trainer<'a> {
         let mut sampled_sr = f64::NAN;
         let (mut episodes, mut steps) = (0, 0);
         while let Ok(delivery) = self.queue.try_recv() {
-            let (l, sr, t) = self.loss(delivery, il_weight)?;
+            // A record from elsewhere that does not fit is dropped, not the run.
+            let from_elsewhere = matches!(delivery, Delivery::Record(_));
+            let (l, sr, t) = match self.loss(delivery, il_weight) {
+                Ok(taken) => taken,
+                Err(e) if from_elsewhere => {
+                    self.rejected += 1;
+                    tracing::warn!("dropping a trajectory record: {e:#}");
+                    continue;
+                }
+                Err(e) => return Err(e),
+            };
             episodes += t.episodes.len();
             steps += t.steps();
             loss += l;
