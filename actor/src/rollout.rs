@@ -219,7 +219,7 @@ fn run(
     let clock = std::time::Instant::now();
     env.reset(episodes.iter().map(|e| e.start))
         .expect("episodes are validated");
-    let tokens: Vec<Vec<i64>> = episodes.iter().map(|e| e.tokens.clone()).collect();
+    let tokens: Vec<&[i64]> = episodes.iter().map(|e| e.tokens.as_slice()).collect();
     let (tokens, lengths) = pad_tokens(&tokens, device);
     timings.env += clock.elapsed().as_secs_f64();
     let noise = spec.train.then(|| Noise::new(spec.seeds.model));
@@ -271,36 +271,39 @@ fn run(
         graph
             .teacher_log_probs
             .push(scatter(&teacher_lp, &alive_index, b));
-        let counts: Vec<usize> = alive
-            .iter()
-            .map(|&i| env.observations()[i].candidate_count as usize + 1)
-            .collect();
-        let chosen: Vec<i64> = match (recorded, feedback) {
-            (Some(actions), _) => alive.iter().map(|&i| i64::from(actions[i][step])).collect(),
-            (None, Feedback::Teacher) => {
-                Vec::<i64>::try_from(teacher.to_device(Device::Cpu)).expect("teacher")
+        // Probabilities, for sampling and the entropy (sampled rollouts only).
+        let probs = (feedback == Feedback::Sample).then(|| log_probs.exp());
+        let host = |t: &Tensor| Vec::<i64>::try_from(t.to_device(Device::Cpu)).expect("indices");
+        let (chosen, chosen_tensor): (Vec<i64>, Tensor) = match (recorded, &probs) {
+            (Some(actions), _) => {
+                let chosen: Vec<i64> = alive.iter().map(|&i| i64::from(actions[i][step])).collect();
+                let tensor = Tensor::from_slice(&chosen).to_device(device);
+                (chosen, tensor)
             }
-            (None, Feedback::Argmax) => {
-                Vec::<i64>::try_from(logits.argmax(1, false).to_device(Device::Cpu)).expect("argmax")
-            }
-            (None, Feedback::Sample) => {
+            (None, Some(probs)) => {
                 let k = logits.size()[1] as usize;
-                let probs = Vec::<f32>::try_from(log_probs.exp().detach().to_device(Device::Cpu).view([-1]))
+                let probs = Vec::<f32>::try_from(probs.detach().to_device(Device::Cpu).view([-1]))
                     .expect("probabilities");
-                counts
+                let chosen: Vec<i64> = alive
                     .iter()
                     .enumerate()
-                    .map(|(slot, &count)| {
+                    .map(|(slot, &i)| {
+                        let count = env.observations()[i].candidate_count as usize + 1;
                         sample_row(&probs[slot * k..(slot + 1) * k], count, &mut sampler) as i64
                     })
-                    .collect()
+                    .collect();
+                let tensor = Tensor::from_slice(&chosen).to_device(device);
+                (chosen, tensor)
+            }
+            (None, None) if feedback == Feedback::Teacher => (host(&teacher), teacher.shallow_clone()),
+            (None, None) => {
+                let argmax = logits.argmax(1, false);
+                (host(&argmax), argmax)
             }
         };
-        let chosen_tensor = Tensor::from_slice(&chosen).to_device(device);
-        if feedback == Feedback::Sample {
-            let probs = log_probs.exp();
+        if let Some(probs) = &probs {
             // 0 · (−∞) is NaN at masked candidates: count only real ones.
-            let plogp = (&probs * log_probs.masked_fill(&input.candidate_mask.logical_not(), 0.0))
+            let plogp = (probs * log_probs.masked_fill(&input.candidate_mask.logical_not(), 0.0))
                 .sum_dim_intlist(1, false, Kind::Float);
             graph.entropies.push(scatter(&(-plogp), &alive_index, b));
             let values = follower.value(&state.h_tilde, noise);

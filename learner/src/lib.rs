@@ -20,7 +20,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, Sender};
 use std::time::Instant;
 
-use actor::{Actor, Delivery, Feedback, Graph, Policy, RolloutTimings, Trajectory, derive_seed, replay};
+use actor::{
+    Actor, Delivery, Feedback, Graph, Policy, Rollout, RolloutTimings, Trajectory, derive_seed, replay,
+};
 use anyhow::{Context, Result, bail};
 use model::batch::Featurizer;
 use model::checkpoint::{self, Manifest};
@@ -32,7 +34,7 @@ use sim::dataset::Split;
 use sim::env::EnvConfig;
 use sim::features::{FeatureStore, default_store_path};
 use sim::{BatchEnv, World};
-use tch::{Device, Tensor, nn};
+use tch::{Tensor, nn};
 
 pub use settings::{Mode, Options, RunRecord, Settings};
 
@@ -69,11 +71,9 @@ fn dataset_hash(train_file: &Path, store: &FeatureStore) -> Result<String> {
 /// The follower, its features, and the in-process actors that feed it.
 #[derive(Debug)]
 pub struct Trainer<'a> {
-    pub world: &'a World,
     pub featurizer: Featurizer,
     pub follower: Follower,
     pub vocab: &'a Vocab,
-    pub device: Device,
     /// One actor per rollout of an iteration: a teacher-forced one for IL, a sampling one
     /// for RL, both for IL+RL (each on its own batch).
     pub actors: Vec<Actor<'a>>,
@@ -83,8 +83,6 @@ pub struct Trainer<'a> {
     queue: Receiver<Delivery>,
     replay_env: BatchEnv<'a>,
     replay_timings: RolloutTimings,
-    /// The record of the rollout whose loss was taken last.
-    last: Option<Trajectory>,
     /// Records dropped because they did not fit the world or the model.
     pub rejected: u64,
 }
@@ -134,8 +132,6 @@ impl<'a> Trainer<'a> {
             .collect();
         let (sender, queue) = std::sync::mpsc::channel();
         Trainer {
-            world,
-            device: featurizer.device(),
             featurizer,
             follower,
             vocab,
@@ -144,7 +140,6 @@ impl<'a> Trainer<'a> {
             queue,
             replay_env: BatchEnv::new(world, env_config),
             replay_timings: RolloutTimings::default(),
-            last: None,
             rejected: 0,
         }
     }
@@ -174,8 +169,9 @@ impl<'a> Trainer<'a> {
     }
 
     /// The loss of one delivery, `il_weight`·L_IL for a teacher-forced rollout or L_RL for
-    /// a sampled one, and the sampled rollout's success rate. A record is replayed first.
-    pub fn loss(&mut self, delivery: Delivery, il_weight: f64) -> Result<(Tensor, Option<f64>, &Trajectory)> {
+    /// a sampled one, the sampled rollout's success rate, and the delivery's record. A
+    /// record is replayed first.
+    pub fn loss(&mut self, delivery: Delivery, il_weight: f64) -> Result<(Tensor, Option<f64>, Trajectory)> {
         let rollout = match delivery {
             Delivery::Live(r) => r,
             Delivery::Record(t) => {
@@ -188,19 +184,21 @@ impl<'a> Trainer<'a> {
                     .with_context(|| format!("replaying a trajectory of actor {}", t.actor))?
             }
         };
+        let device = self.featurizer.device();
         let n = rollout.trajectory.episodes.len();
-        let valid = rollout.valid(self.device);
-        self.last = Some(rollout.trajectory);
-        let t = self.last.as_ref().expect("just set");
+        let valid = rollout.valid(device);
+        let Rollout {
+            trajectory: t,
+            graph: g,
+        } = rollout;
         match t.feedback {
             Feedback::Teacher => {
-                let loss = il_loss(&Graph::stack(&rollout.graph.teacher_log_probs), &valid, n as i64);
+                let loss = il_loss(&Graph::stack(&g.teacher_log_probs), &valid, n as i64);
                 Ok((loss * il_weight, None, t))
             }
             Feedback::Sample => {
                 let returns = discounted_returns(&t.rewards(), &t.bootstrap(), GAMMA);
-                let returns = actor::rollout::matrix(&returns, n, self.device);
-                let g = &rollout.graph;
+                let returns = actor::rollout::matrix(&returns, n, device);
                 let loss = a2c_loss(
                     &Graph::stack(&g.log_probs),
                     &Graph::stack(&g.values),
@@ -208,7 +206,8 @@ impl<'a> Trainer<'a> {
                     &returns,
                     &valid,
                 );
-                Ok((loss, Some(t.success_rate()), t))
+                let success_rate = t.success_rate();
+                Ok((loss, Some(success_rate), t))
             }
             Feedback::Argmax => bail!("a greedy rollout carries no training signal"),
         }
@@ -244,7 +243,7 @@ impl<'a> Trainer<'a> {
                 .expect("the trainer holds the queue");
         }
         let il_weight = if mix.mode == Mode::Ilrl { mix.lambda } else { 1.0 };
-        let mut loss = Tensor::zeros([], (tch::Kind::Float, self.device));
+        let mut loss = Tensor::zeros([], (tch::Kind::Float, self.featurizer.device()));
         let mut sampled_sr = f64::NAN;
         let (mut episodes, mut steps) = (0, 0);
         while let Ok(delivery) = self.queue.try_recv() {
@@ -620,11 +619,11 @@ mod tests {
         let store = FeatureStore::open(&dir.path().join("features/default.r2rf")).unwrap();
         let split = Split::load(dir.path(), "train", &world).unwrap();
         let vocab = Vocab::build(split.episodes.iter().map(|e| e.instruction.as_str()), 1);
-        let vs = nn::VarStore::new(Device::Cpu);
+        let vs = nn::VarStore::new(tch::Device::Cpu);
         let mut follower_config = FollowerConfig::paper(vocab.len() as i64, 16);
         (follower_config.hidden, follower_config.encoder_hidden) = (32, 16);
         let follower = Follower::new(&vs.root(), follower_config);
-        let featurizer = Featurizer::new(&store, &world, ORIENTATION, Device::Cpu).unwrap();
+        let featurizer = Featurizer::new(&store, &world, ORIENTATION, tch::Device::Cpu).unwrap();
         let mut trainer = Trainer::new(
             &world,
             featurizer,
@@ -652,7 +651,7 @@ mod tests {
             assert_eq!(t.episodes.len(), 8);
             let (replayed_loss, replayed_sr, t) =
                 trainer.loss(Delivery::Record(record.clone()), 0.2).unwrap();
-            assert_eq!(*t, record);
+            assert_eq!(t, record);
             assert_eq!(live_sr, replayed_sr);
             assert!(replayed_loss.requires_grad());
             assert_eq!(

@@ -31,14 +31,15 @@ pub fn encode_instructions<'a>(
 }
 
 /// `[B, L]` right-padded tokens and `[B]` lengths from token sequences.
-pub fn pad_tokens(encoded: &[Vec<i64>], device: Device) -> (Tensor, Tensor) {
-    let max_len = encoded.iter().map(Vec::len).max().unwrap_or(1);
+pub fn pad_tokens<T: AsRef<[i64]>>(encoded: &[T], device: Device) -> (Tensor, Tensor) {
+    let max_len = encoded.iter().map(|e| e.as_ref().len()).max().unwrap_or(1);
     let mut flat = Vec::with_capacity(encoded.len() * max_len);
     for e in encoded {
+        let e = e.as_ref();
         flat.extend_from_slice(e);
         flat.extend(std::iter::repeat_n(PAD, max_len - e.len()));
     }
-    let lengths: Vec<i64> = encoded.iter().map(|e| e.len() as i64).collect();
+    let lengths: Vec<i64> = encoded.iter().map(|e| e.as_ref().len() as i64).collect();
     (
         Tensor::from_slice(&flat)
             .view([encoded.len() as i64, max_len as i64])
@@ -171,6 +172,16 @@ enum HostTable {
 }
 
 impl HostTable {
+    /// The table as a `[rows, dim]` tensor on `device`.
+    fn to_tensor(&self, dim: usize, device: Device) -> Tensor {
+        match self {
+            HostTable::F16(v) => Tensor::from_slice(v),
+            HostTable::F32(v) => Tensor::from_slice(v),
+        }
+        .view([-1, dim as i64])
+        .to_device(device)
+    }
+
     /// Rows `index` as f32, `[index.len(), dim]`; with `dropout`, multiplied by the mask
     /// that [`dropout_mask`] draws from the same state (one draw from it), chunk by chunk.
     fn gather(&self, index: &[i64], dim: usize, dropout: Option<(&mut u64, f64)>) -> Vec<f32> {
@@ -270,15 +281,9 @@ impl Featurizer {
                 HostTable::F32(out)
             }
         };
-        let visual = match (device, visual) {
-            (Device::Cpu, host) => Table::Host(host),
-            (_, host) => {
-                let tensor = match &host {
-                    HostTable::F16(v) => Tensor::from_slice(v),
-                    HostTable::F32(v) => Tensor::from_slice(v),
-                };
-                Table::Device(tensor.view([(count + 1) as i64, dim as i64]).to_device(device))
-            }
+        let visual = match device {
+            Device::Cpu => Table::Host(visual),
+            _ => Table::Device(visual.to_tensor(dim, device)),
         };
         let table = ViewOrientationTable::default();
         let mut orient = Vec::with_capacity(VIEWS * VIEWS * orientation);
@@ -326,11 +331,7 @@ impl Featurizer {
     /// that hold the two paths to the same values.
     pub fn on_device_table(mut self) -> Featurizer {
         if let Table::Host(host) = &self.visual {
-            let tensor = match host {
-                HostTable::F16(v) => Tensor::from_slice(v),
-                HostTable::F32(v) => Tensor::from_slice(v),
-            };
-            self.visual = Table::Device(tensor.view([-1, self.dim as i64]));
+            self.visual = Table::Device(host.to_tensor(self.dim, self.device));
         }
         self
     }
@@ -355,18 +356,11 @@ impl Featurizer {
         let dropout = self.dropout.get();
         match &self.visual {
             Table::Host(host) => {
-                let (panorama, candidates) = match dropout {
-                    Some((mut state, keep)) => {
-                        let p = host.gather(panorama_index, self.dim, Some((&mut state, keep)));
-                        let c = host.gather(candidate_index, self.dim, Some((&mut state, keep)));
-                        self.dropout.set(Some((state, keep)));
-                        (p, c)
-                    }
-                    None => (
-                        host.gather(panorama_index, self.dim, None),
-                        host.gather(candidate_index, self.dim, None),
-                    ),
-                };
+                let mut state = dropout;
+                let mut gather =
+                    |index: &[i64]| host.gather(index, self.dim, state.as_mut().map(|(s, keep)| (s, *keep)));
+                let (panorama, candidates) = (gather(panorama_index), gather(candidate_index));
+                self.dropout.set(state);
                 let applied = if dropout.is_some() {
                     VisualDropout::Applied
                 } else {
