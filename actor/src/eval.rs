@@ -8,14 +8,16 @@ use sim::metrics::{Report, ResultEntry, ScoreError, score_results};
 
 use crate::rollout::{EpisodeInput, Policy, RolloutSpec, RolloutTimings, rollout};
 
-/// Runs every episode of `split` greedily, `batch` at a time, and scores the results.
+/// Runs every episode of `split` greedily, `batch` at a time, in an environment of
+/// `env_config` (its step limit), and scores the results.
 pub fn evaluate(
     policy: Policy<'_>,
     world: &sim::World,
     split: &Split,
     batch: usize,
+    env_config: EnvConfig,
 ) -> Result<(Vec<ResultEntry>, Report), ScoreError> {
-    let mut env = BatchEnv::new(world, EnvConfig::default());
+    let mut env = BatchEnv::new(world, env_config);
     let mut results = Vec::with_capacity(split.episodes.len());
     let mut timings = RolloutTimings::default();
     for chunk in split.episodes.chunks(batch.max(1)) {

@@ -11,6 +11,7 @@
 
 pub mod eval;
 pub mod rollout;
+pub mod speak;
 pub mod trajectory;
 
 use rand::SeedableRng;

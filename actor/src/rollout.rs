@@ -9,7 +9,7 @@
 //! actions (which samples nothing) leaves the dropout draws where they were, and nothing
 //! else running in the process changes them.
 
-use model::batch::{Featurizer, Noise, pad_tokens, splitmix};
+use model::batch::{Featurizer, Noise, pad_tokens, sample_row};
 use model::follower::{Context, DecoderState, Follower};
 use model::vocab::Vocab;
 use sim::BatchEnv;
@@ -184,23 +184,29 @@ fn scatter(values: &Tensor, alive: &Tensor, batch: i64) -> Tensor {
     Tensor::zeros([batch], (Kind::Float, values.device())).index_copy(0, alive, values)
 }
 
-/// A uniform draw in [0, 1) with 53 bits.
-fn uniform(state: &mut u64) -> f64 {
-    (splitmix(state) >> 11) as f64 / (1u64 << 53) as f64
-}
-
-/// Inverse-CDF sample from one row of probabilities over `count` real entries.
-fn sample_row(probs: &[f32], count: usize, state: &mut u64) -> usize {
-    let u = uniform(state);
-    let mut total = 0.0f64;
-    for (k, &p) in probs[..count].iter().enumerate() {
-        total += f64::from(p);
-        if u < total {
-            return k;
-        }
-    }
-    // Rounding left u above the sum: take the last entry with mass.
-    probs[..count].iter().rposition(|&p| p > 0.0).unwrap_or(count - 1)
+/// The critic's values for the episodes at `cut` (slots of `alive`) that the step limit
+/// has just ended: one more decoder step on the observation after their last action, as
+/// the released code bootstraps (`last_h_`), without gradient.
+fn bootstrap_values(
+    policy: Policy<'_>,
+    env: &BatchEnv,
+    context: &Context,
+    state: &DecoderState,
+    alive: &[usize],
+    cut: &[usize],
+    noise: Option<&Noise>,
+) -> Vec<f32> {
+    let device = policy.device();
+    let slots = Tensor::from_slice(&cut.iter().map(|&s| s as i64).collect::<Vec<_>>()).to_device(device);
+    let episodes: Vec<usize> = cut.iter().map(|&s| alive[s]).collect();
+    let (input, _) = policy.featurizer.step_input(env, &episodes);
+    tch::no_grad(|| {
+        let (next, _) = policy
+            .follower
+            .step(&context.select(&slots), &state.select(&slots), &input, noise);
+        let values = policy.follower.value(&next.output, noise);
+        Vec::<f32>::try_from(values.to_device(Device::Cpu)).expect("values")
+    })
 }
 
 fn run(
@@ -255,7 +261,7 @@ fn run(
         })
         .collect();
     let mut alive: Vec<usize> = (0..batch).filter(|&i| !env.observations()[i].done).collect();
-    let mut last_value = vec![0.0f32; batch];
+    let mut bootstrap = vec![0.0f32; batch];
     let mut step = 0usize;
     while !alive.is_empty() {
         let clock = std::time::Instant::now();
@@ -306,11 +312,7 @@ fn run(
             let plogp = (probs * log_probs.masked_fill(&input.candidate_mask.logical_not(), 0.0))
                 .sum_dim_intlist(1, false, Kind::Float);
             graph.entropies.push(scatter(&(-plogp), &alive_index, b));
-            let values = follower.value(&state.h_tilde, noise);
-            let detached = Vec::<f32>::try_from(values.detach().to_device(Device::Cpu)).expect("values");
-            for (&i, v) in alive.iter().zip(detached) {
-                last_value[i] = v;
-            }
+            let values = follower.value(&state.output, noise);
             graph.values.push(scatter(&values, &alive_index, b));
         }
         let chosen_lp = log_probs
@@ -335,6 +337,17 @@ fn run(
         }
         timings.env += clock.elapsed().as_secs_f64();
         let clock = std::time::Instant::now();
+        if feedback == Feedback::Sample {
+            let cut: Vec<usize> = (0..alive.len())
+                .filter(|&slot| env.observations()[alive[slot]].done && !env.stopped(alive[slot]))
+                .collect();
+            if !cut.is_empty() {
+                let values = bootstrap_values(policy, env, &context, &state, &alive, &cut, noise);
+                for (&slot, v) in cut.iter().zip(values) {
+                    bootstrap[alive[slot]] = v;
+                }
+            }
+        }
         // Episodes that just finished leave the batch.
         let keep: Vec<i64> = alive
             .iter()
@@ -346,14 +359,8 @@ fn run(
             alive = keep.iter().map(|&slot| alive[slot as usize]).collect();
             if !alive.is_empty() {
                 let keep = Tensor::from_slice(&keep).to_device(device);
-                state = DecoderState {
-                    h_tilde: state.h_tilde.index_select(0, &keep),
-                    cell: state.cell.index_select(0, &keep),
-                };
-                context = Context {
-                    words: context.words.index_select(0, &keep),
-                    padding: context.padding.index_select(0, &keep),
-                };
+                state = state.select(&keep);
+                context = context.select(&keep);
             }
         }
         step += 1;
@@ -363,11 +370,7 @@ fn run(
     let radius = env.config().success_radius;
     for (i, r) in records.iter_mut().enumerate() {
         r.success = env.stopped(i) && env.observations()[i].distance < radius;
-        // Episodes cut at the step limit are bootstrapped with the critic's value of
-        // their last state (as the released code does); stopped ones are not.
-        if feedback == Feedback::Sample && !env.stopped(i) {
-            r.bootstrap = last_value[i];
-        }
+        r.bootstrap = bootstrap[i];
     }
     Rollout {
         trajectory: Trajectory {
@@ -379,26 +382,5 @@ fn run(
             episodes: records,
         },
         graph,
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn sampling_follows_the_probabilities_and_skips_padding() {
-        let probs = [0.2f32, 0.0, 0.8, 0.5];
-        let mut state = 7;
-        let mut counts = [0usize; 3];
-        for _ in 0..100_000 {
-            counts[sample_row(&probs, 3, &mut state)] += 1;
-        }
-        assert_eq!(counts[1], 0, "zero mass is never drawn");
-        let share = counts[2] as f64 / 100_000.0;
-        assert!((share - 0.8).abs() < 0.01, "share {share}");
-        // u above a sum that rounding left short of 1 falls on the last entry with mass.
-        assert_eq!(sample_row(&[0.0, 0.0], 2, &mut state), 1);
-        assert_eq!(sample_row(&[0.5, 0.0], 2, &mut 0), 0);
     }
 }

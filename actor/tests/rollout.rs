@@ -125,6 +125,7 @@ fn padding_does_not_change_an_instructions_encoding() {
             .allclose(&b.words.get(0).narrow(0, 0, n), 1e-5, 1e-6, false)
     );
     assert!(sa.h_tilde.get(0).allclose(&sb.h_tilde.get(0), 1e-5, 1e-6, false));
+    assert!(sa.cell.get(0).allclose(&sb.cell.get(0), 1e-5, 1e-6, false));
 }
 
 fn inputs(t: &Tiny) -> Vec<EpisodeInput> {
@@ -171,10 +172,10 @@ fn il_rollout(
     (loss, out)
 }
 
-/// Large batches are encoded in length-sorted groups: each instruction's encoding must
-/// equal its encoding alone.
+/// A batch is encoded as packed sequences: each instruction's encoding and decoder start
+/// must equal its encoding alone.
 #[test]
-fn grouped_encoding_of_a_large_batch_equals_encoding_each_alone() {
+fn packed_encoding_of_a_batch_equals_encoding_each_alone() {
     let t = tiny();
     let vs = nn::VarStore::new(Device::Cpu);
     let follower = Follower::new(&vs.root(), small_config(&t.vocab, 0.0));
@@ -185,7 +186,6 @@ fn grouped_encoding_of_a_large_batch_equals_encoding_each_alone() {
         .map(|e| e.instruction.as_str())
         .take(20)
         .collect();
-    assert!(texts.len() > 16, "the batch must be large enough to be grouped");
     let (tokens, lengths) = encode_instructions(&t.vocab, texts.iter().copied(), Device::Cpu);
     let (batch_context, batch_state) = follower.encode(&tokens, &lengths, None);
     for (i, text) in texts.iter().enumerate() {
@@ -208,6 +208,13 @@ fn grouped_encoding_of_a_large_batch_equals_encoding_each_alone() {
                 .allclose(&state.h_tilde.get(0), 1e-5, 1e-6, false),
             "state of {i}"
         );
+        assert!(
+            batch_state
+                .cell
+                .get(i)
+                .allclose(&state.cell.get(0), 1e-5, 1e-6, false),
+            "cell of {i}"
+        );
         let padding = Vec::<bool>::try_from(batch_context.padding.get(i)).unwrap();
         assert_eq!(padding.iter().filter(|p| !**p).count() as i64, n);
     }
@@ -223,7 +230,7 @@ fn one_il_update_lowers_the_loss_on_a_fixed_batch() {
     let (before, _) = il_rollout(&t, &follower, &featurizer, false, 0);
     optimizer.zero_grad();
     before.backward();
-    optimizer.clip_grad_norm(40.0);
+    model::follower::clip_gradients(&mut optimizer, 40.0);
     optimizer.step();
     let (after, _) = il_rollout(&t, &follower, &featurizer, false, 0);
     let (b, a) = (before.double_value(&[]), after.double_value(&[]));
@@ -241,7 +248,7 @@ fn il_on_a_tiny_world_reaches_full_success_on_its_training_episodes() {
         let (loss, _) = il_rollout(&t, &follower, &featurizer, true, i);
         optimizer.zero_grad();
         loss.backward();
-        optimizer.clip_grad_norm(40.0);
+        model::follower::clip_gradients(&mut optimizer, 40.0);
         optimizer.step();
     }
     let mut env = BatchEnv::new(&t.world, EnvConfig::default());
@@ -375,4 +382,83 @@ fn the_host_and_device_feature_paths_give_the_same_rollout() {
             assert!(x.equal(y), "{feedback:?}: teacher log-probs bit-exact");
         }
     }
+}
+
+/// An episode cut at the step limit is bootstrapped with the critic of one more decoder
+/// step on the observation after its last action (the released code's `last_h_`), not
+/// with the value of the state its last action was taken from; a stopped one with 0.
+#[test]
+fn a_cut_episode_bootstraps_from_the_state_after_its_last_action() {
+    let t = tiny();
+    let vs = nn::VarStore::new(Device::Cpu);
+    let follower = Follower::new(&vs.root(), small_config(&t.vocab, 0.0));
+    let featurizer = Featurizer::new(&t.store, &t.world, 16, Device::Cpu).unwrap();
+    let config = EnvConfig {
+        max_steps: 2,
+        ..Default::default()
+    };
+    let policy = Policy {
+        follower: &follower,
+        featurizer: &featurizer,
+        vocab: &t.vocab,
+    };
+    let episodes = inputs(&t);
+    let mut env = BatchEnv::new(&t.world, config);
+    let out = rollout(
+        policy,
+        &mut env,
+        &episodes,
+        spec(Feedback::Sample, false, 5),
+        &mut RolloutTimings::default(),
+    );
+    // The same two steps by hand, every episode in the batch throughout, then one more.
+    let mut by_hand = BatchEnv::new(&t.world, config);
+    by_hand.reset(episodes.iter().map(|e| e.start)).unwrap();
+    let tokens: Vec<&[i64]> = episodes.iter().map(|e| e.tokens.as_slice()).collect();
+    let (tokens, lengths) = model::batch::pad_tokens(&tokens, Device::Cpu);
+    let (context, mut state) = follower.encode(&tokens, &lengths, None);
+    let all: Vec<usize> = (0..episodes.len()).collect();
+    for step in 0..2 {
+        let (input, _) = featurizer.step_input(&by_hand, &all);
+        state = follower.step(&context, &state, &input, None).0;
+        let actions: Vec<sim::env::Action> = out
+            .trajectory
+            .episodes
+            .iter()
+            .enumerate()
+            .map(|(i, e)| match e.actions.get(step) {
+                Some(&a) => sim::env::Action::from_index(
+                    a as usize,
+                    by_hand.observations()[i].candidate_count as usize,
+                )
+                .unwrap_or(sim::env::Action::Stop),
+                None => sim::env::Action::Stop,
+            })
+            .collect();
+        by_hand.step(&actions).unwrap();
+    }
+    let before = Vec::<f32>::try_from(follower.value(&state.output, None)).unwrap();
+    let (input, _) = featurizer.step_input(&by_hand, &all);
+    let after_step = follower.step(&context, &state, &input, None).0;
+    let after = Vec::<f32>::try_from(follower.value(&after_step.output, None)).unwrap();
+    let mut cut = 0;
+    for (i, e) in out.trajectory.episodes.iter().enumerate() {
+        if env.stopped(i) {
+            assert_eq!(e.bootstrap, 0.0, "episode {i} stopped");
+        } else {
+            cut += 1;
+            assert_eq!(e.actions.len(), 2);
+            assert!(
+                (e.bootstrap - after[i]).abs() < 1e-5,
+                "episode {i}: {} vs {}",
+                e.bootstrap,
+                after[i]
+            );
+            assert!(
+                (e.bootstrap - before[i]).abs() > 1e-6,
+                "episode {i}: the value before the last action"
+            );
+        }
+    }
+    assert!(cut > 0, "some episode must reach the step limit");
 }

@@ -54,6 +54,8 @@ pub struct RunSettings {
     pub results: Option<PathBuf>,
     pub device: Device,
     pub batch: usize,
+    /// Step limit per episode; default: the checkpoint's training run's (35 if it has none).
+    pub max_steps: Option<u16>,
 }
 
 /// Evaluates every split; returns (split, summary, result file) in order.
@@ -78,6 +80,14 @@ pub fn run(settings: &RunSettings) -> Result<Vec<(String, Summary, PathBuf)>> {
     scans.dedup();
     let world = World::load_scans(&settings.data_dir, &scans)?;
     let orientation = agent.manifest.follower.orientation as usize;
+    let max_steps = settings
+        .max_steps
+        .or_else(|| {
+            let saved = agent.manifest.training.get("max_steps")?.as_u64()?;
+            u16::try_from(saved).ok()
+        })
+        .unwrap_or(sim::env::EnvConfig::default().max_steps);
+    anyhow::ensure!(max_steps >= 1, "--max-steps must be at least 1");
     let featurizer = Featurizer::new(&store, &world, orientation, settings.device)?;
     let mut out = Vec::new();
     for name in &settings.splits {
@@ -87,7 +97,11 @@ pub fn run(settings: &RunSettings) -> Result<Vec<(String, Summary, PathBuf)>> {
             featurizer: &featurizer,
             vocab: agent.vocab(),
         };
-        let (results, report) = actor::eval::evaluate(policy, &world, &split, settings.batch)?;
+        let env_config = sim::env::EnvConfig {
+            max_steps,
+            ..Default::default()
+        };
+        let (results, report) = actor::eval::evaluate(policy, &world, &split, settings.batch, env_config)?;
         let file = match &settings.results {
             Some(p) if settings.splits.len() == 1 && p.extension().is_some_and(|e| e == "json") => p.clone(),
             Some(dir) => dir.join(format!("results_{name}.json")),

@@ -27,17 +27,44 @@ fn font_available() -> bool {
 
 /// Draws the success-rate curves of `records` into `path`.
 pub fn plot(path: &Path, records: &[EvalRecord]) -> Result<(), String> {
+    let splits: Vec<&String> = records
+        .first()
+        .map(|r| r.splits.keys().collect())
+        .unwrap_or_default();
+    let series: Vec<(String, Vec<(f64, f64)>)> = splits
+        .into_iter()
+        .map(|split| {
+            let points = records
+                .iter()
+                .filter_map(|r| r.splits.get(split).map(|m| (r.iter as f64, 100.0 * m.sr)))
+                .collect();
+            (split.clone(), points)
+        })
+        .collect();
+    plot_series(path, "success rate", "SR (%)", &series)
+}
+
+/// Draws named curves of (iteration, value in 0..100) into `path`.
+pub fn plot_series(
+    path: &Path,
+    caption: &str,
+    y_desc: &str,
+    series: &[(String, Vec<(f64, f64)>)],
+) -> Result<(), String> {
     let text = font_available();
     let root = BitMapBackend::new(path, (800, 500)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| e.to_string())?;
-    let max_iter = records.iter().map(|r| r.iter).max().unwrap_or(1).max(1) as f64;
+    let max_iter = series
+        .iter()
+        .flat_map(|(_, points)| points.iter().map(|p| p.0))
+        .fold(1.0, f64::max);
     let mut builder = ChartBuilder::on(&root);
     builder
         .margin(20)
         .x_label_area_size(if text { 40 } else { 5 })
         .y_label_area_size(if text { 50 } else { 5 });
     if text {
-        builder.caption("success rate", ("sans-serif", 22));
+        builder.caption(caption, ("sans-serif", 22));
     }
     let mut chart = builder
         .build_cartesian_2d(0f64..max_iter, 0f64..100f64)
@@ -46,7 +73,7 @@ pub fn plot(path: &Path, records: &[EvalRecord]) -> Result<(), String> {
         chart
             .configure_mesh()
             .x_desc("iteration")
-            .y_desc("SR (%)")
+            .y_desc(y_desc)
             .draw()
             .map_err(|e| e.to_string())?;
     } else {
@@ -57,21 +84,13 @@ pub fn plot(path: &Path, records: &[EvalRecord]) -> Result<(), String> {
             .draw()
             .map_err(|e| e.to_string())?;
     }
-    let splits: Vec<&String> = records
-        .first()
-        .map(|r| r.splits.keys().collect())
-        .unwrap_or_default();
-    for (i, split) in splits.into_iter().enumerate() {
+    for (i, (split, points)) in series.iter().enumerate() {
         let color = Palette99::pick(i).to_rgba();
-        let points: Vec<(f64, f64)> = records
-            .iter()
-            .filter_map(|r| r.splits.get(split).map(|m| (r.iter as f64, 100.0 * m.sr)))
-            .collect();
-        let series = chart
-            .draw_series(LineSeries::new(points, color.stroke_width(2)))
+        let drawn = chart
+            .draw_series(LineSeries::new(points.iter().copied(), color.stroke_width(2)))
             .map_err(|e| e.to_string())?;
         if text {
-            series
+            drawn
                 .label(split.clone())
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
         }

@@ -266,7 +266,7 @@ impl<'a> Trainer<'a> {
         let clock = Instant::now();
         optimizer.zero_grad();
         loss.backward();
-        optimizer.clip_grad_norm(GRAD_CLIP);
+        model::follower::clip_gradients(optimizer, GRAD_CLIP);
         optimizer.step();
         *backward_seconds += clock.elapsed().as_secs_f64();
         Ok(IterationReport {
@@ -333,8 +333,14 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
 
     // The run's settings: from the flags, or from the checkpoint being continued.
     let record: RunRecord = match &resumed {
-        Some(m) => serde_json::from_value(m.training.clone())
-            .context("--resume: the checkpoint lacks its run settings")?,
+        Some(m) => {
+            let record: RunRecord = serde_json::from_value(m.training.clone())
+                .context("--resume: the checkpoint lacks its run settings")?;
+            record
+                .check_resume(&settings.explicit)
+                .with_context(|| format!("continuing {}", out.display()))?;
+            record
+        }
         None => {
             let data_dir = match &settings.data_dir {
                 Some(d) => d.clone(),
@@ -386,6 +392,7 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
                 seed: settings.seed,
                 min_count: settings.min_count,
                 max_steps: settings.max_steps,
+                reward: settings.reward,
             }
         }
     };
@@ -439,10 +446,7 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
         tracing::info!("resuming {} at iteration {start_iter}", out.display());
     }
     let featurizer = Featurizer::new(&store, &world, ORIENTATION, settings.device)?;
-    let env_config = EnvConfig {
-        max_steps: record.max_steps,
-        ..Default::default()
-    };
+    let env_config = record.env_config();
     let mut trainer = Trainer::new(
         &world,
         featurizer,
@@ -547,7 +551,7 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
                 splits: BTreeMap::new(),
             };
             for split in &evals {
-                let (_, r) = actor::eval::evaluate(trainer.policy(), &world, split, 64)?;
+                let (_, r) = actor::eval::evaluate(trainer.policy(), &world, split, 64, env_config)?;
                 let s = r.summary;
                 evaluation.splits.insert(split.name.clone(), s);
                 bar.suspend(|| tracing::info!(iter, split = %split.name, sr = s.sr, spl = s.spl, ne = s.ne, "evaluation"));

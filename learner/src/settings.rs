@@ -14,6 +14,26 @@ pub enum Mode {
     Ilrl,
 }
 
+/// The reward of RL rollouts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Reward {
+    /// ±3 at stop, the decrease in distance per move (the paper).
+    #[default]
+    Paper,
+    /// ±2 at stop, ±1 per move (the released code).
+    Released,
+}
+
+impl Reward {
+    pub fn kind(self) -> sim::env::RewardKind {
+        match self {
+            Reward::Paper => sim::env::RewardKind::Paper,
+            Reward::Released => sim::env::RewardKind::Quantised,
+        }
+    }
+}
+
 /// Every training option, each optional: from flags, from `--config FILE`, or both.
 #[derive(Debug, Clone, Default, Serialize, Deserialize, clap::Args)]
 #[serde(deny_unknown_fields)]
@@ -74,9 +94,12 @@ pub struct Options {
     /// Minimum count of a training word to enter the vocabulary [default: 5].
     #[arg(long)]
     pub min_count: Option<usize>,
-    /// Maximum actions per episode [default: 35].
+    /// Maximum actions per episode, in training and evaluation [default: 35].
     #[arg(long)]
     pub max_steps: Option<u16>,
+    /// RL reward: paper (±3, distance decrease) or released (±2, ±1) [default: paper].
+    #[arg(long, value_enum)]
+    pub reward: Option<Reward>,
 }
 
 impl Options {
@@ -108,10 +131,12 @@ impl Options {
             threads: self.threads.or(base.threads),
             min_count: self.min_count.or(base.min_count),
             max_steps: self.max_steps.or(base.max_steps),
+            reward: self.reward.or(base.reward),
         }
     }
 
     pub fn resolve(self) -> Result<Settings> {
+        let explicit = self.clone();
         let device =
             model::parse_device(self.device.as_deref().unwrap_or("cpu")).map_err(anyhow::Error::msg)?;
         let settings = Settings {
@@ -134,7 +159,12 @@ impl Options {
             threads: self.threads.unwrap_or(2),
             min_count: self.min_count.unwrap_or(5),
             max_steps: self.max_steps.unwrap_or(35),
+            reward: self.reward.unwrap_or_default(),
+            explicit,
         };
+        if settings.max_steps == 0 {
+            bail!("--max-steps must be at least 1");
+        }
         if settings.batch == 0 || settings.iters == 0 || settings.eval_every == 0 {
             bail!("--batch, --iters and --eval-every must be at least 1");
         }
@@ -173,6 +203,9 @@ pub struct Settings {
     pub threads: i32,
     pub min_count: usize,
     pub max_steps: u16,
+    pub reward: Reward,
+    /// The options as given, before defaults: what `--resume` checks against the run.
+    pub explicit: Options,
 }
 
 /// What a checkpoint records of the run, so `--resume` continues the same one.
@@ -191,4 +224,148 @@ pub struct RunRecord {
     pub seed: u64,
     pub min_count: usize,
     pub max_steps: u16,
+    #[serde(default)]
+    pub reward: Reward,
+}
+
+impl RunRecord {
+    /// Every flag given with `--resume` must agree with the run being continued: the
+    /// first that does not is named.
+    pub fn check_resume(&self, given: &Options) -> Result<()> {
+        fn differs<T: PartialEq + std::fmt::Debug>(flag: &str, given: &Option<T>, saved: &T) -> Result<()> {
+            match given {
+                Some(g) if g != saved => {
+                    bail!(
+                        "--resume: {flag} {g:?} contradicts the saved run's {saved:?} (drop the flag, or start a new run with --force)"
+                    )
+                }
+                _ => Ok(()),
+            }
+        }
+        let same_path = |given: &Option<PathBuf>, saved: &Path| -> Option<PathBuf> {
+            given.as_ref().map(|g| {
+                let canon = |p: &Path| p.canonicalize().unwrap_or_else(|_| p.to_owned());
+                if canon(g) == canon(saved) {
+                    saved.to_owned()
+                } else {
+                    g.clone()
+                }
+            })
+        };
+        differs(
+            "--data-dir",
+            &same_path(&given.data_dir, &self.data_dir),
+            &self.data_dir,
+        )?;
+        differs(
+            "--features",
+            &same_path(&given.features, &self.features),
+            &self.features,
+        )?;
+        differs("--train-split", &given.train_split, &self.train_split)?;
+        differs("--mode", &given.mode, &self.mode)?;
+        differs("--batch", &given.batch, &self.batch)?;
+        differs("--lambda", &given.lambda, &self.lambda)?;
+        differs("--lr", &given.lr, &self.lr)?;
+        differs("--eval-every", &given.eval_every, &self.eval_every)?;
+        differs("--eval-splits", &given.eval_splits, &self.eval_splits)?;
+        differs(
+            "--select-split",
+            &given.select_split.clone().map(Some),
+            &self.select_split,
+        )?;
+        differs("--seed", &given.seed, &self.seed)?;
+        differs("--min-count", &given.min_count, &self.min_count)?;
+        differs("--max-steps", &given.max_steps, &self.max_steps)?;
+        differs("--reward", &given.reward, &self.reward)?;
+        Ok(())
+    }
+
+    /// The environment of the run's rollouts and evaluations.
+    pub fn env_config(&self) -> sim::env::EnvConfig {
+        sim::env::EnvConfig {
+            max_steps: self.max_steps,
+            reward: self.reward.kind(),
+            ..Default::default()
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn resume_refuses_a_contradicting_flag_by_name() {
+        let record = RunRecord {
+            data_dir: PathBuf::from("world"),
+            features: PathBuf::from("world/features/default.r2rf"),
+            train_split: "train".into(),
+            mode: Mode::Ilrl,
+            batch: 64,
+            lambda: 0.2,
+            lr: 1e-4,
+            eval_every: 200,
+            eval_splits: vec!["val_seen".into()],
+            select_split: Some("val_seen".into()),
+            seed: 0,
+            min_count: 5,
+            max_steps: 35,
+            reward: Reward::Paper,
+        };
+        assert!(record.check_resume(&Options::default()).is_ok());
+        let same = Options {
+            lr: Some(1e-4),
+            batch: Some(64),
+            ..Default::default()
+        };
+        assert!(record.check_resume(&same).is_ok());
+        for (options, flag) in [
+            (
+                Options {
+                    lr: Some(1e-3),
+                    ..Default::default()
+                },
+                "--lr",
+            ),
+            (
+                Options {
+                    batch: Some(32),
+                    ..Default::default()
+                },
+                "--batch",
+            ),
+            (
+                Options {
+                    lambda: Some(0.5),
+                    ..Default::default()
+                },
+                "--lambda",
+            ),
+            (
+                Options {
+                    mode: Some(Mode::Il),
+                    ..Default::default()
+                },
+                "--mode",
+            ),
+            (
+                Options {
+                    data_dir: Some("other".into()),
+                    ..Default::default()
+                },
+                "--data-dir",
+            ),
+            (
+                Options {
+                    reward: Some(Reward::Released),
+                    ..Default::default()
+                },
+                "--reward",
+            ),
+        ] {
+            let e = record.check_resume(&options).unwrap_err().to_string();
+            assert!(e.contains(flag), "{e}");
+        }
+    }
 }

@@ -15,6 +15,23 @@ use sim::{BatchEnv, ViewIndex, World};
 use tch::{Device, Kind, Tensor};
 
 use crate::follower::{StepInput, VisualDropout};
+use crate::speaker::{RouteInput, RouteWalk};
+
+/// A route the speaker cannot describe.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RouteError {
+    #[error("no routes, or a route without viewpoints")]
+    Empty,
+    #[error(
+        "route {route} in scan {scan}: {to} is not reachable in one step from {from} (the path must be a walk)"
+    )]
+    NotAWalk {
+        route: usize,
+        scan: String,
+        from: String,
+        to: String,
+    },
+}
 use crate::vocab::{PAD, Vocab};
 
 /// Target index for episodes that no longer act.
@@ -62,6 +79,41 @@ pub struct Featurizer {
     /// Seeded feature dropout: (generator state, keep probability), while a training
     /// rollout runs.
     dropout: std::cell::Cell<Option<(u64, f64)>>,
+    /// The environment of the rollout running now, when it is a dropped-out one.
+    environment: std::cell::RefCell<Option<EnvDropMask>>,
+}
+
+/// Environmental dropout (paper §3.3.2): one mask over the visual feature dimensions,
+/// each value 0 with probability p and 1/(1 − p) otherwise, shared by every view, every
+/// viewpoint, every step and every episode of a draw, so that the whole batch sees one
+/// new environment. The orientation dimensions are never masked. It is rebuilt bit for
+/// bit from (seed, p, D) in any process.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EnvDropMask {
+    pub seed: u64,
+    pub p: f64,
+    values: Vec<f32>,
+}
+
+impl EnvDropMask {
+    /// The mask of draw `seed` at rate `p` over `dim` visual dimensions.
+    pub fn new(seed: u64, p: f64, dim: usize) -> EnvDropMask {
+        assert!(
+            (0.0..1.0).contains(&p),
+            "environmental dropout rate {p} outside [0, 1)"
+        );
+        let mut state = seed;
+        EnvDropMask {
+            seed,
+            p,
+            values: dropout_mask(&mut state, 1.0 - p, dim),
+        }
+    }
+
+    /// The `D` multipliers.
+    pub fn values(&self) -> &[f32] {
+        &self.values
+    }
 }
 
 /// SplitMix64: a fast generator for dropout masks; its whole state is one u64, so a
@@ -72,6 +124,25 @@ pub fn splitmix(state: &mut u64) -> u64 {
     z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
     z ^ (z >> 31)
+}
+
+/// A uniform draw in [0, 1) with 53 bits.
+fn uniform(state: &mut u64) -> f64 {
+    (splitmix(state) >> 11) as f64 / (1u64 << 53) as f64
+}
+
+/// Inverse-CDF sample (seeded on the host) from one row of probabilities over `count` real entries.
+pub fn sample_row(probs: &[f32], count: usize, state: &mut u64) -> usize {
+    let u = uniform(state);
+    let mut total = 0.0f64;
+    for (k, &p) in probs[..count].iter().enumerate() {
+        total += f64::from(p);
+        if u < total {
+            return k;
+        }
+    }
+    // Rounding left u above the sum: take the last entry with mass.
+    probs[..count].iter().rposition(|&p| p > 0.0).unwrap_or(count - 1)
 }
 
 /// Values per independently seeded chunk of a mask: the masks do not depend on how many
@@ -308,6 +379,7 @@ impl Featurizer {
             zero_row: count as i64,
             device,
             dropout: std::cell::Cell::new(None),
+            environment: std::cell::RefCell::new(None),
         })
     }
 
@@ -315,6 +387,19 @@ impl Featurizer {
     /// none with `None`.
     pub fn set_dropout(&self, seed: Option<u64>, p: f64) {
         self.dropout.set(seed.filter(|_| p > 0.0).map(|s| (s, 1.0 - p)));
+    }
+
+    /// Applies `mask` to every visual feature from now on, or none with `None`.
+    pub fn set_environment(&self, mask: Option<EnvDropMask>) {
+        if let Some(m) = &mask {
+            assert_eq!(m.values.len(), self.dim, "environment mask of the wrong size");
+        }
+        *self.environment.borrow_mut() = mask;
+    }
+
+    /// Visual feature size D.
+    pub fn dim(&self) -> usize {
+        self.dim
     }
 
     /// The device the features (and so the policy's inputs) live on.
@@ -336,10 +421,44 @@ impl Featurizer {
         self
     }
 
-    /// Rows `index` of the device table as f32.
-    fn device_rows(table: &Tensor, index: &[i64], device: Device) -> Tensor {
-        let index = Tensor::from_slice(index).to_device(device);
-        table.index_select(0, &index).to_kind(Kind::Float)
+    /// Rows `index` of the visual table as f32, `[index.len(), D]`, with the current
+    /// feature dropout (one draw from its state) and environment mask applied, and whether
+    /// anything was applied (else the model draws its own feature dropout).
+    fn visual_rows(&self, index: &[i64]) -> (Tensor, bool) {
+        let dropout = self.dropout.get();
+        let environment = self.environment.borrow();
+        let n = index.len() as i64;
+        let rows = match &self.visual {
+            Table::Host(host) => {
+                let mut state = dropout;
+                let mut rows = host.gather(index, self.dim, state.as_mut().map(|(s, keep)| (s, *keep)));
+                self.dropout.set(state);
+                if let Some(mask) = environment.as_ref() {
+                    for row in rows.chunks_exact_mut(self.dim) {
+                        for (v, m) in row.iter_mut().zip(mask.values()) {
+                            *v *= m;
+                        }
+                    }
+                }
+                Tensor::from_slice(&rows).view([n, self.dim as i64])
+            }
+            Table::Device(table) => {
+                let index = Tensor::from_slice(index).to_device(self.device);
+                let mut rows = table.index_select(0, &index).to_kind(Kind::Float);
+                if let Some((mut state, keep)) = dropout {
+                    let mask = dropout_mask(&mut state, keep, index.numel() * self.dim);
+                    self.dropout.set(Some((state, keep)));
+                    rows *= Tensor::from_slice(&mask)
+                        .view([n, self.dim as i64])
+                        .to_device(self.device);
+                }
+                if let Some(mask) = environment.as_ref() {
+                    rows *= Tensor::from_slice(mask.values()).to_device(self.device);
+                }
+                rows
+            }
+        };
+        (rows, dropout.is_some() || environment.is_some())
     }
 
     /// The visual features of the panorama and candidate rows, `[B, 36, D]` and
@@ -352,44 +471,94 @@ impl Featurizer {
         k: i64,
     ) -> (Tensor, Tensor, VisualDropout) {
         let d = self.dim as i64;
-        let views = VIEWS as i64;
-        let dropout = self.dropout.get();
-        match &self.visual {
-            Table::Host(host) => {
-                let mut state = dropout;
-                let mut gather =
-                    |index: &[i64]| host.gather(index, self.dim, state.as_mut().map(|(s, keep)| (s, *keep)));
-                let (panorama, candidates) = (gather(panorama_index), gather(candidate_index));
-                self.dropout.set(state);
-                let applied = if dropout.is_some() {
-                    VisualDropout::Applied
-                } else {
-                    VisualDropout::FromNoise
+        let (panorama, applied) = self.visual_rows(panorama_index);
+        let (candidates, _) = self.visual_rows(candidate_index);
+        let how = if applied {
+            VisualDropout::Applied
+        } else {
+            VisualDropout::FromNoise
+        };
+        (
+            panorama.view([b, VIEWS as i64, d]),
+            candidates.view([b, k, d]),
+            how,
+        )
+    }
+
+    /// The speaker's input for `routes`: at each step of each route, the 36 views
+    /// around the agent (orientation relative to the view it faces) and the candidate it
+    /// takes to the next viewpoint of the path, then a last step that takes the all-zero
+    /// stop candidate at the goal (as the released code builds routes). A path whose next
+    /// viewpoint is not a candidate of the current one is refused by name.
+    pub fn route_input(&self, world: &World, routes: &[RouteWalk]) -> Result<RouteInput, RouteError> {
+        let b = routes.len();
+        let lengths: Vec<i64> = routes.iter().map(|r| r.path.len() as i64).collect();
+        let t = lengths.iter().copied().max().unwrap_or(0) as usize;
+        if b == 0 || routes.iter().any(|r| r.path.is_empty()) {
+            return Err(RouteError::Empty);
+        }
+        let o = self.orientation;
+        let mut panorama_index = vec![self.zero_row; b * t * VIEWS];
+        let mut views = vec![0i64; b * t];
+        let mut action_index = vec![self.zero_row; b * t];
+        let mut action_orientation = vec![0.0f32; b * t * o];
+        for (i, r) in routes.iter().enumerate() {
+            let scan = world.scan(r.scan);
+            let mut view = ViewIndex::start(r.heading);
+            for (s, &v) in r.path.iter().enumerate() {
+                let at = i * t + s;
+                let base = world.global(r.scan, v) as i64 * VIEWS as i64;
+                for (k, slot) in panorama_index[at * VIEWS..(at + 1) * VIEWS]
+                    .iter_mut()
+                    .enumerate()
+                {
+                    *slot = base + k as i64;
+                }
+                views[at] = view.index() as i64;
+                let Some(&next) = r.path.get(s + 1) else {
+                    continue; // the stop step
                 };
-                (
-                    Tensor::from_slice(&panorama).view([b, views, d]),
-                    Tensor::from_slice(&candidates).view([b, k, d]),
-                    applied,
-                )
-            }
-            Table::Device(table) => {
-                let panorama = Self::device_rows(table, panorama_index, self.device).view([b, views, d]);
-                let candidates = Self::device_rows(table, candidate_index, self.device).view([b, k, d]);
-                let masks = match dropout {
-                    Some((mut state, keep)) => {
-                        let p = dropout_mask(&mut state, keep, panorama_index.len() * self.dim);
-                        let c = dropout_mask(&mut state, keep, candidate_index.len() * self.dim);
-                        self.dropout.set(Some((state, keep)));
-                        VisualDropout::Masks(
-                            Tensor::from_slice(&p).view([b, views, d]).to_device(self.device),
-                            Tensor::from_slice(&c).view([b, k, d]).to_device(self.device),
-                        )
+                let Some(c) = world.candidates(r.scan, v).iter().find(|c| c.to == next) else {
+                    if scan.is_edge(v, next) {
+                        // A one-sided edge that is no candidate here: a blank action.
+                        continue;
                     }
-                    None => VisualDropout::FromNoise,
+                    return Err(RouteError::NotAWalk {
+                        route: i,
+                        scan: scan.name().to_owned(),
+                        from: scan.viewpoint_id(v).to_owned(),
+                        to: scan.viewpoint_id(next).to_owned(),
+                    });
                 };
-                (panorama, candidates, masks)
+                action_index[at] = base + c.view.index() as i64;
+                orientation_feature(
+                    c.rel_heading(view),
+                    c.elevation,
+                    &mut action_orientation[at * o..(at + 1) * o],
+                );
+                view = c.view;
             }
         }
+        let (bt, tt, d, ot) = (b as i64, t as i64, self.dim as i64, o as i64);
+        let (panorama, applied) = self.visual_rows(&panorama_index);
+        let (actions, _) = self.visual_rows(&action_index);
+        let views = Tensor::from_slice(&views).to_device(self.device);
+        Ok(RouteInput {
+            actions: (
+                actions.view([bt, tt, d]),
+                Tensor::from_slice(&action_orientation)
+                    .view([bt, tt, ot])
+                    .to_device(self.device),
+            ),
+            panorama: (
+                panorama.view([bt, tt, VIEWS as i64, d]),
+                self.orientation_table
+                    .index_select(0, &views)
+                    .view([bt, tt, VIEWS as i64, ot]),
+            ),
+            lengths,
+            dropout_applied: applied,
+        })
     }
 
     /// The step input for the episodes `alive` (indices into the environment's batch) and
@@ -504,5 +673,21 @@ mod tests {
             mask,
             "reproducible from the seed"
         );
+    }
+
+    #[test]
+    fn sampling_follows_the_probabilities_and_skips_padding() {
+        let probs = [0.2f32, 0.0, 0.8, 0.5];
+        let mut state = 7;
+        let mut counts = [0usize; 3];
+        for _ in 0..100_000 {
+            counts[sample_row(&probs, 3, &mut state)] += 1;
+        }
+        assert_eq!(counts[1], 0, "zero mass is never drawn");
+        let share = counts[2] as f64 / 100_000.0;
+        assert!((share - 0.8).abs() < 0.01, "share {share}");
+        // u above a sum that rounding left short of 1 falls on the last entry with mass.
+        assert_eq!(sample_row(&[0.0, 0.0], 2, &mut state), 1);
+        assert_eq!(sample_row(&[0.5, 0.0], 2, &mut 0), 0);
     }
 }

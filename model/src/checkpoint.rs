@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 use tch::{Tensor, nn};
 
 use crate::follower::FollowerConfig;
+use crate::speaker::SpeakerConfig;
 use crate::vocab::Vocab;
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -23,6 +24,21 @@ pub struct Manifest {
     pub mode: String,
     pub lr: f64,
     /// The training settings of the run that wrote it (what `--resume` continues).
+    #[serde(default)]
+    pub training: serde_json::Value,
+}
+
+/// The manifest of a speaker checkpoint (`learner speaker`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct SpeakerManifest {
+    pub format: u32,
+    pub speaker: SpeakerConfig,
+    pub vocab: Vocab,
+    pub dataset_hash: String,
+    pub feature_store: String,
+    pub iteration: u64,
+    pub seed: u64,
+    pub lr: f64,
     #[serde(default)]
     pub training: serde_json::Value,
 }
@@ -54,6 +70,14 @@ pub enum CheckpointError {
         words: usize,
         embedding: i64,
     },
+    #[error(
+        "{path}: the speaker's vocabulary ({speaker} words) is not the follower's ({follower} words): train both on the same split with the same --min-count"
+    )]
+    VocabularyMismatch {
+        path: PathBuf,
+        speaker: usize,
+        follower: usize,
+    },
 }
 
 /// Writes `dir` atomically: everything goes to `dir.tmp`, which then replaces `dir`.
@@ -61,7 +85,7 @@ pub fn save(
     dir: &Path,
     vs: &nn::VarStore,
     optimizer: &[(String, Tensor)],
-    manifest: &Manifest,
+    manifest: &impl Serialize,
 ) -> Result<(), CheckpointError> {
     let io = |path: &Path| {
         let path = path.to_owned();
@@ -119,6 +143,59 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest, CheckpointError> {
         });
     }
     Ok(manifest)
+}
+
+/// Reads a speaker checkpoint's manifest; its vocabulary must fit its embedding.
+pub fn read_speaker_manifest(dir: &Path) -> Result<SpeakerManifest, CheckpointError> {
+    let path = dir.join("manifest.json");
+    let text = std::fs::read_to_string(&path).map_err(|source| CheckpointError::Io {
+        path: path.clone(),
+        source,
+    })?;
+    let mut manifest: SpeakerManifest =
+        serde_json::from_str(&text).map_err(|source| CheckpointError::Manifest {
+            path: path.clone(),
+            source,
+        })?;
+    manifest.vocab = manifest.vocab.reindex();
+    if manifest.vocab.len() as i64 != manifest.speaker.vocab_size {
+        return Err(CheckpointError::Vocabulary {
+            path,
+            words: manifest.vocab.len(),
+            embedding: manifest.speaker.vocab_size,
+        });
+    }
+    Ok(manifest)
+}
+
+/// Loads a speaker's weights; its feature size must be the store's `feature_dim` and, when
+/// `vocab` is given (the follower's), its vocabulary must be that one.
+pub fn load_speaker_weights(
+    dir: &Path,
+    vs: &mut nn::VarStore,
+    manifest: &SpeakerManifest,
+    feature_dim: i64,
+    vocab: Option<&Vocab>,
+) -> Result<(), CheckpointError> {
+    if manifest.speaker.feature_dim != feature_dim {
+        return Err(CheckpointError::FeatureSize {
+            path: dir.join("manifest.json"),
+            expected: manifest.speaker.feature_dim,
+            actual: feature_dim,
+        });
+    }
+    if let Some(v) = vocab
+        && v.words() != manifest.vocab.words()
+    {
+        return Err(CheckpointError::VocabularyMismatch {
+            path: dir.join("manifest.json"),
+            speaker: manifest.vocab.len(),
+            follower: v.len(),
+        });
+    }
+    let path = dir.join("model.safetensors");
+    vs.load(&path)
+        .map_err(|source| CheckpointError::Tensors { path, source })
 }
 
 /// Loads weights into a var store built from the manifest's config; `feature_dim` is the

@@ -9,16 +9,18 @@
 //! h̃_t = tanh(W [ũ_t; h_t])
 //! p_t(a_k) = softmax_k(g_{t,k}ᵀ W_G h̃_t)         masked to real candidates and stop
 //! ```
-//! Attention scores are computed as f·(W h), never (f W)·h. The critic reads h̃_t.
+//! Attention scores are computed as f·(W h), never (f W)·h. The critic reads h_t (the
+//! released code's choice; DESIGN.md once said h̃_t).
 //! Feature dropout applies to the visual dimensions of view and candidate features
 //! only; dropout elsewhere. Training steps take a [`Noise`] (seeded dropout masks);
 //! without one the model runs deterministically (evaluation, serving).
 
 use serde::{Deserialize, Serialize};
-use tch::nn::{self, Module, RNN};
+use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
 use crate::batch::Noise;
+use crate::layers::{BiLstm, LstmCell, drop, linear, padding_mask, scores};
 
 /// Every size of the follower; travels with its checkpoint.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -69,11 +71,35 @@ pub struct Context {
     pub padding: Tensor,
 }
 
-/// The decoder's recurrent state: the instruction-aware h̃ and the LSTM cell.
+/// The decoder's recurrent state: the instruction-aware h̃ and the LSTM cell, and the
+/// LSTM's output h_t of the step that made it, which the critic reads (as the released
+/// code's critic reads what its decoder returns as h_t, not h̃).
 #[derive(Debug)]
 pub struct DecoderState {
     pub h_tilde: Tensor,
     pub cell: Tensor,
+    pub output: Tensor,
+}
+
+impl DecoderState {
+    /// The rows `index` of every part.
+    pub fn select(&self, index: &Tensor) -> DecoderState {
+        DecoderState {
+            h_tilde: self.h_tilde.index_select(0, index),
+            cell: self.cell.index_select(0, index),
+            output: self.output.index_select(0, index),
+        }
+    }
+}
+
+impl Context {
+    /// The rows `index`.
+    pub fn select(&self, index: &Tensor) -> Context {
+        Context {
+            words: self.words.index_select(0, index),
+            padding: self.padding.index_select(0, index),
+        }
+    }
 }
 
 /// What one step sees, as tensors on the model's device.
@@ -99,9 +125,7 @@ pub struct StepInput {
 pub enum VisualDropout {
     /// Draw it from the step's [`Noise`].
     FromNoise,
-    /// Multiply by these masks (0 or 1/(1−p)): `[B, 36, D]` and `[B, K, D]`.
-    Masks(Tensor, Tensor),
-    /// The featurizer has applied it already.
+    /// The featurizer has applied it (or an environment mask, which replaces it).
     Applied,
 }
 
@@ -110,8 +134,7 @@ pub enum VisualDropout {
 pub struct Follower {
     config: FollowerConfig,
     embedding: nn::Embedding,
-    encoder_forward: nn::LSTM,
-    encoder_backward: nn::LSTM,
+    encoder: BiLstm,
     encoder_to_decoder: nn::Linear,
     action_embedding: nn::Linear,
     decoder: LstmCell,
@@ -121,99 +144,6 @@ pub struct Follower {
     candidate_attention: nn::Linear,
     critic_hidden: nn::Linear,
     critic_out: nn::Linear,
-}
-
-/// PyTorch's default initialisation: uniform in ±1/√`fan`.
-fn uniform(fan: i64) -> nn::Init {
-    let bound = 1.0 / (fan as f64).sqrt();
-    nn::Init::Uniform {
-        lo: -bound,
-        up: bound,
-    }
-}
-
-/// A linear layer initialised as PyTorch initialises one (the paper's code relies on it):
-/// weight and bias uniform in ±1/√fan_in. tch's default weight bound is √6 times larger,
-/// which makes the bilinear candidate scores start far too confident.
-fn linear(p: nn::Path, input: i64, output: i64, bias: bool) -> nn::Linear {
-    let init = uniform(input);
-    nn::linear(
-        p,
-        input,
-        output,
-        nn::LinearConfig {
-            ws_init: init,
-            bs_init: Some(init),
-            bias,
-        },
-    )
-}
-
-/// A batch-first LSTM initialised as PyTorch's: every weight and bias uniform in ±1/√hidden.
-fn lstm(p: nn::Path, input: i64, hidden: i64) -> nn::LSTM {
-    let init = uniform(hidden);
-    nn::lstm(
-        p,
-        input,
-        hidden,
-        nn::RNNConfig {
-            batch_first: true,
-            w_ih_init: init,
-            w_hh_init: init,
-            b_ih_init: Some(init),
-            b_hh_init: Some(init),
-            ..Default::default()
-        },
-    )
-}
-
-/// One LSTM cell, stepped with ATen's `lstm_cell` (two matrix products and the gates).
-/// `nn::LSTM::step` runs a whole-sequence RNN kernel for one step, which re-lays out the
-/// weights on every call; this is the same function with the same parameter names
-/// (`weight_ih_l0`, `weight_hh_l0`, `bias_ih_l0`, `bias_hh_l0`), so checkpoints match.
-#[derive(Debug)]
-struct LstmCell {
-    w_ih: Tensor,
-    w_hh: Tensor,
-    b_ih: Tensor,
-    b_hh: Tensor,
-}
-
-impl LstmCell {
-    /// Initialised as PyTorch's: every weight and bias uniform in ±1/√hidden.
-    fn new(p: nn::Path, input: i64, hidden: i64) -> LstmCell {
-        let init = uniform(hidden);
-        LstmCell {
-            w_ih: p.var("weight_ih_l0", &[4 * hidden, input], init),
-            w_hh: p.var("weight_hh_l0", &[4 * hidden, hidden], init),
-            b_ih: p.var("bias_ih_l0", &[4 * hidden], init),
-            b_hh: p.var("bias_hh_l0", &[4 * hidden], init),
-        }
-    }
-
-    /// `(h, c)` after reading `x`.
-    fn step(&self, x: &Tensor, h: &Tensor, c: &Tensor) -> (Tensor, Tensor) {
-        x.lstm_cell(
-            &[h, c],
-            &self.w_ih,
-            &self.w_hh,
-            Some(&self.b_ih),
-            Some(&self.b_hh),
-        )
-    }
-}
-
-/// Dropout with `noise`'s seeded masks in training; the identity without noise.
-fn drop(x: &Tensor, p: f64, noise: Option<&Noise>) -> Tensor {
-    match noise {
-        Some(n) => n.dropout(x, p),
-        None => x.shallow_clone(),
-    }
-}
-
-/// Dot-product attention scores `keys · (W query)`: `[B, N]`.
-fn scores(keys: &Tensor, projected_query: &Tensor) -> Tensor {
-    keys.bmm(&projected_query.unsqueeze(2)).squeeze_dim(2)
 }
 
 impl Follower {
@@ -228,8 +158,12 @@ impl Follower {
                 c.word_embedding,
                 Default::default(),
             ),
-            encoder_forward: lstm(p / "encoder_forward", c.word_embedding, c.encoder_hidden),
-            encoder_backward: lstm(p / "encoder_backward", c.word_embedding, c.encoder_hidden),
+            encoder: BiLstm::new(
+                p / "encoder_forward",
+                p / "encoder_backward",
+                c.word_embedding,
+                c.encoder_hidden,
+            ),
             encoder_to_decoder: linear(p / "encoder_to_decoder", context, c.hidden, true),
             action_embedding: linear(p / "action_embedding", c.orientation, c.action_embedding, true),
             decoder: LstmCell::new(p / "decoder", width + c.action_embedding, c.hidden),
@@ -247,128 +181,47 @@ impl Follower {
         &self.config
     }
 
-    /// Encodes `tokens` (`[B, L]`, right-padded) of lengths `lengths` (`[B]`, ≥ 1). The
-    /// backward direction reads each instruction's own words in reverse, as a packed
-    /// sequence would, so padding never reaches a real position. Large batches are
-    /// encoded in groups of similar length (sorted), each padded only to its own longest
-    /// instruction: the same result for a fraction of the padded work.
+    /// Encodes `tokens` (`[B, L]`, right-padded) of lengths `lengths` (`[B]`, ≥ 1) with
+    /// the Bi-LSTM over packed sequences, as the released code does: each direction reads
+    /// only an instruction's own words, and the final states are those after its last
+    /// word. The decoder starts (released `--subout max`) from h̃₀ = tanh(W · max_j ctx_j)
+    /// over the real positions and c₀ = [backward final cell; forward final cell].
+    ///
+    /// The released code takes the max over the padded context, whose padding is zero;
+    /// here padding is excluded, so an instruction's start does not depend on the length
+    /// of the others in its batch.
     pub fn encode(
         &self,
         tokens: &Tensor,
         lengths: &Tensor,
         noise: Option<&Noise>,
     ) -> (Context, DecoderState) {
-        const GROUP: i64 = 16;
-        let (batch, max_len) = tokens.size2().expect("tokens are [B, L]");
-        if batch <= GROUP {
-            return self.encode_group(tokens, lengths, noise);
-        }
-        let device = tokens.device();
-        let order = lengths.argsort(0, true);
-        let sorted_lengths =
-            Vec::<i64>::try_from(lengths.index_select(0, &order).to_device(tch::Device::Cpu))
-                .expect("lengths");
-        let mut words = Vec::new();
-        let mut paddings = Vec::new();
-        let mut h = Vec::new();
-        let mut c = Vec::new();
-        let mut start = 0;
-        while start < batch {
-            let n = GROUP.min(batch - start);
-            let index = order.narrow(0, start, n);
-            let group_len = sorted_lengths[start as usize];
-            let group_tokens = tokens.index_select(0, &index).narrow(1, 0, group_len);
-            let (context, state) = self.encode_group(&group_tokens, &lengths.index_select(0, &index), noise);
-            let pad = max_len - group_len;
-            words.push(if pad > 0 {
-                context.words.constant_pad_nd([0, 0, 0, pad])
-            } else {
-                context.words
-            });
-            paddings.push(if pad > 0 {
-                Tensor::cat(
-                    &[context.padding, Tensor::ones([n, pad], (Kind::Bool, device))],
-                    1,
-                )
-            } else {
-                context.padding
-            });
-            h.push(state.h_tilde);
-            c.push(state.cell);
-            start += n;
-        }
-        let inverse = order.argsort(0, false);
-        let gather = |parts: Vec<Tensor>| Tensor::cat(&parts, 0).index_select(0, &inverse.to_device(device));
+        let max_len = tokens.size()[1];
+        let lengths = Vec::<i64>::try_from(lengths.to_device(tch::Device::Cpu)).expect("lengths");
+        let embedded = drop(&self.embedding.forward(tokens), self.config.dropout, noise);
+        let (words, cell) = self.encoder.run(&embedded, &lengths);
+        let padding = padding_mask(&lengths, max_len, tokens.device());
+        let (most, _) = words
+            .masked_fill(&padding.unsqueeze(2), f64::NEG_INFINITY)
+            .max_dim(1, false);
+        let h_tilde = self.encoder_to_decoder.forward(&most).tanh();
+        let words = drop(&words, self.config.dropout, noise);
+        let output = h_tilde.shallow_clone();
         (
-            Context {
-                words: gather(words),
-                padding: gather(paddings),
-            },
+            Context { words, padding },
             DecoderState {
-                h_tilde: gather(h),
-                cell: gather(c),
+                h_tilde,
+                cell,
+                output,
             },
         )
     }
 
-    fn encode_group(
-        &self,
-        tokens: &Tensor,
-        lengths: &Tensor,
-        noise: Option<&Noise>,
-    ) -> (Context, DecoderState) {
-        let (batch, max_len) = tokens.size2().expect("tokens are [B, L]");
-        let device = tokens.device();
-        let positions = Tensor::arange(max_len, (Kind::Int64, device))
-            .unsqueeze(0)
-            .expand([batch, max_len], false);
-        let lengths = lengths.unsqueeze(1);
-        let padding = positions.ge_tensor(&lengths);
-        // reversed[b, j] = len_b − 1 − j inside the instruction, j beyond it.
-        let reversed = (&lengths - 1 - &positions).where_self(&padding.logical_not(), &positions);
-        let embedded = drop(&self.embedding.forward(tokens), self.config.dropout, noise);
-        let (forward, _) = self.encoder_forward.seq(&embedded);
-        let index = reversed
-            .unsqueeze(2)
-            .expand([batch, max_len, self.config.word_embedding], false);
-        let (backward_reversed, _) = self.encoder_backward.seq(&embedded.gather(1, &index, false));
-        let index_h = reversed
-            .unsqueeze(2)
-            .expand([batch, max_len, self.config.encoder_hidden], false);
-        let backward = backward_reversed.gather(1, &index_h, false);
-        let words = Tensor::cat(&[&forward, &backward], 2);
-        // Final states: forward at the last word, backward at the first.
-        let last = (&lengths - 1)
-            .unsqueeze(2)
-            .expand([batch, 1, 2 * self.config.encoder_hidden], false);
-        let summary = Tensor::cat(
-            &[
-                words
-                    .gather(1, &last, false)
-                    .squeeze_dim(1)
-                    .narrow(1, 0, self.config.encoder_hidden),
-                backward.select(1, 0),
-            ],
-            1,
-        );
-        let h_tilde = self.encoder_to_decoder.forward(&summary).tanh();
-        let cell = Tensor::zeros([batch, self.config.hidden], (Kind::Float, device));
-        let words = drop(&words, self.config.dropout, noise);
-        (Context { words, padding }, DecoderState { h_tilde, cell })
-    }
-
-    /// Feature dropout on visual features, with `mask` (0 or 1/(1−p) per value) when given.
-    fn drop_visual(
-        &self,
-        visual: &Tensor,
-        how: &VisualDropout,
-        part: usize,
-        noise: Option<&Noise>,
-    ) -> Tensor {
+    /// Feature dropout on visual features, unless the featurizer has applied it.
+    fn drop_visual(&self, visual: &Tensor, how: &VisualDropout, noise: Option<&Noise>) -> Tensor {
         match (noise, how) {
-            (None, _) | (Some(_), VisualDropout::Applied) => visual.shallow_clone(),
-            (Some(_), VisualDropout::Masks(panorama, candidates)) => visual * [panorama, candidates][part],
             (Some(n), VisualDropout::FromNoise) => n.dropout(visual, self.config.feature_dropout),
+            _ => visual.shallow_clone(),
         }
     }
 
@@ -393,7 +246,7 @@ impl Follower {
             d,
             noise,
         );
-        let visual = self.drop_visual(&input.panorama.0, &input.visual_dropout, 0, noise);
+        let visual = self.drop_visual(&input.panorama.0, &input.visual_dropout, noise);
         let orientation = &input.panorama.1;
         let query = self.view_attention.forward(&drop(&state.h_tilde, d, noise));
         let alpha = self
@@ -413,19 +266,106 @@ impl Follower {
             .attention_out
             .forward(&Tensor::cat(&[&attended_words, &h_drop], 1))
             .tanh();
-        let candidate_visual = self.drop_visual(&input.candidates.0, &input.visual_dropout, 1, noise);
+        let candidate_visual = self.drop_visual(&input.candidates.0, &input.visual_dropout, noise);
         let query = self.candidate_attention.forward(&drop(&h_tilde, d, noise));
         let logits = self
             .split_scores(&candidate_visual, &input.candidates.1, &query)
             .masked_fill(&input.candidate_mask.logical_not(), f64::NEG_INFINITY);
-        (DecoderState { h_tilde, cell }, logits)
+        (
+            DecoderState {
+                h_tilde,
+                cell,
+                output: h,
+            },
+            logits,
+        )
     }
 
-    /// The critic's value of a state, `[B]`.
-    pub fn value(&self, h_tilde: &Tensor, noise: Option<&Noise>) -> Tensor {
-        let hidden = self.critic_hidden.forward(h_tilde).relu();
+    /// The critic's value of a state from the decoder LSTM's output h_t, `[B]`.
+    pub fn value(&self, output: &Tensor, noise: Option<&Noise>) -> Tensor {
+        let hidden = self.critic_hidden.forward(output).relu();
         self.critic_out
             .forward(&drop(&hidden, self.config.dropout, noise))
             .squeeze_dim(1)
+    }
+}
+
+/// Which part of the follower a parameter belongs to, by its checkpoint name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Part {
+    /// Embedding, Bi-LSTM and the map to the decoder's start (the released `EncoderLSTM`).
+    Encoder,
+    /// Everything that steps (the released `AttnDecoderLSTM`).
+    Decoder,
+    Critic,
+}
+
+impl Part {
+    pub fn of(name: &str) -> Part {
+        if name.starts_with("critic_") {
+            Part::Critic
+        } else if name.starts_with("embedding") || name.starts_with("encoder_") {
+            Part::Encoder
+        } else {
+            Part::Decoder
+        }
+    }
+}
+
+/// The released code's clipping: the encoder's and the decoder's gradients each clipped
+/// to norm `max` on their own, the critic's left unclipped (the paper's text says
+/// "global"; the code is followed). Returns the two norms before clipping.
+pub fn clip_gradients(optimizer: &mut crate::rmsprop::RmsProp, max: f64) -> (f64, f64) {
+    (
+        optimizer.clip_grad_norm(|n| Part::of(n) == Part::Encoder, max),
+        optimizer.clip_grad_norm(|n| Part::of(n) == Part::Decoder, max),
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The decoder's start, worked by stepping each direction's cell over the words by
+    /// hand: h̃₀ = tanh(W · max_j ctx_j) and c₀ = [backward final cell; forward final
+    /// cell], for an instruction padded in a batch with a longer one.
+    #[test]
+    fn decoder_start_is_max_pooled_context_and_final_cells() {
+        tch::manual_seed(1);
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let mut config = FollowerConfig::paper(12, 8);
+        (config.word_embedding, config.encoder_hidden, config.hidden) = (6, 5, 10);
+        let f = Follower::new(&vs.root(), config);
+        let tokens = Tensor::from_slice2(&[[4i64, 7, 3, 0, 0], [5, 6, 8, 9, 3]]);
+        let lengths = Tensor::from_slice(&[3i64, 5]);
+        let (context, state) = f.encode(&tokens, &lengths, None);
+        let words = f.embedding.forward(&tokens.get(0).narrow(0, 0, 3));
+        let zero = Tensor::zeros([1, 5], (Kind::Float, tch::Device::Cpu));
+        let run = |cell: &LstmCell, order: &[i64]| {
+            let (mut h, mut c) = (zero.shallow_clone(), zero.shallow_clone());
+            let mut outs: Vec<Tensor> = (0..3).map(|_| Tensor::new()).collect();
+            for &t in order {
+                (h, c) = cell.step(&words.get(t).unsqueeze(0), &h, &c);
+                outs[t as usize] = h.shallow_clone();
+            }
+            (Tensor::cat(&outs, 0), c)
+        };
+        let (fw, fw_c) = run(&f.encoder.forward, &[0, 1, 2]);
+        let (bw, bw_c) = run(&f.encoder.backward, &[2, 1, 0]);
+        let ctx = Tensor::cat(&[fw, bw], 1);
+        assert!(
+            context
+                .words
+                .get(0)
+                .narrow(0, 0, 3)
+                .allclose(&ctx, 1e-5, 1e-6, false)
+        );
+        let (most, _) = ctx.max_dim(0, true);
+        let h0 = f.encoder_to_decoder.forward(&most).tanh();
+        assert!(state.h_tilde.get(0).allclose(&h0.get(0), 1e-5, 1e-6, false));
+        let c0 = Tensor::cat(&[bw_c, fw_c], 1);
+        assert!(state.cell.get(0).allclose(&c0.get(0), 1e-5, 1e-6, false));
+        let padding = Vec::<bool>::try_from(context.padding.get(0)).unwrap();
+        assert_eq!(padding, vec![false, false, false, true, true]);
     }
 }

@@ -5,11 +5,15 @@
 //! Depends on `sim` for the world and on libtorch through tch; must not depend on tokio,
 //! gRPC or any process-level state (the device and seeds are arguments).
 
+pub mod adam;
 pub mod batch;
+pub mod bleu;
 pub mod checkpoint;
 pub mod follower;
+mod layers;
 pub mod losses;
 pub mod rmsprop;
+pub mod speaker;
 pub mod vocab;
 
 pub use follower::{Follower, FollowerConfig};

@@ -3,6 +3,32 @@
 
 use tch::{Kind, Tensor};
 
+/// Scales the gradients of the `params` whose `names` `group` selects so that their joint
+/// L2 norm is at most `max`; returns the norm before clipping.
+pub(crate) fn clip_named(names: &[String], params: &[Tensor], group: impl Fn(&str) -> bool, max: f64) -> f64 {
+    let grads: Vec<Tensor> = names
+        .iter()
+        .zip(params)
+        .filter(|(name, _)| group(name))
+        .map(|(_, p)| p.grad())
+        .filter(Tensor::defined)
+        .collect();
+    let total: f64 = grads
+        .iter()
+        .map(|g| g.square().sum(Kind::Double).double_value(&[]))
+        .sum::<f64>()
+        .sqrt();
+    if total > max {
+        let scale = max / (total + 1e-6);
+        tch::no_grad(|| {
+            for mut g in grads {
+                let _ = g.g_mul_scalar_(scale);
+            }
+        });
+    }
+    total
+}
+
 #[derive(Debug)]
 pub struct RmsProp {
     pub lr: f64,
@@ -39,28 +65,11 @@ impl RmsProp {
         }
     }
 
-    /// Scales gradients so their global L2 norm is at most `max`; returns the norm.
-    pub fn clip_grad_norm(&mut self, max: f64) -> f64 {
-        let grads: Vec<Tensor> = self
-            .params
-            .iter()
-            .map(Tensor::grad)
-            .filter(Tensor::defined)
-            .collect();
-        let total: f64 = grads
-            .iter()
-            .map(|g| g.square().sum(Kind::Double).double_value(&[]))
-            .sum::<f64>()
-            .sqrt();
-        if total > max {
-            let scale = max / (total + 1e-6);
-            tch::no_grad(|| {
-                for mut g in grads {
-                    let _ = g.g_mul_scalar_(scale);
-                }
-            });
-        }
-        total
+    /// Scales the gradients of the parameters whose names `group` selects so that their
+    /// joint L2 norm is at most `max` (PyTorch's `clip_grad_norm_` over that group);
+    /// returns the norm before clipping.
+    pub fn clip_grad_norm(&mut self, group: impl Fn(&str) -> bool, max: f64) -> f64 {
+        clip_named(&self.names, &self.params, group, max)
     }
 
     pub fn step(&mut self) {
@@ -99,12 +108,12 @@ impl RmsProp {
         Ok(())
     }
 
-    /// The optimiser state, named after the parameters.
     /// The parameters, in name order.
     pub fn names(&self) -> &[String] {
         &self.names
     }
 
+    /// The optimiser state, named after the parameters.
     pub fn state(&self) -> Vec<(String, Tensor)> {
         self.names
             .iter()
@@ -129,5 +138,31 @@ mod tests {
         opt.step();
         assert!(p.double_value(&[0]).abs() < 1e-6);
         assert!((opt.state()[0].1.double_value(&[0]) - 0.04).abs() < 1e-7);
+    }
+
+    /// Two groups clipped apart, a third left alone: gradients (3, 4) of norm 5 clipped to
+    /// 1 become (0.6, 0.8); (0, 0.5) stays; the unclipped 100 stays.
+    #[test]
+    fn groups_are_clipped_separately() {
+        let mut vars = std::collections::HashMap::new();
+        let names = ["enc.a", "enc.b", "dec.a", "critic.a"];
+        let ps: Vec<Tensor> = names
+            .iter()
+            .map(|n| {
+                let p = Tensor::from_slice(&[0.0f32]).set_requires_grad(true);
+                vars.insert((*n).to_owned(), p.shallow_clone());
+                p
+            })
+            .collect();
+        let mut opt = RmsProp::new(vars, 0.1);
+        let loss = &ps[0] * 3.0 + &ps[1] * 4.0 + &ps[2] * 0.5 + &ps[3] * 100.0;
+        loss.sum(Kind::Float).backward();
+        let norm = opt.clip_grad_norm(|n| n.starts_with("enc."), 1.0);
+        assert!((norm - 5.0).abs() < 1e-9);
+        assert!((opt.clip_grad_norm(|n| n.starts_with("dec."), 1.0) - 0.5).abs() < 1e-9);
+        let g: Vec<f64> = ps.iter().map(|p| p.grad().double_value(&[0])).collect();
+        assert!((g[0] - 0.6).abs() < 1e-6 && (g[1] - 0.8).abs() < 1e-6, "{g:?}");
+        assert_eq!(g[2], 0.5);
+        assert_eq!(g[3], 100.0);
     }
 }

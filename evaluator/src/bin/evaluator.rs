@@ -42,6 +42,9 @@ enum Command {
         batch: usize,
         #[arg(long, default_value_t = 2)]
         threads: i32,
+        /// Step limit per episode [default: the checkpoint's training run's].
+        #[arg(long)]
+        max_steps: Option<u16>,
     },
 }
 
@@ -61,6 +64,7 @@ fn run(cli: Cli) -> Result<()> {
         device,
         batch,
         threads,
+        max_steps,
     } = cli.command;
     tch::set_num_threads(threads);
     let device = model::parse_device(&device).map_err(anyhow::Error::msg)?;
@@ -72,6 +76,7 @@ fn run(cli: Cli) -> Result<()> {
         results,
         device,
         batch,
+        max_steps,
     };
     let scored = evaluator::run(&settings)?;
     if json {

@@ -1,0 +1,66 @@
+//! The speaker at work: instructions written for routes, batched, under an environment
+//! (the features it is shown, possibly dropped out), and their BLEU against a split's
+//! human instructions.
+
+use model::batch::{Featurizer, RouteError};
+use model::bleu::{Bleu, Convention, corpus_bleu};
+use model::speaker::{Decoding, RouteWalk, Speaker, Written};
+use model::vocab::Vocab;
+use sim::World;
+use sim::dataset::Split;
+
+/// Writes one instruction per route, `batch` routes per decode, with whatever feature
+/// noise the featurizer is set to.
+pub fn write_instructions(
+    speaker: &Speaker,
+    featurizer: &Featurizer,
+    world: &World,
+    routes: &[RouteWalk],
+    decoding: Decoding,
+    batch: usize,
+) -> Result<Vec<Written>, RouteError> {
+    let mut out = Vec::with_capacity(routes.len());
+    for (k, chunk) in routes.chunks(batch.max(1)).enumerate() {
+        let input = featurizer.route_input(world, chunk)?;
+        let context = tch::no_grad(|| speaker.encode(&input, None));
+        // Each chunk samples from its own stream, so batching does not change a draw.
+        let decoding = match decoding {
+            Decoding::Sample { temperature, seed } => Decoding::Sample {
+                temperature,
+                seed: crate::derive_seed(seed, k as u64),
+            },
+            other => other,
+        };
+        out.extend(speaker.write(&context, decoding));
+    }
+    Ok(out)
+}
+
+/// The text of written tokens.
+pub fn text(vocab: &Vocab, tokens: &[i64]) -> String {
+    tokens
+        .iter()
+        .map(|&t| vocab.word(t))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+/// Corpus BLEU-4 of one written instruction per route of `split` against all of each
+/// route's human instructions (as the released code scores its speaker).
+pub fn split_bleu(vocab: &Vocab, split: &Split, written: &[Written]) -> Bleu {
+    let candidates: Vec<Vec<String>> = written
+        .iter()
+        .map(|w| w.tokens.iter().map(|&t| vocab.word(t).to_owned()).collect())
+        .collect();
+    let references: Vec<Vec<Vec<String>>> = split
+        .routes
+        .iter()
+        .map(|r| {
+            r.instructions
+                .iter()
+                .map(|i| sim::dataset::words(i).collect())
+                .collect()
+        })
+        .collect();
+    corpus_bleu(&candidates, &references, Convention::Released)
+}

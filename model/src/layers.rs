@@ -1,0 +1,162 @@
+//! Layers shared by the follower and the speaker, initialised as PyTorch initialises them
+//! (the paper's code relies on it): linear layers, an LSTM cell stepped with ATen's
+//! `lstm_cell`, a bidirectional LSTM over packed sequences, seeded dropout and attention
+//! scores.
+
+use tch::nn;
+use tch::{Device, Kind, Tensor};
+
+use crate::batch::Noise;
+
+/// PyTorch's default initialisation: uniform in ±1/√`fan`.
+pub(crate) fn uniform(fan: i64) -> nn::Init {
+    let bound = 1.0 / (fan as f64).sqrt();
+    nn::Init::Uniform {
+        lo: -bound,
+        up: bound,
+    }
+}
+
+/// A linear layer initialised as PyTorch initialises one: weight and bias uniform in
+/// ±1/√fan_in. tch's default weight bound is √6 times larger, which makes bilinear
+/// scores start far too confident.
+pub(crate) fn linear(p: nn::Path, input: i64, output: i64, bias: bool) -> nn::Linear {
+    let init = uniform(input);
+    nn::linear(
+        p,
+        input,
+        output,
+        nn::LinearConfig {
+            ws_init: init,
+            bs_init: Some(init),
+            bias,
+        },
+    )
+}
+
+/// One LSTM cell, stepped with ATen's `lstm_cell` (two matrix products and the gates).
+/// `nn::LSTM::step` runs a whole-sequence RNN kernel for one step, which re-lays out the
+/// weights on every call. The parameter names are PyTorch's (`weight_ih_l0`,
+/// `weight_hh_l0`, `bias_ih_l0`, `bias_hh_l0`).
+#[derive(Debug)]
+pub(crate) struct LstmCell {
+    pub(crate) w_ih: Tensor,
+    pub(crate) w_hh: Tensor,
+    pub(crate) b_ih: Tensor,
+    pub(crate) b_hh: Tensor,
+}
+
+impl LstmCell {
+    /// Initialised as PyTorch's: every weight and bias uniform in ±1/√hidden.
+    pub(crate) fn new(p: nn::Path, input: i64, hidden: i64) -> LstmCell {
+        let init = uniform(hidden);
+        LstmCell {
+            w_ih: p.var("weight_ih_l0", &[4 * hidden, input], init),
+            w_hh: p.var("weight_hh_l0", &[4 * hidden, hidden], init),
+            b_ih: p.var("bias_ih_l0", &[4 * hidden], init),
+            b_hh: p.var("bias_hh_l0", &[4 * hidden], init),
+        }
+    }
+
+    /// `(h, c)` after reading `x`.
+    pub(crate) fn step(&self, x: &Tensor, h: &Tensor, c: &Tensor) -> (Tensor, Tensor) {
+        x.lstm_cell(
+            &[h, c],
+            &self.w_ih,
+            &self.w_hh,
+            Some(&self.b_ih),
+            Some(&self.b_hh),
+        )
+    }
+
+    fn params(&self) -> [&Tensor; 4] {
+        [&self.w_ih, &self.w_hh, &self.b_ih, &self.b_hh]
+    }
+
+    /// The outputs `[B, L, H]` of the cell run over `x` (`[B, L, I]`) from zero states, in
+    /// one sequence kernel call (padding at the end is read too; callers ignore it).
+    pub(crate) fn sequence(&self, x: &Tensor) -> Tensor {
+        let hidden = self.w_hh.size()[1];
+        let zeros = Tensor::zeros([1, x.size()[0], hidden], (Kind::Float, x.device()));
+        let (out, _, _) = x.lstm(&[&zeros, &zeros], &self.params(), true, 1, 0.0, true, false, true);
+        out
+    }
+}
+
+/// A bidirectional LSTM run over packed sequences: each direction reads only a
+/// sequence's own steps, and the final states are those after its last one.
+#[derive(Debug)]
+pub(crate) struct BiLstm {
+    pub(crate) forward: LstmCell,
+    pub(crate) backward: LstmCell,
+    hidden: i64,
+}
+
+impl BiLstm {
+    /// The two directions under their own paths (as checkpoints name them).
+    pub(crate) fn new(forward: nn::Path, backward: nn::Path, input: i64, hidden: i64) -> BiLstm {
+        BiLstm {
+            forward: LstmCell::new(forward, input, hidden),
+            backward: LstmCell::new(backward, input, hidden),
+            hidden,
+        }
+    }
+
+    /// Runs over `x` (`[B, L, I]`, right-padded) of `lengths` (each ≥ 1): the outputs
+    /// `[B, L, 2H]` as [forward; backward], zero at padding, and the final cells `[B, 2H]`
+    /// as [backward; forward] (the released code's order).
+    pub(crate) fn run(&self, x: &Tensor, lengths: &[i64]) -> (Tensor, Tensor) {
+        let (batch, max_len, _) = x.size3().expect("[B, L, I]");
+        let device = x.device();
+        // Packing wants the batch sorted by decreasing length (stable, so ties keep order).
+        let mut order: Vec<i64> = (0..batch).collect();
+        order.sort_by_key(|&b| std::cmp::Reverse(lengths[b as usize]));
+        let sorted: Vec<i64> = order.iter().map(|&b| lengths[b as usize]).collect();
+        let order = Tensor::from_slice(&order).to_device(device);
+        let inverse = order.argsort(0, false);
+        let (data, batch_sizes) = x
+            .index_select(0, &order)
+            .internal_pack_padded_sequence(&Tensor::from_slice(&sorted), true);
+        let zeros = Tensor::zeros([2, batch, self.hidden], (Kind::Float, device));
+        let [a, b, c, d] = self.forward.params();
+        let [e, f, g, h] = self.backward.params();
+        let (packed, _, cells) = Tensor::lstm_data(
+            &data,
+            &batch_sizes,
+            &[&zeros, &zeros],
+            &[a, b, c, d, e, f, g, h],
+            true,
+            1,
+            0.0,
+            true,
+            true,
+        );
+        let (padded, _) = Tensor::internal_pad_packed_sequence(&packed, &batch_sizes, true, 0.0, max_len);
+        let cells = cells.index_select(1, &inverse);
+        (
+            padded.index_select(0, &inverse),
+            Tensor::cat(&[cells.select(0, 1), cells.select(0, 0)], 1),
+        )
+    }
+}
+
+/// `[B, L]`, true at positions at or past each length.
+pub(crate) fn padding_mask(lengths: &[i64], max_len: i64, device: Device) -> Tensor {
+    let lengths = Tensor::from_slice(lengths).to_device(device).unsqueeze(1);
+    Tensor::arange(max_len, (Kind::Int64, device))
+        .unsqueeze(0)
+        .ge_tensor(&lengths)
+}
+
+/// Dropout with `noise`'s seeded masks in training; the identity without noise.
+pub(crate) fn drop(x: &Tensor, p: f64, noise: Option<&Noise>) -> Tensor {
+    match noise {
+        Some(n) => n.dropout(x, p),
+        None => x.shallow_clone(),
+    }
+}
+
+/// Dot-product attention scores `keys · (W query)`: `[B, N]`.
+pub(crate) fn scores(keys: &Tensor, projected_query: &Tensor) -> Tensor {
+    keys.bmm(&projected_query.unsqueeze(2)).squeeze_dim(2)
+}
