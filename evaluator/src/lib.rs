@@ -2,7 +2,10 @@
 //! R2R-format splits, scores them with `sim`'s scorer and writes official result files
 //! that `r2r score` reproduces exactly.
 //!
-//! Depends on `sim` and `model`; serving (`Navigate`) and beam search come later.
+//! `evaluator speak` loads a speaker checkpoint and writes instructions for a split's
+//! paths (R2R-format files), scored with BLEU-4 against the human ones.
+//!
+//! Depends on `sim`, `model` and `actor`; serving (`Navigate`) and beam search come later.
 
 use std::path::{Path, PathBuf};
 
@@ -60,16 +63,7 @@ pub struct RunSettings {
 
 /// Evaluates every split; returns (split, summary, result file) in order.
 pub fn run(settings: &RunSettings) -> Result<Vec<(String, Summary, PathBuf)>> {
-    let store_path = match &settings.features {
-        Some(f) => f.clone(),
-        None => default_store_path(&settings.data_dir).with_context(|| {
-            format!(
-                "{}: no feature store in features/ and no --features",
-                settings.data_dir.display()
-            )
-        })?,
-    };
-    let store = FeatureStore::open(&store_path)?;
+    let store = FeatureStore::open(&store_path(settings.features.as_deref(), &settings.data_dir)?)?;
     let agent = load_agent(&settings.checkpoint, store.dim(), settings.device)
         .with_context(|| format!("loading checkpoint {}", settings.checkpoint.display()))?;
     let mut scans = Vec::new();
@@ -112,6 +106,115 @@ pub fn run(settings: &RunSettings) -> Result<Vec<(String, Summary, PathBuf)>> {
         }
         sim::metrics::write_results(&file, &results)?;
         out.push((name.clone(), report.summary, file));
+    }
+    Ok(out)
+}
+
+/// What `evaluator speak` does, as a value.
+#[derive(Debug, Clone)]
+pub struct SpeakSettings {
+    pub checkpoint: PathBuf,
+    pub data_dir: PathBuf,
+    pub features: Option<PathBuf>,
+    pub splits: Vec<String>,
+    pub decoding: model::speaker::Decoding,
+    /// Environmental dropout of the features the speaker is shown: (seed, p).
+    pub envdrop: Option<(u64, f64)>,
+    /// R2R-format file (one split) or folder (several); default: the checkpoint folder.
+    pub out: Option<PathBuf>,
+    pub device: Device,
+    pub batch: usize,
+}
+
+/// What the speaker wrote for one split.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Spoken {
+    pub bleu: f64,
+    pub paths: usize,
+    #[serde(skip)]
+    pub file: PathBuf,
+}
+
+/// The feature store a run reads: the one named, else the dataset folder's own.
+fn store_path(features: Option<&Path>, data_dir: &Path) -> Result<PathBuf> {
+    match features {
+        Some(f) => Ok(f.to_owned()),
+        None => default_store_path(data_dir).with_context(|| {
+            format!(
+                "{}: no feature store in features/ and no --features",
+                data_dir.display()
+            )
+        }),
+    }
+}
+
+/// Writes one instruction per path of every split with the speaker of
+/// `settings.checkpoint`, into R2R-format files, and scores them with BLEU-4 against the
+/// split's human instructions.
+pub fn speak(settings: &SpeakSettings) -> Result<Vec<(String, Spoken)>> {
+    let store = FeatureStore::open(&store_path(settings.features.as_deref(), &settings.data_dir)?)?;
+    let loaded =
+        model::checkpoint::load_speaker(&settings.checkpoint, store.dim() as i64, settings.device, None)
+            .with_context(|| format!("loading speaker checkpoint {}", settings.checkpoint.display()))?;
+    let mut scans = Vec::new();
+    for s in &settings.splits {
+        scans.extend(Split::scans_in(&sim::world::split_path(&settings.data_dir, s))?);
+    }
+    scans.sort();
+    scans.dedup();
+    let world = World::load_scans(&settings.data_dir, &scans)?;
+    let featurizer = Featurizer::new(
+        &store,
+        &world,
+        loaded.manifest.speaker.orientation as usize,
+        settings.device,
+    )?;
+    if let Some((seed, p)) = settings.envdrop {
+        anyhow::ensure!((0.0..1.0).contains(&p), "--envdrop-p {p}: must be in [0, 1)");
+        featurizer.set_environment(Some(model::batch::EnvDropMask::new(seed, p, store.dim())));
+    }
+    let vocab = &loaded.manifest.vocab;
+    let mut out = Vec::new();
+    for name in &settings.splits {
+        let split = Split::load(&settings.data_dir, name, &world)?;
+        let routes: Vec<model::speaker::RouteWalk> = split.routes.iter().map(Into::into).collect();
+        let written = actor::speak::write_instructions(
+            &loaded.speaker,
+            &featurizer,
+            &world,
+            &routes,
+            settings.decoding,
+            settings.batch,
+        )?;
+        let bleu = actor::speak::split_bleu(vocab, &split, &written);
+        let source = sim::world::split_path(&settings.data_dir, name);
+        let mut items = sim::dataset::read_r2r(&source)?;
+        anyhow::ensure!(
+            items.len() == written.len(),
+            "{}: paths changed while speaking",
+            source.display()
+        );
+        for (item, w) in items.iter_mut().zip(&written) {
+            item.instructions = vec![actor::speak::text(vocab, &w.tokens)];
+        }
+        let file = match &settings.out {
+            Some(p) if settings.splits.len() == 1 && p.extension().is_some_and(|e| e == "json") => p.clone(),
+            Some(dir) => dir.join(format!("R2R_{name}_speaker.json")),
+            None => settings.checkpoint.join(format!("R2R_{name}_speaker.json")),
+        };
+        if let Some(parent) = file.parent() {
+            std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+        }
+        std::fs::write(&file, serde_json::to_string_pretty(&items)?)
+            .with_context(|| format!("writing {}", file.display()))?;
+        out.push((
+            name.clone(),
+            Spoken {
+                bleu: bleu.bleu,
+                paths: written.len(),
+                file,
+            },
+        ));
     }
     Ok(out)
 }

@@ -11,6 +11,7 @@
 pub mod bench;
 pub mod curve;
 pub mod settings;
+pub mod speaker;
 
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -56,7 +57,7 @@ pub fn iteration_seed(run_seed: u64, iter: u64) -> u64 {
     derive_seed(run_seed, iter)
 }
 
-fn dataset_hash(train_file: &Path, store: &FeatureStore) -> Result<String> {
+pub(crate) fn dataset_hash(train_file: &Path, store: &FeatureStore) -> Result<String> {
     let bytes = std::fs::read(train_file).with_context(|| format!("reading {}", train_file.display()))?;
     let mut h = xxhash_rust::xxh3::Xxh3::new();
     h.update(&bytes);
@@ -278,6 +279,35 @@ impl<'a> Trainer<'a> {
     }
 }
 
+/// The training progress bar, at `done` of `iters`.
+pub(crate) fn progress_bar(iters: u64, done: u64) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(iters);
+    bar.set_position(done);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:30} {pos}/{len} [{elapsed_precise}<{eta_precise}] {msg}",
+        )
+        .expect("valid template"),
+    );
+    bar
+}
+
+/// Makes `out` ready for a run: kept as it is to resume one, emptied of an old run only
+/// with `force`.
+pub(crate) fn prepare_run_dir(out: &Path, resume: bool, force: bool) -> Result<()> {
+    let existing = out.join("metrics.jsonl").exists() || out.join("last").exists();
+    if !resume {
+        if existing && !force {
+            bail!(
+                "{}: a run is already there (use --resume to continue it or --force to overwrite it)",
+                out.display()
+            );
+        }
+        remove_run(out)?;
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))
+}
+
 fn remove_run(out: &Path) -> Result<()> {
     for stale in ["metrics.jsonl", "curve.png", "last", "best"] {
         let p = out.join(stale);
@@ -290,7 +320,8 @@ fn remove_run(out: &Path) -> Result<()> {
     Ok(())
 }
 
-fn read_metrics(path: &Path) -> Result<Vec<EvalRecord>> {
+/// The lines of a `metrics.jsonl`, each naming its line when it does not parse.
+pub(crate) fn read_metrics<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Vec<T>> {
     let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     text.lines()
         .enumerate()
@@ -299,6 +330,63 @@ fn read_metrics(path: &Path) -> Result<Vec<EvalRecord>> {
             serde_json::from_str(l).with_context(|| format!("{}:{}: bad metrics line", path.display(), i + 1))
         })
         .collect()
+}
+
+/// A run's data: the dataset folder (default: the built-in synthetic world, generated
+/// into `out/world`), its feature store, the evaluation splits (default: val_seen and
+/// val_unseen where present) and the selection split (default: val_unseen, else the
+/// first).
+pub fn resolve_data(
+    out: &Path,
+    data_dir: Option<&Path>,
+    features: Option<&Path>,
+    eval_splits: &[String],
+    select_split: Option<&str>,
+) -> Result<(
+    std::path::PathBuf,
+    std::path::PathBuf,
+    Vec<String>,
+    Option<String>,
+)> {
+    let data_dir = match data_dir {
+        Some(d) => d.to_owned(),
+        None => {
+            let d = out.join("world");
+            if !d.join("R2R_train.json").is_file() {
+                tracing::info!("generating the default synthetic world into {}", d.display());
+                sim::synth::write_world(&sim::synth::SynthConfig::default(), &d)?;
+            }
+            d
+        }
+    };
+    let features = match features {
+        Some(f) => f.to_owned(),
+        None => default_store_path(&data_dir).with_context(|| {
+            format!(
+                "{}: no feature store in features/ (make one with `r2r features geometry`) and no --features",
+                data_dir.display()
+            )
+        })?,
+    };
+    let eval_splits: Vec<String> = if eval_splits.is_empty() {
+        ["val_seen", "val_unseen"]
+            .iter()
+            .filter(|s| sim::world::split_path(&data_dir, s).is_file())
+            .map(|s| (*s).to_owned())
+            .collect()
+    } else {
+        eval_splits.to_vec()
+    };
+    let select_split = select_split
+        .map(str::to_owned)
+        .or_else(|| eval_splits.iter().find(|s| *s == "val_unseen").cloned())
+        .or_else(|| eval_splits.first().cloned());
+    if let Some(s) = &select_split
+        && !eval_splits.contains(s)
+    {
+        bail!("--select-split {s} is not among the evaluation splits {eval_splits:?}");
+    }
+    Ok((data_dir, features, eval_splits, select_split))
 }
 
 /// Installs SIGINT/SIGTERM handlers that raise the returned flag.
@@ -314,22 +402,14 @@ pub fn stop_flag() -> Result<Arc<AtomicBool>> {
 pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord>> {
     tch::set_num_threads(settings.threads);
     let out = &settings.out;
-    let existing = out.join("metrics.jsonl").exists() || out.join("last").exists();
+    prepare_run_dir(out, settings.resume, settings.force)?;
     let resumed: Option<Manifest> = if settings.resume {
         let manifest = checkpoint::read_manifest(&out.join("last"))
             .with_context(|| format!("--resume: no run to continue in {}", out.display()))?;
         Some(manifest)
     } else {
-        if existing && !settings.force {
-            bail!(
-                "{}: a run is already there (use --resume to continue it or --force to overwrite it)",
-                out.display()
-            );
-        }
-        remove_run(out)?;
         None
     };
-    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
 
     // The run's settings: from the flags, or from the checkpoint being continued.
     let record: RunRecord = match &resumed {
@@ -342,42 +422,13 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
             record
         }
         None => {
-            let data_dir = match &settings.data_dir {
-                Some(d) => d.clone(),
-                None => {
-                    let d = out.join("world");
-                    if !d.join("R2R_train.json").is_file() {
-                        tracing::info!("generating the default synthetic world into {}", d.display());
-                        sim::synth::write_world(&sim::synth::SynthConfig::default(), &d)?;
-                    }
-                    d
-                }
-            };
-            let features = match &settings.features {
-                Some(f) => f.clone(),
-                None => default_store_path(&data_dir).with_context(|| {
-                    format!("{}: no feature store in features/ (make one with `r2r features geometry`) and no --features", data_dir.display())
-                })?,
-            };
-            let eval_splits: Vec<String> = if settings.eval_splits.is_empty() {
-                ["val_seen", "val_unseen"]
-                    .iter()
-                    .filter(|s| sim::world::split_path(&data_dir, s).is_file())
-                    .map(|s| (*s).to_owned())
-                    .collect()
-            } else {
-                settings.eval_splits.clone()
-            };
-            let select_split = settings
-                .select_split
-                .clone()
-                .or_else(|| eval_splits.iter().find(|s| *s == "val_unseen").cloned())
-                .or_else(|| eval_splits.first().cloned());
-            if let Some(s) = &select_split
-                && !eval_splits.contains(s)
-            {
-                bail!("--select-split {s} is not among the evaluation splits {eval_splits:?}");
-            }
+            let (data_dir, features, eval_splits, select_split) = resolve_data(
+                out,
+                settings.data_dir.as_deref(),
+                settings.features.as_deref(),
+                &settings.eval_splits,
+                settings.select_split.as_deref(),
+            )?;
             RunRecord {
                 data_dir,
                 features,
@@ -439,7 +490,7 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
             .load_state(&checkpoint::load_optimizer(&last)?)
             .map_err(|reason| anyhow::anyhow!("{}: {reason}", last.display()))?;
         start_iter = m.iteration + 1;
-        metrics = read_metrics(&out.join("metrics.jsonl"))?
+        metrics = read_metrics::<EvalRecord>(&out.join("metrics.jsonl"))?
             .into_iter()
             .filter(|r| r.iter <= m.iteration)
             .collect();
@@ -495,14 +546,7 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
         "training on {}",
         record.data_dir.display()
     );
-    let bar = indicatif::ProgressBar::new(settings.iters);
-    bar.set_position(start_iter - 1);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{bar:30} {pos}/{len} [{elapsed_precise}<{eta_precise}] {msg}",
-        )
-        .expect("valid template"),
-    );
+    let bar = progress_bar(settings.iters, start_iter - 1);
     let interactive = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let mix = Mix {
         mode: record.mode,

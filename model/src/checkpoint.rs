@@ -223,3 +223,30 @@ pub fn load_optimizer(dir: &Path) -> Result<Vec<(String, Tensor)>, CheckpointErr
     let path = dir.join("optimizer.safetensors");
     Tensor::read_safetensors(&path).map_err(|source| CheckpointError::Tensors { path, source })
 }
+
+/// A speaker loaded from its checkpoint for inference (the var store keeps its weights).
+#[derive(Debug)]
+pub struct LoadedSpeaker {
+    pub speaker: crate::speaker::Speaker,
+    pub manifest: SpeakerManifest,
+    pub vs: nn::VarStore,
+}
+
+/// Loads the speaker checkpoint `dir` for a store of `feature_dim`-d features; with
+/// `vocab`, the speaker must share that (the follower's) vocabulary.
+pub fn load_speaker(
+    dir: &Path,
+    feature_dim: i64,
+    device: tch::Device,
+    vocab: Option<&Vocab>,
+) -> Result<LoadedSpeaker, CheckpointError> {
+    let manifest = read_speaker_manifest(dir)?;
+    let mut vs = nn::VarStore::new(device);
+    let speaker = crate::speaker::Speaker::new(&vs.root(), manifest.speaker.clone());
+    load_speaker_weights(dir, &mut vs, &manifest, feature_dim, vocab)?;
+    Ok(LoadedSpeaker {
+        speaker,
+        manifest,
+        vs,
+    })
+}

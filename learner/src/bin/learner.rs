@@ -12,7 +12,7 @@ use learner::bench::Preset;
 #[command(
     name = "learner",
     version,
-    about = "Train the follower (IL, RL or IL+RL) on in-process rollouts"
+    about = "Train the follower (IL, RL, IL+RL, back translation) or the speaker on in-process rollouts"
 )]
 #[command(args_conflicts_with_subcommands = true)]
 struct Cli {
@@ -27,6 +27,8 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Train the speaker (paper §3.3.3) with teacher forcing.
+    Speaker(learner::speaker::SpeakerOptions),
     /// Seconds per training iteration and where they go.
     Bench {
         #[arg(long, value_enum, default_value_t = Preset::Paper)]
@@ -48,6 +50,13 @@ fn main() -> std::process::ExitCode {
 
 fn run(cli: Cli) -> Result<()> {
     sim::cli::init_tracing();
+    if let Some(Command::Speaker(options)) = &cli.command {
+        let stop = learner::stop_flag()?;
+        if let Some(last) = learner::speaker::train(options, &stop)? {
+            eprintln!("{}", serde_json::to_string(&last)?);
+        }
+        return Ok(());
+    }
     if let Some(Command::Bench {
         preset,
         data_dir,

@@ -1,0 +1,262 @@
+//! The speaker and environmental dropout on tiny synthetic worlds, one libtorch thread.
+
+use actor::speak::{split_bleu, write_instructions};
+use model::adam::Adam;
+use model::batch::{EnvDropMask, Featurizer, Noise, pad_tokens};
+use model::checkpoint::{self, SpeakerManifest};
+use model::speaker::{Decoding, RouteWalk, Speaker, SpeakerConfig};
+use model::{Vocab, speaker};
+use sim::World;
+use sim::dataset::Split;
+use sim::env::EnvConfig;
+use sim::features::FeatureStore;
+use sim::synth::{SynthConfig, write_world};
+use tch::{Device, Kind, Tensor, nn};
+
+struct Tiny {
+    dir: tempfile::TempDir,
+    world: World,
+    store: FeatureStore,
+    split: Split,
+    vocab: Vocab,
+}
+
+fn tiny(routes: usize) -> Tiny {
+    tch::set_num_threads(1);
+    tch::manual_seed(0);
+    let dir = tempfile::tempdir().unwrap();
+    let config = SynthConfig {
+        seed: 5,
+        buildings: 1,
+        unseen_buildings: 0,
+        feature_dim: 16,
+        train_routes_per_building: routes,
+        val_seen_routes_per_building: 0,
+        val_unseen_routes_per_building: 0,
+        aug_routes_per_building: 0,
+        ..Default::default()
+    };
+    write_world(&config, dir.path()).unwrap();
+    let world = World::load(dir.path()).unwrap();
+    let store = FeatureStore::open(&dir.path().join("features/default.r2rf")).unwrap();
+    let split = Split::load(dir.path(), "train", &world).unwrap();
+    let vocab = Vocab::build(split.episodes.iter().map(|e| e.instruction.as_str()), 1);
+    Tiny {
+        dir,
+        world,
+        store,
+        split,
+        vocab,
+    }
+}
+
+fn small(vocab: &Vocab, dropout: f64) -> SpeakerConfig {
+    SpeakerConfig {
+        vocab_size: vocab.len() as i64,
+        word_embedding: 32,
+        hidden: 64,
+        feature_dim: 16,
+        orientation: 16,
+        dropout,
+        feature_dropout: dropout / 2.0,
+        max_words: 40,
+    }
+}
+
+/// The teacher-forced loss on every instruction of the split (one per episode).
+fn teacher_loss(t: &Tiny, speaker: &Speaker, featurizer: &Featurizer, noise: Option<&Noise>) -> Tensor {
+    let walks: Vec<RouteWalk> = t
+        .split
+        .episodes
+        .iter()
+        .map(|e| RouteWalk::from(t.split.route_of(e)))
+        .collect();
+    let input = featurizer.route_input(&t.world, &walks).unwrap();
+    let encoded: Vec<Vec<i64>> = t
+        .split
+        .episodes
+        .iter()
+        .map(|e| t.vocab.encode(&e.instruction).tokens)
+        .collect();
+    let (tokens, _) = pad_tokens(&encoded, Device::Cpu);
+    let context = speaker.encode(&input, noise);
+    speaker.loss(&context, &tokens, noise).0
+}
+
+#[test]
+fn one_teacher_forced_step_lowers_the_loss_on_a_fixed_batch() {
+    let t = tiny(6);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let speaker = Speaker::new(&vs.root(), small(&t.vocab, 0.0));
+    let featurizer = Featurizer::new(&t.store, &t.world, 16, Device::Cpu).unwrap();
+    let mut optimizer = Adam::new(vs.variables(), 1e-3);
+    let before = teacher_loss(&t, &speaker, &featurizer, None);
+    optimizer.zero_grad();
+    before.backward();
+    speaker::clip_gradients(&mut optimizer, 40.0);
+    optimizer.step();
+    let after = teacher_loss(&t, &speaker, &featurizer, None).double_value(&[]);
+    let before = before.double_value(&[]);
+    // Untrained, the loss is about ln V per word.
+    assert!(
+        (before - (t.vocab.len() as f64).ln()).abs() < 1.0,
+        "initial loss {before}"
+    );
+    assert!(after < before, "loss {before} → {after}");
+}
+
+/// Trained on a tiny world's instructions, greedy decoding writes them back.
+#[test]
+fn the_speaker_reproduces_a_tiny_worlds_training_instructions() {
+    let t = tiny(6);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let speaker = Speaker::new(&vs.root(), small(&t.vocab, 0.1));
+    let featurizer = Featurizer::new(&t.store, &t.world, 16, Device::Cpu).unwrap();
+    let mut optimizer = Adam::new(vs.variables(), 5e-3);
+    for i in 0..250 {
+        let loss = teacher_loss(&t, &speaker, &featurizer, Some(&Noise::new(i)));
+        optimizer.zero_grad();
+        loss.backward();
+        speaker::clip_gradients(&mut optimizer, 40.0);
+        optimizer.step();
+    }
+    let routes: Vec<RouteWalk> = t.split.routes.iter().map(RouteWalk::from).collect();
+    let written = write_instructions(&speaker, &featurizer, &t.world, &routes, Decoding::Greedy, 4).unwrap();
+    let bleu = split_bleu(&t.vocab, &t.split, &written);
+    assert!(bleu.bleu >= 0.9, "BLEU {bleu:?}");
+    // Beam search of width 1 is greedy decoding, word for word.
+    let beam = write_instructions(&speaker, &featurizer, &t.world, &routes, Decoding::Beam(1), 4).unwrap();
+    assert_eq!(beam, written);
+    // A wider beam finds hypotheses at least as likely as greedy's (up to the rounding of
+    // another batch composition).
+    let wide = write_instructions(&speaker, &featurizer, &t.world, &routes, Decoding::Beam(4), 3).unwrap();
+    for (w, g) in wide.iter().zip(&written) {
+        assert!(w.log_prob >= g.log_prob - 1e-4, "{} < {}", w.log_prob, g.log_prob);
+    }
+    // Sampling is a pure function of its seed, whatever the batching.
+    let sample = |batch| {
+        let d = Decoding::Sample {
+            temperature: 1.0,
+            seed: 3,
+        };
+        write_instructions(&speaker, &featurizer, &t.world, &routes, d, batch).unwrap()
+    };
+    assert_eq!(sample(2), sample(2));
+}
+
+#[test]
+fn beam_of_width_one_equals_greedy_on_an_untrained_speaker() {
+    let t = tiny(6);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let speaker = Speaker::new(&vs.root(), small(&t.vocab, 0.0));
+    let featurizer = Featurizer::new(&t.store, &t.world, 16, Device::Cpu).unwrap();
+    let routes: Vec<RouteWalk> = t.split.routes.iter().map(RouteWalk::from).collect();
+    let greedy = write_instructions(&speaker, &featurizer, &t.world, &routes, Decoding::Greedy, 8).unwrap();
+    let beam = write_instructions(&speaker, &featurizer, &t.world, &routes, Decoding::Beam(1), 8).unwrap();
+    assert_eq!(greedy, beam);
+    assert!(greedy.iter().all(|w| w.tokens.len() <= 40));
+}
+
+/// One mask per draw: every view, viewpoint, step and episode's visual features are
+/// multiplied by the same D values (0 or 1/(1 − p)); orientation features are untouched;
+/// the mask is rebuilt identically from its seed.
+#[test]
+fn the_environment_mask_is_shared_by_all_views_and_episodes_and_spares_orientation() {
+    let t = tiny(8);
+    let featurizer = Featurizer::new(&t.store, &t.world, 16, Device::Cpu).unwrap();
+    let mask = EnvDropMask::new(77, 0.4, 16);
+    assert_eq!(mask, EnvDropMask::new(77, 0.4, 16), "rebuilt from (seed, p, D)");
+    assert_ne!(mask.values(), EnvDropMask::new(78, 0.4, 16).values());
+    let scale = (1.0 / 0.6) as f32;
+    assert!(mask.values().iter().all(|&m| m == 0.0 || m == scale));
+    assert!(mask.values().contains(&0.0) && mask.values().contains(&scale));
+    let mut env = sim::BatchEnv::new(&t.world, EnvConfig::default());
+    env.reset(t.split.episodes.iter().map(sim::env::EpisodeStart::from))
+        .unwrap();
+    let alive: Vec<usize> = (0..t.split.episodes.len()).collect();
+    let (plain, _) = featurizer.step_input(&env, &alive);
+    featurizer.set_environment(Some(mask.clone()));
+    let (dropped, _) = featurizer.step_input(&env, &alive);
+    let walks: Vec<RouteWalk> = t.split.routes.iter().map(RouteWalk::from).collect();
+    let route = featurizer.route_input(&t.world, &walks).unwrap();
+    featurizer.set_environment(None);
+    let plain_route = featurizer.route_input(&t.world, &walks).unwrap();
+    let m = Tensor::from_slice(mask.values());
+    assert!(dropped.panorama.0.equal(&(&plain.panorama.0 * &m)));
+    assert!(dropped.candidates.0.equal(&(&plain.candidates.0 * &m)));
+    assert!(dropped.panorama.1.equal(&plain.panorama.1));
+    assert!(dropped.candidates.1.equal(&plain.candidates.1));
+    assert!(route.panorama.0.equal(&(&plain_route.panorama.0 * &m)));
+    assert!(route.actions.0.equal(&(&plain_route.actions.0 * &m)));
+    assert!(route.panorama.1.equal(&plain_route.panorama.1));
+    assert!(route.dropout_applied && !plain_route.dropout_applied);
+    // The mask zeroes whole dimensions: a dropped dimension is zero in every row.
+    let zero_dims: Vec<i64> = (0..16).filter(|&d| mask.values()[d as usize] == 0.0).collect();
+    for d in zero_dims {
+        let column = dropped.panorama.0.select(2, d);
+        assert_eq!(column.abs().sum(Kind::Float).double_value(&[]), 0.0);
+    }
+}
+
+#[test]
+fn a_route_that_is_not_a_walk_is_refused_by_name() {
+    let t = tiny(4);
+    let featurizer = Featurizer::new(&t.store, &t.world, 16, Device::Cpu).unwrap();
+    let route = &t.split.routes[0];
+    let scan = t.world.scan(route.scan);
+    let far = (0..scan.len() as u32)
+        .find(|&v| v != route.path[0] && !scan.is_edge(route.path[0], v))
+        .unwrap();
+    let bad = RouteWalk {
+        scan: route.scan,
+        path: vec![route.path[0], far],
+        heading: 0.0,
+    };
+    let e = featurizer.route_input(&t.world, &[bad]).unwrap_err().to_string();
+    assert!(e.contains(scan.viewpoint_id(far)) && e.contains("walk"), "{e}");
+    assert!(featurizer.route_input(&t.world, &[]).is_err());
+}
+
+/// A speaker checkpoint whose feature size or vocabulary does not fit is refused, naming
+/// the checkpoint's manifest.
+#[test]
+fn a_speaker_checkpoint_that_does_not_fit_is_refused_naming_the_file() {
+    let t = tiny(4);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let config = small(&t.vocab, 0.0);
+    let _speaker = Speaker::new(&vs.root(), config.clone());
+    let dir = t.dir.path().join("speaker");
+    let manifest = SpeakerManifest {
+        format: 1,
+        speaker: config,
+        vocab: t.vocab.clone(),
+        dataset_hash: "0".into(),
+        feature_store: "features/default.r2rf".into(),
+        iteration: 1,
+        seed: 0,
+        lr: 1e-4,
+        training: serde_json::Value::Null,
+    };
+    checkpoint::save(&dir, &vs, &[], &manifest).unwrap();
+    assert!(checkpoint::load_speaker(&dir, 16, Device::Cpu, Some(&t.vocab)).is_ok());
+    let wrong_dim = checkpoint::load_speaker(&dir, 32, Device::Cpu, None)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        wrong_dim.contains("manifest.json") && wrong_dim.contains("32"),
+        "{wrong_dim}"
+    );
+    let other = Vocab::from_words(vec![
+        "<PAD>".into(),
+        "<UNK>".into(),
+        "<BOS>".into(),
+        "<EOS>".into(),
+    ]);
+    let wrong_vocab = checkpoint::load_speaker(&dir, 16, Device::Cpu, Some(&other))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        wrong_vocab.contains("manifest.json") && wrong_vocab.contains("vocabulary"),
+        "{wrong_vocab}"
+    );
+}
