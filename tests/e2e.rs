@@ -310,3 +310,171 @@ fn config_file_is_read_and_unknown_keys_are_rejected() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("iterz") && err.contains("learner.toml"), "{err}");
 }
+
+fn speaker(world: &str, out: &Path, iters: &str, extra: &[&str]) -> Output {
+    let out_s = s(out);
+    let mut args = vec![
+        "speaker",
+        "--data-dir",
+        world,
+        "--iters",
+        iters,
+        "--eval-every",
+        "2",
+        "--batch",
+        "6",
+        "--threads",
+        "1",
+        "--min-count",
+        "1",
+        "--out",
+        out_s.as_str(),
+    ];
+    args.extend_from_slice(extra);
+    run("learner", &args)
+}
+
+/// `learner speaker` trains, evaluates and resumes bit-exactly; `evaluator speak` writes an
+/// R2R-format file and reports BLEU per split.
+#[test]
+fn speaker_trains_resumes_and_speaks() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = world(dir.path());
+    let (a, b) = (dir.path().join("spk-a"), dir.path().join("spk-b"));
+    ok(speaker(&w, &a, "4", &[]));
+    ok(speaker(&w, &b, "2", &[]));
+    ok(run(
+        "learner",
+        &[
+            "speaker",
+            "--resume",
+            "--iters",
+            "4",
+            "--threads",
+            "1",
+            "--out",
+            &s(&b),
+        ],
+    ));
+    let ma = std::fs::read_to_string(a.join("metrics.jsonl")).unwrap();
+    assert_eq!(ma, std::fs::read_to_string(b.join("metrics.jsonl")).unwrap());
+    assert_eq!(ma.lines().count(), 2);
+    let last: serde_json::Value = serde_json::from_str(ma.lines().last().unwrap()).unwrap();
+    assert_eq!(last["iter"], 4);
+    for split in ["val_seen", "val_unseen"] {
+        for field in ["bleu", "loss", "word_accuracy"] {
+            assert!(last[split][field].is_f64(), "{split}.{field} in {last}");
+        }
+    }
+    for f in [
+        "best/model.safetensors",
+        "best/optimizer.safetensors",
+        "last/manifest.json",
+        "curve.png",
+    ] {
+        assert!(a.join(f).is_file(), "{f}");
+    }
+    let file = dir.path().join("spoken.json");
+    let out = ok(run(
+        "evaluator",
+        &[
+            "speak",
+            "--checkpoint",
+            &s(&a.join("best")),
+            "--data-dir",
+            &w,
+            "--split",
+            "val_seen",
+            "--decoding",
+            "beam",
+            "--beam",
+            "2",
+            "--envdrop-seed",
+            "3",
+            "--out",
+            &s(&file),
+            "--json",
+        ],
+    ));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(report["val_seen"]["paths"], 6, "3 paths in each of 2 buildings");
+    assert!(report["val_seen"]["bleu"].is_f64());
+    let written: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();
+    assert_eq!(written.len(), 6);
+    let original: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(Path::new(&w).join("R2R_val_seen.json")).unwrap())
+            .unwrap();
+    for (x, y) in written.iter().zip(&original) {
+        assert_eq!(x["path"], y["path"]);
+        assert_eq!(x["instructions"].as_array().unwrap().len(), 1);
+    }
+}
+
+/// `learner --mode bt` fine-tunes a follower with a speaker's instructions, resumes
+/// bit-exactly, and refuses a speaker of another vocabulary by its manifest.
+#[test]
+fn back_translation_fine_tunes_and_resumes_bit_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = world(dir.path());
+    let init = dir.path().join("init");
+    ok(learner(&w, &init, "2", &["--mode", "ilrl"]));
+    let spk = dir.path().join("spk");
+    ok(speaker(&w, &spk, "2", &[]));
+    let bt = |out: &Path, iters: &str, extra: &[&str]| {
+        let (i, sp) = (s(&init.join("best")), s(&spk.join("best")));
+        let mut args = vec!["--mode", "bt", "--init", i.as_str(), "--speaker", sp.as_str()];
+        args.extend_from_slice(extra);
+        learner(&w, out, iters, &args)
+    };
+    let (a, b) = (dir.path().join("bt-a"), dir.path().join("bt-b"));
+    ok(bt(&a, "4", &["--envdrop", "tied"]));
+    ok(bt(&b, "2", &["--envdrop", "tied"]));
+    ok(run(
+        "learner",
+        &["--resume", "--iters", "4", "--threads", "1", "--out", &s(&b)],
+    ));
+    let ma = std::fs::read_to_string(a.join("metrics.jsonl")).unwrap();
+    assert_eq!(ma.lines().count(), 2);
+    assert_eq!(ma, std::fs::read_to_string(b.join("metrics.jsonl")).unwrap());
+    // A contradicting flag on resume is named.
+    let out = run(
+        "learner",
+        &["--resume", "--iters", "5", "--envdrop", "untied", "--out", &s(&b)],
+    );
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--envdrop"));
+    // A speaker trained with another vocabulary is refused by its manifest.
+    let other = dir.path().join("spk-other");
+    ok(run(
+        "learner",
+        &[
+            "speaker",
+            "--data-dir",
+            &w,
+            "--iters",
+            "1",
+            "--batch",
+            "6",
+            "--threads",
+            "1",
+            "--min-count",
+            "3",
+            "--out",
+            &s(&other),
+        ],
+    ));
+    let (i, sp) = (s(&init.join("best")), s(&other.join("best")));
+    let out = learner(
+        &w,
+        &dir.path().join("bt-c"),
+        "1",
+        &["--mode", "bt", "--init", &i, "--speaker", &sp],
+    );
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("manifest.json") && err.contains("vocabulary"),
+        "{err}"
+    );
+}

@@ -21,7 +21,9 @@ use sim::env::EnvConfig;
 use sim::{BatchEnv, World};
 
 pub use rollout::{EpisodeInput, Graph, Policy, Rollout, RolloutSpec, RolloutTimings, replay, rollout};
-pub use trajectory::{EpisodeRecord, Feedback, RecordError, RolloutSeeds, Trajectory};
+pub use trajectory::{
+    EnvDropKind, EnvironmentDraw, EpisodeRecord, Feedback, RecordError, RolloutSeeds, Trajectory,
+};
 
 /// A seed derived from a run seed and a counter (an iteration, an epoch, an actor).
 pub fn derive_seed(seed: u64, counter: u64) -> u64 {
@@ -132,13 +134,32 @@ impl<'w> Actor<'w> {
             .into_iter()
             .map(|i| EpisodeInput::new(&split.episodes[i], policy.vocab))
             .collect();
+        self.act_on(policy, &episodes, version, seed, None)
+    }
+
+    /// The indices of the next `n` items of this actor's stream.
+    pub fn next_batch(&mut self, n: usize) -> Vec<usize> {
+        self.stream.next_batch(n)
+    }
+
+    /// One training rollout of `episodes` (a back-translation rollout with
+    /// `environment`), its draws seeded from `seed`.
+    pub fn act_on(
+        &mut self,
+        policy: Policy<'_>,
+        episodes: &[EpisodeInput],
+        version: u64,
+        seed: u64,
+        environment: Option<EnvironmentDraw>,
+    ) -> Rollout {
         let spec = RolloutSpec {
             feedback: self.feedback,
             train: true,
             seeds: RolloutSeeds::derive(seed),
             actor: self.id,
             policy_version: version,
+            environment,
         };
-        rollout(policy, &mut self.env, &episodes, spec, &mut self.timings)
+        rollout(policy, &mut self.env, episodes, spec, &mut self.timings)
     }
 }

@@ -9,7 +9,7 @@
 //! actions (which samples nothing) leaves the dropout draws where they were, and nothing
 //! else running in the process changes them.
 
-use model::batch::{Featurizer, Noise, pad_tokens, sample_row};
+use model::batch::{FeatureNoise, Featurizer, Noise, pad_tokens, sample_row};
 use model::follower::{Context, DecoderState, Follower};
 use model::vocab::Vocab;
 use sim::BatchEnv;
@@ -17,7 +17,7 @@ use sim::dataset::Episode;
 use sim::env::{Action, EpisodeStart};
 use tch::{Device, Kind, Tensor};
 
-use crate::trajectory::{EpisodeRecord, Feedback, RecordError, RolloutSeeds, Trajectory};
+use crate::trajectory::{EnvironmentDraw, EpisodeRecord, Feedback, RecordError, RolloutSeeds, Trajectory};
 
 /// What acts: the follower, the features it reads and its vocabulary.
 #[derive(Debug, Clone, Copy)]
@@ -52,7 +52,7 @@ impl EpisodeInput {
 }
 
 /// How a rollout runs and whose it is.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RolloutSpec {
     pub feedback: Feedback,
     /// Training mode: dropout on.
@@ -60,6 +60,8 @@ pub struct RolloutSpec {
     pub seeds: RolloutSeeds,
     pub actor: u32,
     pub policy_version: u64,
+    /// The environment draw of a back-translation rollout.
+    pub environment: Option<EnvironmentDraw>,
 }
 
 impl RolloutSpec {
@@ -71,6 +73,7 @@ impl RolloutSpec {
             seeds: RolloutSeeds::derive(0),
             actor: 0,
             policy_version: 0,
+            environment: None,
         }
     }
 }
@@ -162,6 +165,7 @@ pub fn replay(
         seeds: trajectory.seeds,
         actor: trajectory.actor,
         policy_version: trajectory.policy_version,
+        environment: trajectory.environment,
     };
     let recorded: Vec<&[u16]> = trajectory.episodes.iter().map(|e| e.actions.as_slice()).collect();
     let out = run(policy, env, &episodes, spec, Some(&recorded), timings);
@@ -230,10 +234,15 @@ fn run(
     timings.env += clock.elapsed().as_secs_f64();
     let noise = spec.train.then(|| Noise::new(spec.seeds.model));
     let noise = noise.as_ref();
-    featurizer.set_dropout(
-        spec.train.then_some(spec.seeds.features),
-        follower.config().feature_dropout,
-    );
+    let feature_dropout = follower.config().feature_dropout;
+    featurizer.set_noise(&match (spec.train, &spec.environment) {
+        (false, _) => FeatureNoise::Clean,
+        (true, Some(draw)) => draw.follower_noise(spec.seeds.features, feature_dropout, featurizer.dim()),
+        (true, None) => FeatureNoise::Elementwise {
+            seed: spec.seeds.features,
+            p: feature_dropout,
+        },
+    });
     let mut sampler = spec.seeds.sampling;
     let clock = std::time::Instant::now();
     let (mut context, mut state) = follower.encode(&tokens, &lengths, noise);
@@ -366,7 +375,7 @@ fn run(
         step += 1;
         timings.forward += clock.elapsed().as_secs_f64();
     }
-    featurizer.set_dropout(None, 0.0);
+    featurizer.set_noise(&FeatureNoise::Clean);
     let radius = env.config().success_radius;
     for (i, r) in records.iter_mut().enumerate() {
         r.success = env.stopped(i) && env.observations()[i].distance < radius;
@@ -379,6 +388,7 @@ fn run(
             feedback,
             train: spec.train,
             seeds: spec.seeds,
+            environment: spec.environment,
             episodes: records,
         },
         graph,

@@ -2,12 +2,16 @@
 //! (the features it is shown, possibly dropped out), and their BLEU against a split's
 //! human instructions.
 
-use model::batch::{Featurizer, RouteError};
+use model::batch::{FeatureNoise, Featurizer, RouteError};
 use model::bleu::{Bleu, Convention, corpus_bleu};
 use model::speaker::{Decoding, RouteWalk, Speaker, Written};
 use model::vocab::Vocab;
 use sim::World;
 use sim::dataset::Split;
+use sim::env::EpisodeStart;
+
+use crate::rollout::EpisodeInput;
+use crate::trajectory::EnvironmentDraw;
 
 /// Writes one instruction per route, `batch` routes per decode, with whatever feature
 /// noise the featurizer is set to.
@@ -34,6 +38,41 @@ pub fn write_instructions(
         out.extend(speaker.write(&context, decoding));
     }
     Ok(out)
+}
+
+/// Back translation (paper §3.3.1): the speaker writes, greedily and in one batch, an
+/// instruction for each augmentation route under the speaker's side of `draw`; the
+/// episodes the follower then trains on, with those instructions.
+pub fn back_translate(
+    speaker: &Speaker,
+    featurizer: &Featurizer,
+    world: &World,
+    routes: &[&sim::dataset::Route],
+    draw: &EnvironmentDraw,
+) -> Result<Vec<EpisodeInput>, RouteError> {
+    let walks: Vec<RouteWalk> = routes.iter().map(|r| RouteWalk::from(*r)).collect();
+    featurizer.set_noise(&draw.speaker_noise(featurizer.dim()));
+    let written = write_instructions(speaker, featurizer, world, &walks, Decoding::Greedy, walks.len());
+    featurizer.set_noise(&FeatureNoise::Clean);
+    Ok(written?
+        .into_iter()
+        .zip(routes)
+        .map(|(w, r)| {
+            let mut tokens = w.tokens;
+            tokens.truncate(model::vocab::MAX_INSTRUCTION_LEN - 1);
+            tokens.push(model::vocab::EOS);
+            EpisodeInput {
+                instr_id: format!("{}_bt", r.path_id),
+                start: EpisodeStart {
+                    scan: r.scan,
+                    start: r.start(),
+                    goal: r.goal(),
+                    heading: r.heading,
+                },
+                tokens,
+            }
+        })
+        .collect())
 }
 
 /// The text of written tokens.

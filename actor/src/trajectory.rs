@@ -4,6 +4,7 @@
 //! every random draw the rollout made, so that a learner in another process holding the
 //! same weights replays it and gets the same log-probabilities.
 
+use model::batch::{EnvDropMask, FeatureNoise};
 use serde::{Deserialize, Serialize};
 use sim::World;
 use sim::env::EpisodeStart;
@@ -37,6 +38,68 @@ impl RolloutSeeds {
             model: h(1),
             features: h(2),
             sampling: h(3),
+        }
+    }
+}
+
+/// The ablation's kinds of perturbed environments for back translation (paper Table 3).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EnvDropKind {
+    /// The speaker writes under mask m and the follower trains under the same m (the
+    /// paper's method).
+    Tied,
+    /// Speaker and follower draw independent masks.
+    Untied,
+    /// Ordinary feature dropout at the same rate, independent per value, for both.
+    Feat,
+    /// No perturbation beyond the follower's usual feature dropout.
+    None,
+}
+
+/// The environment of a back-translation rollout: its kind, seed and rate, from which
+/// every process rebuilds what the speaker and the follower were shown.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct EnvironmentDraw {
+    pub kind: EnvDropKind,
+    pub seed: u64,
+    pub p: f64,
+}
+
+impl EnvironmentDraw {
+    /// The speaker's own draw where it differs from the follower's.
+    fn speaker_seed(&self) -> u64 {
+        crate::derive_seed(self.seed, 0x5eed)
+    }
+
+    /// What the follower is shown in a training rollout whose feature-dropout seed is
+    /// `features_seed` and whose usual rate is `feature_dropout`.
+    pub fn follower_noise(&self, features_seed: u64, feature_dropout: f64, dim: usize) -> FeatureNoise {
+        match self.kind {
+            EnvDropKind::Tied | EnvDropKind::Untied => {
+                FeatureNoise::Mask(EnvDropMask::new(self.seed, self.p, dim))
+            }
+            EnvDropKind::Feat => FeatureNoise::Elementwise {
+                seed: features_seed,
+                p: self.p,
+            },
+            EnvDropKind::None => FeatureNoise::Elementwise {
+                seed: features_seed,
+                p: feature_dropout,
+            },
+        }
+    }
+
+    /// What the speaker is shown when it writes the instructions.
+    pub fn speaker_noise(&self, dim: usize) -> FeatureNoise {
+        match self.kind {
+            EnvDropKind::Tied => FeatureNoise::Mask(EnvDropMask::new(self.seed, self.p, dim)),
+            EnvDropKind::Untied => FeatureNoise::Mask(EnvDropMask::new(self.speaker_seed(), self.p, dim)),
+            EnvDropKind::Feat => FeatureNoise::Elementwise {
+                seed: self.speaker_seed(),
+                p: self.p,
+            },
+            EnvDropKind::None => FeatureNoise::Clean,
         }
     }
 }
@@ -76,6 +139,10 @@ pub struct Trajectory {
     /// Whether the policy ran in training mode (dropout on).
     pub train: bool,
     pub seeds: RolloutSeeds,
+    /// The environment draw of a back-translation rollout (its instructions are the
+    /// speaker's, written under it); none for rollouts on annotated episodes.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub environment: Option<EnvironmentDraw>,
     pub episodes: Vec<EpisodeRecord>,
 }
 
@@ -99,6 +166,8 @@ pub enum RecordError {
     },
     #[error("trajectory episode {instr_id}: no instruction tokens")]
     NoTokens { instr_id: String },
+    #[error("trajectory: environmental dropout rate {p} outside [0, 1)")]
+    BadRate { p: f64 },
 }
 
 impl EpisodeRecord {
@@ -155,6 +224,11 @@ impl EpisodeRecord {
 impl Trajectory {
     /// Checks every episode against `world` and returns their starts.
     pub fn starts_in(&self, world: &World) -> Result<Vec<EpisodeStart>, RecordError> {
+        if let Some(draw) = &self.environment
+            && !(0.0..1.0).contains(&draw.p)
+        {
+            return Err(RecordError::BadRate { p: draw.p });
+        }
         self.episodes
             .iter()
             .map(|e| {

@@ -143,6 +143,7 @@ fn spec(feedback: Feedback, train: bool, seed: u64) -> RolloutSpec {
         seeds: RolloutSeeds::derive(seed),
         actor: 3,
         policy_version: 9,
+        environment: None,
     }
 }
 

@@ -1,11 +1,15 @@
 //! The speaker and environmental dropout on tiny synthetic worlds, one libtorch thread.
 
-use actor::speak::{split_bleu, write_instructions};
+use actor::speak::{back_translate, split_bleu, write_instructions};
+use actor::{
+    EnvDropKind, EnvironmentDraw, Feedback, Graph, Policy, RolloutSeeds, RolloutSpec, RolloutTimings,
+    Trajectory, replay, rollout,
+};
 use model::adam::Adam;
-use model::batch::{EnvDropMask, Featurizer, Noise, pad_tokens};
+use model::batch::{EnvDropMask, FeatureNoise, Featurizer, Noise, pad_tokens};
 use model::checkpoint::{self, SpeakerManifest};
 use model::speaker::{Decoding, RouteWalk, Speaker, SpeakerConfig};
-use model::{Vocab, speaker};
+use model::{Follower, FollowerConfig, Vocab, speaker};
 use sim::World;
 use sim::dataset::Split;
 use sim::env::EnvConfig;
@@ -105,6 +109,21 @@ fn one_teacher_forced_step_lowers_the_loss_on_a_fixed_batch() {
     assert!(after < before, "loss {before} → {after}");
 }
 
+/// The same words, and log-probabilities equal up to the rounding of another batch
+/// composition (a beam's batch shrinks as routes finish; greedy decoding keeps all rows).
+fn same_words(a: &[model::speaker::Written], b: &[model::speaker::Written]) {
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(b) {
+        assert_eq!(x.tokens, y.tokens);
+        assert!(
+            (x.log_prob - y.log_prob).abs() < 1e-5,
+            "{} vs {}",
+            x.log_prob,
+            y.log_prob
+        );
+    }
+}
+
 /// Trained on a tiny world's instructions, greedy decoding writes them back.
 #[test]
 fn the_speaker_reproduces_a_tiny_worlds_training_instructions() {
@@ -126,7 +145,7 @@ fn the_speaker_reproduces_a_tiny_worlds_training_instructions() {
     assert!(bleu.bleu >= 0.9, "BLEU {bleu:?}");
     // Beam search of width 1 is greedy decoding, word for word.
     let beam = write_instructions(&speaker, &featurizer, &t.world, &routes, Decoding::Beam(1), 4).unwrap();
-    assert_eq!(beam, written);
+    same_words(&beam, &written);
     // A wider beam finds hypotheses at least as likely as greedy's (up to the rounding of
     // another batch composition).
     let wide = write_instructions(&speaker, &featurizer, &t.world, &routes, Decoding::Beam(4), 3).unwrap();
@@ -153,7 +172,7 @@ fn beam_of_width_one_equals_greedy_on_an_untrained_speaker() {
     let routes: Vec<RouteWalk> = t.split.routes.iter().map(RouteWalk::from).collect();
     let greedy = write_instructions(&speaker, &featurizer, &t.world, &routes, Decoding::Greedy, 8).unwrap();
     let beam = write_instructions(&speaker, &featurizer, &t.world, &routes, Decoding::Beam(1), 8).unwrap();
-    assert_eq!(greedy, beam);
+    same_words(&greedy, &beam);
     assert!(greedy.iter().all(|w| w.tokens.len() <= 40));
 }
 
@@ -175,11 +194,11 @@ fn the_environment_mask_is_shared_by_all_views_and_episodes_and_spares_orientati
         .unwrap();
     let alive: Vec<usize> = (0..t.split.episodes.len()).collect();
     let (plain, _) = featurizer.step_input(&env, &alive);
-    featurizer.set_environment(Some(mask.clone()));
+    featurizer.set_noise(&FeatureNoise::Mask(mask.clone()));
     let (dropped, _) = featurizer.step_input(&env, &alive);
     let walks: Vec<RouteWalk> = t.split.routes.iter().map(RouteWalk::from).collect();
     let route = featurizer.route_input(&t.world, &walks).unwrap();
-    featurizer.set_environment(None);
+    featurizer.set_noise(&FeatureNoise::Clean);
     let plain_route = featurizer.route_input(&t.world, &walks).unwrap();
     let m = Tensor::from_slice(mask.values());
     assert!(dropped.panorama.0.equal(&(&plain.panorama.0 * &m)));
@@ -259,4 +278,146 @@ fn a_speaker_checkpoint_that_does_not_fit_is_refused_naming_the_file() {
         wrong_vocab.contains("manifest.json") && wrong_vocab.contains("vocabulary"),
         "{wrong_vocab}"
     );
+}
+
+fn small_follower(vocab: &Vocab) -> FollowerConfig {
+    FollowerConfig {
+        vocab_size: vocab.len() as i64,
+        word_embedding: 32,
+        encoder_hidden: 32,
+        hidden: 64,
+        action_embedding: 16,
+        feature_dim: 16,
+        orientation: 16,
+        dropout: 0.3,
+        feature_dropout: 0.2,
+    }
+}
+
+/// The multiplier of each visual dimension in `dropped` against `plain` (the same
+/// rows), where it is one value for the whole tensor; None where values disagree.
+fn shared_mask(dropped: &Tensor, plain: &Tensor) -> Option<Vec<f32>> {
+    let d = plain.size().last().copied().unwrap();
+    let dropped = Vec::<f32>::try_from(dropped.reshape([-1])).unwrap();
+    let plain = Vec::<f32>::try_from(plain.reshape([-1])).unwrap();
+    let mut mask: Vec<Option<f32>> = vec![None; d as usize];
+    for (i, (x, y)) in dropped.iter().zip(&plain).enumerate() {
+        if *y == 0.0 {
+            continue;
+        }
+        let m = x / y;
+        let slot = &mut mask[i % d as usize];
+        match slot {
+            None => *slot = Some(m),
+            Some(v) if (*v - m).abs() > 1e-5 => return None,
+            _ => {}
+        }
+    }
+    mask.into_iter().collect()
+}
+
+/// With `tied` the speaker's features and the follower's carry the same mask, with
+/// `untied` different ones, with `feat` no shared mask at all: tested on the features
+/// each is shown.
+#[test]
+fn tied_draws_show_speaker_and_follower_one_mask_and_untied_two() {
+    let t = tiny(8);
+    let featurizer = Featurizer::new(&t.store, &t.world, 16, Device::Cpu).unwrap();
+    let walks: Vec<RouteWalk> = t.split.routes.iter().map(RouteWalk::from).collect();
+    let mut env = sim::BatchEnv::new(&t.world, EnvConfig::default());
+    env.reset(t.split.episodes.iter().map(sim::env::EpisodeStart::from))
+        .unwrap();
+    let alive: Vec<usize> = (0..t.split.episodes.len()).collect();
+    let plain_route = featurizer.route_input(&t.world, &walks).unwrap();
+    let (plain_step, _) = featurizer.step_input(&env, &alive);
+    let shown = |draw: &EnvironmentDraw| {
+        featurizer.set_noise(&draw.speaker_noise(16));
+        let route = featurizer.route_input(&t.world, &walks).unwrap();
+        featurizer.set_noise(&draw.follower_noise(123, 0.2, 16));
+        let (step, _) = featurizer.step_input(&env, &alive);
+        featurizer.set_noise(&FeatureNoise::Clean);
+        (
+            shared_mask(&route.panorama.0, &plain_route.panorama.0),
+            shared_mask(&step.panorama.0, &plain_step.panorama.0),
+        )
+    };
+    let draw = |kind| EnvironmentDraw {
+        kind,
+        seed: 31,
+        p: 0.4,
+    };
+    let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-5);
+    let (speaker, follower) = shown(&draw(EnvDropKind::Tied));
+    let (speaker, follower) = (speaker.unwrap(), follower.unwrap());
+    assert!(close(&speaker, &follower), "tied: one mask");
+    assert!(close(&speaker, EnvDropMask::new(31, 0.4, 16).values()));
+    let (speaker, follower) = shown(&draw(EnvDropKind::Untied));
+    assert!(!close(&speaker.unwrap(), &follower.unwrap()), "untied: two masks");
+    let (speaker, follower) = shown(&draw(EnvDropKind::Feat));
+    assert!(
+        speaker.is_none() && follower.is_none(),
+        "feat: values dropped one by one"
+    );
+}
+
+/// A back-translation rollout's record (instructions written by the speaker, its
+/// environment draw) replays in a fresh process's model with the same log-probabilities,
+/// bit for bit, for every kind of draw.
+#[test]
+fn a_back_translation_record_replays_bit_exactly() {
+    let t = tiny(6);
+    let speaker_vs = nn::VarStore::new(Device::Cpu);
+    let speaker = Speaker::new(&speaker_vs.root(), small(&t.vocab, 0.0));
+    let vs = nn::VarStore::new(Device::Cpu);
+    let follower = Follower::new(&vs.root(), small_follower(&t.vocab));
+    let featurizer = Featurizer::new(&t.store, &t.world, 16, Device::Cpu).unwrap();
+    let policy = Policy {
+        follower: &follower,
+        featurizer: &featurizer,
+        vocab: &t.vocab,
+    };
+    let routes: Vec<&sim::dataset::Route> = t.split.routes.iter().collect();
+    for kind in [
+        EnvDropKind::Tied,
+        EnvDropKind::Untied,
+        EnvDropKind::Feat,
+        EnvDropKind::None,
+    ] {
+        let draw = EnvironmentDraw {
+            kind,
+            seed: 9,
+            p: 0.4,
+        };
+        let inputs = back_translate(&speaker, &featurizer, &t.world, &routes, &draw).unwrap();
+        assert_eq!(inputs.len(), routes.len());
+        assert!(inputs.iter().all(|e| e.tokens.last() == Some(&model::vocab::EOS)));
+        let spec = RolloutSpec {
+            feedback: Feedback::Sample,
+            train: true,
+            seeds: RolloutSeeds::derive(4),
+            actor: 2,
+            policy_version: 0,
+            environment: Some(draw),
+        };
+        let mut env = sim::BatchEnv::new(&t.world, EnvConfig::default());
+        let live = rollout(policy, &mut env, &inputs, spec, &mut RolloutTimings::default());
+        let record: Trajectory =
+            serde_json::from_str(&serde_json::to_string(&live.trajectory).unwrap()).unwrap();
+        assert_eq!(record.environment, Some(draw));
+        // A fresh model with the same weights, in its own environment.
+        let mut fresh_vs = nn::VarStore::new(Device::Cpu);
+        let fresh = Follower::new(&fresh_vs.root(), small_follower(&t.vocab));
+        fresh_vs.copy(&vs).unwrap();
+        let fresh_policy = Policy {
+            follower: &fresh,
+            ..policy
+        };
+        let mut env = sim::BatchEnv::new(&t.world, EnvConfig::default());
+        let again = replay(fresh_policy, &mut env, &record, &mut RolloutTimings::default()).unwrap();
+        let a = Graph::stack(&live.graph.log_probs);
+        let b = Graph::stack(&again.graph.log_probs);
+        assert!(a.equal(&b), "{kind:?}: replayed log-probs differ");
+        assert!(Graph::stack(&live.graph.values).equal(&Graph::stack(&again.graph.values)));
+        assert_eq!(again.trajectory, record);
+    }
 }

@@ -171,7 +171,11 @@ pub fn speak(settings: &SpeakSettings) -> Result<Vec<(String, Spoken)>> {
     )?;
     if let Some((seed, p)) = settings.envdrop {
         anyhow::ensure!((0.0..1.0).contains(&p), "--envdrop-p {p}: must be in [0, 1)");
-        featurizer.set_environment(Some(model::batch::EnvDropMask::new(seed, p, store.dim())));
+        featurizer.set_noise(&model::batch::FeatureNoise::Mask(model::batch::EnvDropMask::new(
+            seed,
+            p,
+            store.dim(),
+        )));
     }
     let vocab = &loaded.manifest.vocab;
     let mut out = Vec::new();

@@ -86,6 +86,33 @@ pub struct Trainer<'a> {
     replay_timings: RolloutTimings,
     /// Records dropped because they did not fit the world or the model.
     pub rejected: u64,
+    /// The second stage's augmentation, in `--mode bt`.
+    pub back_translation: Option<BackTranslation<'a>>,
+}
+
+/// Back translation's part of an iteration (released `bt.bash`): an IL and an RL rollout
+/// of augmentation routes, each under its own environment draw, whose instructions the
+/// speaker writes greedily right then.
+#[derive(Debug)]
+pub struct BackTranslation<'a> {
+    pub speaker: model::speaker::Speaker,
+    /// The speaker's weights.
+    pub speaker_store: nn::VarStore,
+    /// Seconds the speaker spent writing instructions (for benchmarks).
+    pub speak_seconds: f64,
+    pub world: &'a World,
+    pub routes: Vec<sim::dataset::Route>,
+    /// A teacher-forced and a sampling actor over the routes (ids 2 and 3).
+    pub actors: Vec<Actor<'a>>,
+    pub kind: actor::EnvDropKind,
+    pub p: f64,
+}
+
+/// λ of the IL loss: on annotated episodes and on augmented ones.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IlWeights {
+    pub annotated: f64,
+    pub augmented: f64,
 }
 
 /// What one iteration trains on: which losses, batch size per rollout, λ.
@@ -94,13 +121,15 @@ pub struct Mix {
     pub mode: Mode,
     pub batch: usize,
     pub lambda: f64,
+    /// λ on augmented episodes (back translation).
+    pub aug_lambda: f64,
 }
 
 /// What one training iteration did.
 #[derive(Debug, Clone, Copy)]
 pub struct IterationReport {
     pub loss: f64,
-    /// Success rate of the sampled (RL) rollout; NaN without one.
+    /// Success rate of the sampled (RL) rollout on annotated episodes; NaN without one.
     pub sampled_sr: f64,
     pub episodes: usize,
     /// Decoder steps over the iteration's rollouts (each as long as its longest episode).
@@ -124,7 +153,7 @@ impl<'a> Trainer<'a> {
         let feedbacks: &[Feedback] = match mode {
             Mode::Il => &[Feedback::Teacher],
             Mode::Rl => &[Feedback::Sample],
-            Mode::Ilrl => &[Feedback::Teacher, Feedback::Sample],
+            Mode::Ilrl | Mode::Bt => &[Feedback::Teacher, Feedback::Sample],
         };
         let actors = feedbacks
             .iter()
@@ -142,6 +171,46 @@ impl<'a> Trainer<'a> {
             replay_env: BatchEnv::new(world, env_config),
             replay_timings: RolloutTimings::default(),
             rejected: 0,
+            back_translation: None,
+        }
+    }
+
+    /// Adds back translation over `routes` with `speaker`, its actors' streams seeded from
+    /// `seed`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn with_back_translation(
+        mut self,
+        world: &'a World,
+        (speaker, speaker_store): (model::speaker::Speaker, nn::VarStore),
+        routes: Vec<sim::dataset::Route>,
+        kind: actor::EnvDropKind,
+        p: f64,
+        env_config: EnvConfig,
+        seed: u64,
+    ) -> Trainer<'a> {
+        let actors = [Feedback::Teacher, Feedback::Sample]
+            .iter()
+            .enumerate()
+            .map(|(k, &f)| Actor::new(2 + k as u32, f, world, env_config, routes.len(), seed))
+            .collect();
+        self.back_translation = Some(BackTranslation {
+            speaker,
+            speaker_store,
+            speak_seconds: 0.0,
+            world,
+            routes,
+            actors,
+            kind,
+            p,
+        });
+        self
+    }
+
+    /// Skips the first `iterations` iterations' batches of every actor (to continue a run).
+    pub fn skip(&mut self, iterations: u64, batch: usize) {
+        let bt = self.back_translation.iter_mut().flat_map(|b| b.actors.iter_mut());
+        for a in self.actors.iter_mut().chain(bt) {
+            a.skip(iterations, batch);
         }
     }
 
@@ -161,7 +230,8 @@ impl<'a> Trainer<'a> {
     /// Time spent in rollouts (all actors and replays), by part.
     pub fn timings(&self) -> RolloutTimings {
         let mut t = self.replay_timings;
-        for a in &self.actors {
+        let bt = self.back_translation.iter().flat_map(|b| b.actors.iter());
+        for a in self.actors.iter().chain(bt) {
             t.env += a.timings.env;
             t.featurize += a.timings.featurize;
             t.forward += a.timings.forward;
@@ -169,10 +239,14 @@ impl<'a> Trainer<'a> {
         t
     }
 
-    /// The loss of one delivery, `il_weight`·L_IL for a teacher-forced rollout or L_RL for
-    /// a sampled one, the sampled rollout's success rate, and the delivery's record. A
-    /// record is replayed first.
-    pub fn loss(&mut self, delivery: Delivery, il_weight: f64) -> Result<(Tensor, Option<f64>, Trajectory)> {
+    /// The loss of one delivery, λ·L_IL for a teacher-forced rollout (λ of augmented
+    /// episodes for a back-translation rollout) or L_RL for a sampled one, the sampled
+    /// rollout's success rate, and the delivery's record. A record is replayed first.
+    pub fn loss(
+        &mut self,
+        delivery: Delivery,
+        weights: IlWeights,
+    ) -> Result<(Tensor, Option<f64>, Trajectory)> {
         let rollout = match delivery {
             Delivery::Live(r) => r,
             Delivery::Record(t) => {
@@ -194,6 +268,11 @@ impl<'a> Trainer<'a> {
         } = rollout;
         match t.feedback {
             Feedback::Teacher => {
+                let il_weight = if t.environment.is_some() {
+                    weights.augmented
+                } else {
+                    weights.annotated
+                };
                 let loss = il_loss(&Graph::stack(&g.teacher_log_probs), &valid, n as i64);
                 Ok((loss * il_weight, None, t))
             }
@@ -243,14 +322,44 @@ impl<'a> Trainer<'a> {
                 .send(Delivery::Live(rollout))
                 .expect("the trainer holds the queue");
         }
-        let il_weight = if mix.mode == Mode::Ilrl { mix.lambda } else { 1.0 };
+        if let Some(bt) = &mut self.back_translation {
+            for a in &mut bt.actors {
+                let actor_seed = derive_seed(seed, u64::from(a.id));
+                let draw = actor::EnvironmentDraw {
+                    kind: bt.kind,
+                    seed: derive_seed(actor_seed, 0xe4d),
+                    p: bt.p,
+                };
+                let routes: Vec<&sim::dataset::Route> = a
+                    .next_batch(mix.batch)
+                    .into_iter()
+                    .map(|i| &bt.routes[i])
+                    .collect();
+                let clock = Instant::now();
+                let inputs =
+                    actor::speak::back_translate(&bt.speaker, &self.featurizer, bt.world, &routes, &draw)?;
+                bt.speak_seconds += clock.elapsed().as_secs_f64();
+                let rollout = a.act_on(policy, &inputs, iter - 1, actor_seed, Some(draw));
+                self.sender
+                    .send(Delivery::Live(rollout))
+                    .expect("the trainer holds the queue");
+            }
+        }
+        let weights = IlWeights {
+            annotated: if matches!(mix.mode, Mode::Ilrl | Mode::Bt) {
+                mix.lambda
+            } else {
+                1.0
+            },
+            augmented: mix.aug_lambda,
+        };
         let mut loss = Tensor::zeros([], (tch::Kind::Float, self.featurizer.device()));
         let mut sampled_sr = f64::NAN;
         let (mut episodes, mut steps) = (0, 0);
         while let Ok(delivery) = self.queue.try_recv() {
             // A record from elsewhere that does not fit is dropped, not the run.
             let from_elsewhere = matches!(delivery, Delivery::Record(_));
-            let (l, sr, t) = match self.loss(delivery, il_weight) {
+            let (l, sr, t) = match self.loss(delivery, weights) {
                 Ok(taken) => taken,
                 Err(e) if from_elsewhere => {
                     self.rejected += 1;
@@ -262,7 +371,9 @@ impl<'a> Trainer<'a> {
             episodes += t.episodes.len();
             steps += t.steps();
             loss += l;
-            sampled_sr = sr.unwrap_or(sampled_sr);
+            if t.environment.is_none() {
+                sampled_sr = sr.unwrap_or(sampled_sr);
+            }
         }
         let clock = Instant::now();
         optimizer.zero_grad();
@@ -444,8 +555,16 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
                 min_count: settings.min_count,
                 max_steps: settings.max_steps,
                 reward: settings.reward,
+                back_translation: settings.back_translation.clone(),
             }
         }
+    };
+    // Back translation fine-tunes a follower: its weights, vocabulary and optimizer state.
+    let init: Option<Manifest> = match (&record.back_translation, &resumed) {
+        (Some(bt), None) => Some(
+            checkpoint::read_manifest(&bt.init).with_context(|| format!("--init {}", bt.init.display()))?,
+        ),
+        _ => None,
     };
 
     let world = World::load(&record.data_dir)?;
@@ -461,8 +580,9 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
         .map(|s| Split::load(&record.data_dir, s, &world))
         .collect::<Result<_, _>>()?;
     let hash = dataset_hash(&train_file, &store)?;
-    let vocab = match &resumed {
-        Some(m) => {
+    let vocab = match (&resumed, &init) {
+        (None, Some(m)) => m.vocab.clone(),
+        (Some(m), _) => {
             if m.dataset_hash != hash {
                 bail!(
                     "--resume: the training split or feature store changed since the checkpoint (dataset hash {} ≠ {hash})",
@@ -471,18 +591,40 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
             }
             m.vocab.clone()
         }
-        None => Vocab::build(
+        (None, None) => Vocab::build(
             train_split.episodes.iter().map(|e| e.instruction.as_str()),
             record.min_count,
         ),
     };
-    let config = FollowerConfig::paper(vocab.len() as i64, store.dim() as i64);
+    let config = match resumed.as_ref().or(init.as_ref()) {
+        Some(m) => m.follower.clone(),
+        None => FollowerConfig::paper(vocab.len() as i64, store.dim() as i64),
+    };
     let mut vs = nn::VarStore::new(settings.device);
     tch::manual_seed(record.seed as i64);
     let follower = Follower::new(&vs.root(), config.clone());
     let mut optimizer = RmsProp::new(vs.variables(), record.lr);
     let mut metrics: Vec<EvalRecord> = Vec::new();
     let mut start_iter = 1;
+    if let (Some(m), Some(bt)) = (&init, &record.back_translation) {
+        checkpoint::load_weights(&bt.init, &mut vs, m, store.dim() as i64)?;
+        // The released code continues the optimizer it loads with the weights.
+        match checkpoint::load_optimizer(&bt.init)
+            .map_err(anyhow::Error::from)
+            .and_then(|state| {
+                optimizer
+                    .load_state(&state)
+                    .map_err(|reason| anyhow::anyhow!("{}: {reason}", bt.init.display()))
+            }) {
+            Ok(()) => {}
+            Err(e) => tracing::warn!("--init: starting RMSprop afresh: {e:#}"),
+        }
+        tracing::info!(
+            "fine-tuning {} (iteration {}) with back translation",
+            bt.init.display(),
+            m.iteration
+        );
+    }
     if let Some(m) = &resumed {
         let last = out.join("last");
         checkpoint::load_weights(&last, &mut vs, m, store.dim() as i64)?;
@@ -508,9 +650,29 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
         train_split.episodes.len(),
         record.seed,
     );
-    for a in &mut trainer.actors {
-        a.skip(start_iter - 1, record.batch);
+    if let Some(bt) = &record.back_translation {
+        let speaker =
+            checkpoint::load_speaker(&bt.speaker, store.dim() as i64, settings.device, Some(&vocab))
+                .with_context(|| format!("--speaker {}", bt.speaker.display()))?;
+        let aug = Split::load(&record.data_dir, &bt.aug_split, &world)?;
+        if aug.routes.is_empty() {
+            bail!(
+                "{}: no augmentation routes",
+                sim::world::split_path(&record.data_dir, &bt.aug_split).display()
+            );
+        }
+        tracing::info!(routes = aug.routes.len(), envdrop = ?bt.envdrop, p = bt.envdrop_p, "back translation on {}", bt.aug_split);
+        trainer = trainer.with_back_translation(
+            &world,
+            (speaker.speaker, speaker.vs),
+            aug.routes,
+            bt.envdrop.kind(),
+            bt.envdrop_p,
+            env_config,
+            record.seed,
+        );
     }
+    trainer.skip(start_iter - 1, record.batch);
     let manifest_for = |iteration: u64| Manifest {
         format: 1,
         follower: config.clone(),
@@ -552,6 +714,7 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
         mode: record.mode,
         batch: record.batch,
         lambda: record.lambda,
+        aug_lambda: record.back_translation.as_ref().map_or(0.0, |b| b.aug_lambda),
     };
     let started = Instant::now();
     let mut episodes_done = 0usize;
@@ -695,10 +858,14 @@ mod tests {
             );
             let live = actor.act(trainer.policy(), &split, 8, 0, 77);
             let record = live.trajectory.clone();
-            let (live_loss, live_sr, t) = trainer.loss(Delivery::Live(live), 0.2).unwrap();
+            let weights = IlWeights {
+                annotated: 0.2,
+                augmented: 0.6,
+            };
+            let (live_loss, live_sr, t) = trainer.loss(Delivery::Live(live), weights).unwrap();
             assert_eq!(t.episodes.len(), 8);
             let (replayed_loss, replayed_sr, t) =
-                trainer.loss(Delivery::Record(record.clone()), 0.2).unwrap();
+                trainer.loss(Delivery::Record(record.clone()), weights).unwrap();
             assert_eq!(t, record);
             assert_eq!(live_sr, replayed_sr);
             assert!(replayed_loss.requires_grad());

@@ -12,6 +12,45 @@ pub enum Mode {
     Il,
     Rl,
     Ilrl,
+    /// Back translation: IL+RL on annotated episodes and on augmentation routes whose
+    /// instructions the speaker writes under environmental dropout (paper §3.3).
+    Bt,
+}
+
+/// `--envdrop`: the environments of back-translation rollouts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum EnvDrop {
+    Tied,
+    Untied,
+    Feat,
+    None,
+}
+
+impl EnvDrop {
+    pub fn kind(self) -> actor::EnvDropKind {
+        match self {
+            EnvDrop::Tied => actor::EnvDropKind::Tied,
+            EnvDrop::Untied => actor::EnvDropKind::Untied,
+            EnvDrop::Feat => actor::EnvDropKind::Feat,
+            EnvDrop::None => actor::EnvDropKind::None,
+        }
+    }
+}
+
+/// What back translation reads and how it perturbs environments.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BackTranslationRecord {
+    /// The follower checkpoint it fine-tunes.
+    pub init: PathBuf,
+    /// The speaker checkpoint that writes instructions.
+    pub speaker: PathBuf,
+    /// The split whose routes are augmented.
+    pub aug_split: String,
+    pub envdrop: EnvDrop,
+    pub envdrop_p: f64,
+    /// λ of the IL loss on augmented episodes.
+    pub aug_lambda: f64,
 }
 
 /// The reward of RL rollouts.
@@ -100,6 +139,24 @@ pub struct Options {
     /// RL reward: paper (±3, distance decrease) or released (±2, ±1) [default: paper].
     #[arg(long, value_enum)]
     pub reward: Option<Reward>,
+    /// --mode bt: the follower checkpoint to fine-tune (e.g. an IL+RL run's best/).
+    #[arg(long, value_name = "DIR")]
+    pub init: Option<PathBuf>,
+    /// --mode bt: the speaker checkpoint (e.g. runs/speaker/best).
+    #[arg(long, value_name = "DIR")]
+    pub speaker: Option<PathBuf>,
+    /// --mode bt: split of augmentation routes (their instructions are not read) [default: aug].
+    #[arg(long)]
+    pub aug_split: Option<String>,
+    /// --mode bt: tied, untied, feat or none [default: tied].
+    #[arg(long, value_enum)]
+    pub envdrop: Option<EnvDrop>,
+    /// --mode bt: environmental dropout rate [default: 0.4].
+    #[arg(long)]
+    pub envdrop_p: Option<f64>,
+    /// --mode bt: λ of the IL loss on augmented episodes [default: 0.6].
+    #[arg(long)]
+    pub aug_lambda: Option<f64>,
 }
 
 impl Options {
@@ -132,6 +189,12 @@ impl Options {
             min_count: self.min_count.or(base.min_count),
             max_steps: self.max_steps.or(base.max_steps),
             reward: self.reward.or(base.reward),
+            init: self.init.or(base.init),
+            speaker: self.speaker.or(base.speaker),
+            aug_split: self.aug_split.or(base.aug_split),
+            envdrop: self.envdrop.or(base.envdrop),
+            envdrop_p: self.envdrop_p.or(base.envdrop_p),
+            aug_lambda: self.aug_lambda.or(base.aug_lambda),
         }
     }
 
@@ -139,7 +202,7 @@ impl Options {
         let explicit = self.clone();
         let device =
             model::parse_device(self.device.as_deref().unwrap_or("cpu")).map_err(anyhow::Error::msg)?;
-        let settings = Settings {
+        let mut settings = Settings {
             data_dir: self.data_dir,
             features: self.features,
             train_split: self.train_split.unwrap_or_else(|| "train".into()),
@@ -160,8 +223,44 @@ impl Options {
             min_count: self.min_count.unwrap_or(5),
             max_steps: self.max_steps.unwrap_or(35),
             reward: self.reward.unwrap_or_default(),
-            explicit,
+            back_translation: None,
+            explicit: explicit.clone(),
         };
+        let mode = settings.mode;
+        let bt_flags = [
+            ("--init", explicit.init.is_some()),
+            ("--speaker", explicit.speaker.is_some()),
+            ("--aug-split", explicit.aug_split.is_some()),
+            ("--envdrop", explicit.envdrop.is_some()),
+            ("--envdrop-p", explicit.envdrop_p.is_some()),
+            ("--aug-lambda", explicit.aug_lambda.is_some()),
+        ];
+        if mode == Mode::Bt && !settings.resume {
+            let (Some(init), Some(speaker)) = (explicit.init.clone(), explicit.speaker.clone()) else {
+                bail!("--mode bt needs --init FOLLOWER_DIR and --speaker SPEAKER_DIR");
+            };
+            let envdrop_p = explicit.envdrop_p.unwrap_or(0.4);
+            if !(0.0..1.0).contains(&envdrop_p) {
+                bail!("--envdrop-p {envdrop_p}: must be in [0, 1)");
+            }
+            let aug_lambda = explicit.aug_lambda.unwrap_or(0.6);
+            if aug_lambda.is_nan() || aug_lambda < 0.0 {
+                bail!("--aug-lambda must be non-negative");
+            }
+            settings.back_translation = Some(BackTranslationRecord {
+                init,
+                speaker,
+                aug_split: explicit.aug_split.clone().unwrap_or_else(|| "aug".into()),
+                envdrop: explicit.envdrop.unwrap_or(EnvDrop::Tied),
+                envdrop_p,
+                aug_lambda,
+            });
+        } else if mode != Mode::Bt
+            && !settings.resume
+            && let Some((flag, _)) = bt_flags.iter().find(|(_, given)| *given)
+        {
+            bail!("{flag} applies to --mode bt only");
+        }
         if settings.max_steps == 0 {
             bail!("--max-steps must be at least 1");
         }
@@ -204,6 +303,8 @@ pub struct Settings {
     pub min_count: usize,
     pub max_steps: u16,
     pub reward: Reward,
+    /// --mode bt's settings (none for other modes, and when resuming: then the run's).
+    pub back_translation: Option<BackTranslationRecord>,
     /// The options as given, before defaults: what `--resume` checks against the run.
     pub explicit: Options,
 }
@@ -226,6 +327,8 @@ pub struct RunRecord {
     pub max_steps: u16,
     #[serde(default)]
     pub reward: Reward,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub back_translation: Option<BackTranslationRecord>,
 }
 
 impl RunRecord {
@@ -278,6 +381,14 @@ impl RunRecord {
         differs("--min-count", &given.min_count, &self.min_count)?;
         differs("--max-steps", &given.max_steps, &self.max_steps)?;
         differs("--reward", &given.reward, &self.reward)?;
+        if let Some(bt) = &self.back_translation {
+            differs("--init", &same_path(&given.init, &bt.init), &bt.init)?;
+            differs("--speaker", &same_path(&given.speaker, &bt.speaker), &bt.speaker)?;
+            differs("--aug-split", &given.aug_split, &bt.aug_split)?;
+            differs("--envdrop", &given.envdrop, &bt.envdrop)?;
+            differs("--envdrop-p", &given.envdrop_p, &bt.envdrop_p)?;
+            differs("--aug-lambda", &given.aug_lambda, &bt.aug_lambda)?;
+        }
         Ok(())
     }
 
@@ -312,6 +423,7 @@ mod tests {
             min_count: 5,
             max_steps: 35,
             reward: Reward::Paper,
+            back_translation: None,
         };
         assert!(record.check_resume(&Options::default()).is_ok());
         let same = Options {

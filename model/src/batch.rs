@@ -83,6 +83,21 @@ pub struct Featurizer {
     environment: std::cell::RefCell<Option<EnvDropMask>>,
 }
 
+/// What perturbs the visual features a policy is shown.
+#[derive(Debug, Clone, PartialEq)]
+pub enum FeatureNoise {
+    Clean,
+    /// Ordinary feature dropout: each value dropped independently at rate `p`, the
+    /// masks drawn from `seed`.
+    Elementwise {
+        seed: u64,
+        p: f64,
+    },
+    /// Environmental dropout; ordinary feature dropout is off (the released code's
+    /// `already_dropfeat`).
+    Mask(EnvDropMask),
+}
+
 /// Environmental dropout (paper §3.3.2): one mask over the visual feature dimensions,
 /// each value 0 with probability p and 1/(1 − p) otherwise, shared by every view, every
 /// viewpoint, every step and every episode of a draw, so that the whole batch sees one
@@ -383,18 +398,18 @@ impl Featurizer {
         })
     }
 
-    /// Draws feature-dropout masks (rate `p`) from `seed` for the following steps, or
-    /// none with `None`.
-    pub fn set_dropout(&self, seed: Option<u64>, p: f64) {
-        self.dropout.set(seed.filter(|_| p > 0.0).map(|s| (s, 1.0 - p)));
-    }
-
-    /// Applies `mask` to every visual feature from now on, or none with `None`.
-    pub fn set_environment(&self, mask: Option<EnvDropMask>) {
-        if let Some(m) = &mask {
-            assert_eq!(m.values.len(), self.dim, "environment mask of the wrong size");
-        }
-        *self.environment.borrow_mut() = mask;
+    /// How the visual features of the following steps and routes are perturbed.
+    pub fn set_noise(&self, noise: &FeatureNoise) {
+        let (dropout, environment) = match noise {
+            FeatureNoise::Clean => (None, None),
+            FeatureNoise::Elementwise { seed, p } => ((*p > 0.0).then_some((*seed, 1.0 - p)), None),
+            FeatureNoise::Mask(mask) => {
+                assert_eq!(mask.values.len(), self.dim, "environment mask of the wrong size");
+                (None, Some(mask.clone()))
+            }
+        };
+        self.dropout.set(dropout);
+        *self.environment.borrow_mut() = environment;
     }
 
     /// Visual feature size D.

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 use learner::Options;
-use learner::bench::Preset;
+use learner::bench::{BenchMode, Preset};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -33,6 +33,9 @@ enum Command {
     Bench {
         #[arg(long, value_enum, default_value_t = Preset::Paper)]
         preset: Preset,
+        /// What an iteration trains.
+        #[arg(long, value_enum, default_value_t = BenchMode::Ilrl)]
+        mode: BenchMode,
         /// Real dataset folder for the paper preset (default: ../shared/data or
         /// $ENVDROP_SHARED/data when present).
         #[arg(long, value_name = "DIR")]
@@ -59,6 +62,7 @@ fn run(cli: Cli) -> Result<()> {
     }
     if let Some(Command::Bench {
         preset,
+        mode,
         data_dir,
         threads,
         json,
@@ -75,7 +79,7 @@ fn run(cli: Cli) -> Result<()> {
                 "no real dataset folder (../shared/data): benchmarking on the synthetic world instead"
             );
         }
-        let report = learner::bench::run(preset, shared.as_deref(), threads)?;
+        let report = learner::bench::run(preset, mode, shared.as_deref(), threads)?;
         let text = serde_json::to_string(&report)?;
         if json {
             println!("{text}");
