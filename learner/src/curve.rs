@@ -13,7 +13,7 @@ const FONT_PATHS: &[&str] = &[
 ];
 
 /// Registers a system font for labels once; plots have no text where none is found.
-fn font_available() -> bool {
+pub(crate) fn font_available() -> bool {
     static FONT: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *FONT.get_or_init(|| {
         FONT_PATHS.iter().any(|p| {

@@ -8,6 +8,7 @@
 //! Depends on `sim` and `model`; must not depend on gRPC or shared memory (transports
 //! arrive with the distributed actor–learner).
 
+pub mod ablation;
 pub mod bench;
 pub mod curve;
 pub mod settings;

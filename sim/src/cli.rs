@@ -153,6 +153,12 @@ pub enum Command {
         /// Augmentation routes (no instructions) per training building.
         #[arg(long)]
         aug_routes: Option<usize>,
+        /// Standard deviation of the per-building style shift of visual features.
+        #[arg(long)]
+        style: Option<f32>,
+        /// Standard deviation of the per-value feature noise.
+        #[arg(long)]
+        noise: Option<f32>,
         /// Print generation time and size of this world and of one with 10× the buildings.
         #[arg(long)]
         bench: bool,
@@ -453,6 +459,8 @@ pub fn run(cli: Cli, allocations: &dyn Fn() -> u64) -> Result<()> {
             val_seen_routes,
             val_unseen_routes,
             aug_routes,
+            style,
+            noise,
             bench,
             json,
         } => {
@@ -466,7 +474,8 @@ pub fn run(cli: Cli, allocations: &dyn Fn() -> u64) -> Result<()> {
                 val_seen_routes_per_building: val_seen_routes.unwrap_or(d.val_seen_routes_per_building),
                 val_unseen_routes_per_building: val_unseen_routes.unwrap_or(d.val_unseen_routes_per_building),
                 aug_routes_per_building: aug_routes.unwrap_or(d.aug_routes_per_building),
-                ..d
+                style: style.unwrap_or(d.style),
+                noise: noise.unwrap_or(d.noise),
             };
             if bench {
                 let mut report = serde_json::Map::new();

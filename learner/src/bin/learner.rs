@@ -27,6 +27,11 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Write ablation.md and ablation.png from a folder of runs made by scripts/paper.sh.
+    Ablation {
+        #[arg(long, value_name = "DIR")]
+        dir: PathBuf,
+    },
     /// Train the speaker (paper §3.3.3) with teacher forcing.
     Speaker(learner::speaker::SpeakerOptions),
     /// Seconds per training iteration and where they go.
@@ -53,6 +58,10 @@ fn main() -> std::process::ExitCode {
 
 fn run(cli: Cli) -> Result<()> {
     sim::cli::init_tracing();
+    if let Some(Command::Ablation { dir }) = &cli.command {
+        print!("{}", learner::ablation::write(dir)?);
+        return Ok(());
+    }
     if let Some(Command::Speaker(options)) = &cli.command {
         let stop = learner::stop_flag()?;
         if let Some(last) = learner::speaker::train(options, &stop)? {
