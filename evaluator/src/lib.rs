@@ -66,13 +66,7 @@ pub fn run(settings: &RunSettings) -> Result<Vec<(String, Summary, PathBuf)>> {
     let store = FeatureStore::open(&store_path(settings.features.as_deref(), &settings.data_dir)?)?;
     let agent = load_agent(&settings.checkpoint, store.dim(), settings.device)
         .with_context(|| format!("loading checkpoint {}", settings.checkpoint.display()))?;
-    let mut scans = Vec::new();
-    for s in &settings.splits {
-        scans.extend(Split::scans_in(&sim::world::split_path(&settings.data_dir, s))?);
-    }
-    scans.sort();
-    scans.dedup();
-    let world = World::load_scans(&settings.data_dir, &scans)?;
+    let world = world_of(&settings.data_dir, &settings.splits)?;
     let orientation = agent.manifest.follower.orientation as usize;
     let max_steps = settings
         .max_steps
@@ -135,6 +129,17 @@ pub struct Spoken {
     pub file: PathBuf,
 }
 
+/// The scans that `splits` of `data_dir` use, loaded.
+fn world_of(data_dir: &Path, splits: &[String]) -> Result<World> {
+    let mut scans = Vec::new();
+    for s in splits {
+        scans.extend(Split::scans_in(&sim::world::split_path(data_dir, s))?);
+    }
+    scans.sort();
+    scans.dedup();
+    Ok(World::load_scans(data_dir, &scans)?)
+}
+
 /// The feature store a run reads: the one named, else the dataset folder's own.
 fn store_path(features: Option<&Path>, data_dir: &Path) -> Result<PathBuf> {
     match features {
@@ -156,13 +161,7 @@ pub fn speak(settings: &SpeakSettings) -> Result<Vec<(String, Spoken)>> {
     let loaded =
         model::checkpoint::load_speaker(&settings.checkpoint, store.dim() as i64, settings.device, None)
             .with_context(|| format!("loading speaker checkpoint {}", settings.checkpoint.display()))?;
-    let mut scans = Vec::new();
-    for s in &settings.splits {
-        scans.extend(Split::scans_in(&sim::world::split_path(&settings.data_dir, s))?);
-    }
-    scans.sort();
-    scans.dedup();
-    let world = World::load_scans(&settings.data_dir, &scans)?;
+    let world = world_of(&settings.data_dir, &settings.splits)?;
     let featurizer = Featurizer::new(
         &store,
         &world,

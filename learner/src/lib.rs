@@ -391,6 +391,58 @@ impl<'a> Trainer<'a> {
     }
 }
 
+/// `metrics.jsonl` rewritten with the evaluations a checkpoint covers (so a resumed run
+/// counts nothing twice), open for the next ones.
+pub(crate) fn rewrite_metrics<T: Serialize>(path: &Path, records: &[T]) -> Result<std::fs::File> {
+    let mut file = std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    for r in records {
+        writeln!(file, "{}", serde_json::to_string(r)?)?;
+    }
+    Ok(file)
+}
+
+/// A run's `best/` (written when the selection score improves, or at the end when there
+/// is no selection split) and `last/` (after every evaluation, so it always matches the
+/// newest metrics line, and at the end).
+pub(crate) struct Checkpoints<'a> {
+    out: &'a Path,
+    selecting: bool,
+    best: f64,
+}
+
+impl<'a> Checkpoints<'a> {
+    pub(crate) fn new(out: &'a Path, selecting: bool, best: f64) -> Checkpoints<'a> {
+        Checkpoints { out, selecting, best }
+    }
+
+    /// After an evaluation with selection score `score`; `save` writes a folder.
+    pub(crate) fn evaluated(
+        &mut self,
+        score: Option<f64>,
+        save: impl Fn(&Path) -> Result<(), checkpoint::CheckpointError>,
+    ) -> Result<()> {
+        if let Some(score) = score
+            && score > self.best
+        {
+            self.best = score;
+            save(&self.out.join("best"))?;
+        }
+        Ok(save(&self.out.join("last"))?)
+    }
+
+    /// When the run stops.
+    pub(crate) fn finished(
+        &self,
+        save: impl Fn(&Path) -> Result<(), checkpoint::CheckpointError>,
+    ) -> Result<()> {
+        save(&self.out.join("last"))?;
+        if !self.selecting {
+            save(&self.out.join("best"))?;
+        }
+        Ok(())
+    }
+}
+
 /// The training progress bar, at `done` of `iters`.
 pub(crate) fn progress_bar(iters: u64, done: u64) -> indicatif::ProgressBar {
     let bar = indicatif::ProgressBar::new(iters);
@@ -686,13 +738,9 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
         lr: record.lr,
         training: serde_json::to_value(&record).expect("serialisable"),
     };
-    // metrics.jsonl is rewritten from what the checkpoint covers, so nothing is counted twice.
-    let mut metrics_file = std::fs::File::create(out.join("metrics.jsonl"))?;
-    for r in &metrics {
-        writeln!(metrics_file, "{}", serde_json::to_string(r)?)?;
-    }
+    let mut metrics_file = rewrite_metrics(&out.join("metrics.jsonl"), &metrics)?;
     let select = record.select_split.clone();
-    let mut best_sr = select
+    let best_sr = select
         .as_ref()
         .map(|s| {
             metrics
@@ -701,6 +749,7 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
                 .fold(f64::NEG_INFINITY, f64::max)
         })
         .unwrap_or(f64::NEG_INFINITY);
+    let mut checkpoints = Checkpoints::new(out, select.is_some(), best_sr);
     tracing::info!(
         episodes = train_split.episodes.len(),
         vocab = vocab.len(),
@@ -770,15 +819,10 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
             if let Err(e) = curve::plot(&out.join("curve.png"), &metrics) {
                 tracing::warn!("curve.png not drawn: {e}");
             }
-            if let Some(sel) = &select {
-                let sr = evaluation.splits[sel].sr;
-                if sr > best_sr {
-                    best_sr = sr;
-                    checkpoint::save(&out.join("best"), &vs, &optimizer.state(), &manifest_for(iter))?;
-                }
-            }
-            // last/ always matches the newest metrics line, so a resume never repeats one.
-            checkpoint::save(&out.join("last"), &vs, &optimizer.state(), &manifest_for(iter))?;
+            let score = select.as_ref().map(|sel| evaluation.splits[sel].sr);
+            checkpoints.evaluated(score, |dir| {
+                checkpoint::save(dir, &vs, &optimizer.state(), &manifest_for(iter))
+            })?;
             last_eval = Some(evaluation);
         }
         if stop.load(Ordering::Relaxed) {
@@ -787,20 +831,7 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
         }
     }
     bar.finish_and_clear();
-    checkpoint::save(
-        &out.join("last"),
-        &vs,
-        &optimizer.state(),
-        &manifest_for(completed),
-    )?;
-    if select.is_none() {
-        checkpoint::save(
-            &out.join("best"),
-            &vs,
-            &optimizer.state(),
-            &manifest_for(completed),
-        )?;
-    }
+    checkpoints.finished(|dir| checkpoint::save(dir, &vs, &optimizer.state(), &manifest_for(completed)))?;
     // Evaluations after the checkpointed iteration are dropped from metrics on resume.
     Ok(last_eval)
 }

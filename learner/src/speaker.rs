@@ -24,7 +24,8 @@ use sim::features::FeatureStore;
 use tch::nn;
 
 use crate::{
-    ORIENTATION, dataset_hash, iteration_seed, prepare_run_dir, progress_bar, read_metrics, resolve_data,
+    Checkpoints, ORIENTATION, dataset_hash, iteration_seed, prepare_run_dir, progress_bar, read_metrics,
+    resolve_data, rewrite_metrics,
 };
 
 /// Gradient norm limit of the encoder and of the decoder.
@@ -304,12 +305,9 @@ pub fn train(options: &SpeakerOptions, stop: &AtomicBool) -> Result<Option<Speak
         lr: run.lr,
         training: serde_json::to_value(&run).expect("serialisable"),
     };
-    let mut metrics_file = std::fs::File::create(out.join("metrics.jsonl"))?;
-    for r in &metrics {
-        writeln!(metrics_file, "{}", serde_json::to_string(r)?)?;
-    }
+    let mut metrics_file = rewrite_metrics(&out.join("metrics.jsonl"), &metrics)?;
     let select = run.select_split.clone();
-    let mut best = select
+    let best = select
         .as_ref()
         .map(|s| {
             metrics
@@ -318,6 +316,7 @@ pub fn train(options: &SpeakerOptions, stop: &AtomicBool) -> Result<Option<Speak
                 .fold(f64::NEG_INFINITY, f64::max)
         })
         .unwrap_or(f64::NEG_INFINITY);
+    let mut checkpoints = Checkpoints::new(out, select.is_some(), best);
     tracing::info!(
         instructions = split.episodes.len(),
         vocab = vocab.len(),
@@ -367,13 +366,10 @@ pub fn train(options: &SpeakerOptions, stop: &AtomicBool) -> Result<Option<Speak
             metrics_file.flush()?;
             metrics.push(record.clone());
             plot(&out.join("curve.png"), &metrics);
-            if let Some(sel) = &select
-                && record.splits[sel].bleu > best
-            {
-                best = record.splits[sel].bleu;
-                checkpoint::save(&out.join("best"), &vs, &optimizer.state(), &manifest_for(iter))?;
-            }
-            checkpoint::save(&out.join("last"), &vs, &optimizer.state(), &manifest_for(iter))?;
+            let score = select.as_ref().map(|sel| record.splits[sel].bleu);
+            checkpoints.evaluated(score, |dir| {
+                checkpoint::save(dir, &vs, &optimizer.state(), &manifest_for(iter))
+            })?;
             last_eval = Some(record);
         }
         if stop.load(Ordering::Relaxed) {
@@ -382,20 +378,7 @@ pub fn train(options: &SpeakerOptions, stop: &AtomicBool) -> Result<Option<Speak
         }
     }
     bar.finish_and_clear();
-    checkpoint::save(
-        &out.join("last"),
-        &vs,
-        &optimizer.state(),
-        &manifest_for(completed),
-    )?;
-    if select.is_none() {
-        checkpoint::save(
-            &out.join("best"),
-            &vs,
-            &optimizer.state(),
-            &manifest_for(completed),
-        )?;
-    }
+    checkpoints.finished(|dir| checkpoint::save(dir, &vs, &optimizer.state(), &manifest_for(completed)))?;
     Ok(last_eval)
 }
 

@@ -4,7 +4,7 @@
 
 use tch::Tensor;
 
-use crate::rmsprop::clip_named;
+use crate::params::NamedParams;
 
 #[derive(Debug)]
 pub struct Adam {
@@ -12,8 +12,7 @@ pub struct Adam {
     pub betas: (f64, f64),
     pub eps: f64,
     step: u64,
-    names: Vec<String>,
-    params: Vec<Tensor>,
+    params: NamedParams,
     exp_avg: Vec<Tensor>,
     exp_avg_sq: Vec<Tensor>,
 }
@@ -21,35 +20,25 @@ pub struct Adam {
 impl Adam {
     /// Optimises `vars` (name → tensor) in name order, so saved state lines up.
     pub fn new(vars: std::collections::HashMap<String, Tensor>, lr: f64) -> Adam {
-        let mut named: Vec<(String, Tensor)> = vars.into_iter().filter(|(_, t)| t.requires_grad()).collect();
-        named.sort_by(|a, b| a.0.cmp(&b.0));
-        let exp_avg = named.iter().map(|(_, t)| t.zeros_like()).collect();
-        let exp_avg_sq = named.iter().map(|(_, t)| t.zeros_like()).collect();
-        let (names, params) = named.into_iter().unzip();
+        let params = NamedParams::new(vars);
         Adam {
             lr,
             betas: (0.9, 0.999),
             eps: 1e-8,
             step: 0,
-            names,
+            exp_avg: params.zeros(),
+            exp_avg_sq: params.zeros(),
             params,
-            exp_avg,
-            exp_avg_sq,
         }
     }
 
     pub fn zero_grad(&mut self) {
-        for p in &mut self.params {
-            let mut g = p.grad();
-            if g.defined() {
-                let _ = g.zero_();
-            }
-        }
+        self.params.zero_grad();
     }
 
     /// As [`crate::rmsprop::RmsProp::clip_grad_norm`].
     pub fn clip_grad_norm(&mut self, group: impl Fn(&str) -> bool, max: f64) -> f64 {
-        clip_named(&self.names, &self.params, group, max)
+        self.params.clip_grad_norm(group, max)
     }
 
     pub fn step(&mut self) {
@@ -60,6 +49,7 @@ impl Adam {
         let step_size = self.lr / correction1;
         tch::no_grad(|| {
             for ((p, m), v) in self
+                .params
                 .params
                 .iter_mut()
                 .zip(&mut self.exp_avg)
@@ -81,41 +71,21 @@ impl Adam {
 
     /// The optimiser state, named after the parameters, and its step count.
     pub fn state(&self) -> Vec<(String, Tensor)> {
-        let mut out: Vec<(String, Tensor)> = Vec::with_capacity(2 * self.names.len() + 1);
-        for ((n, m), v) in self.names.iter().zip(&self.exp_avg).zip(&self.exp_avg_sq) {
-            out.push((format!("exp_avg.{n}"), m.shallow_clone()));
-            out.push((format!("exp_avg_sq.{n}"), v.shallow_clone()));
-        }
+        let mut out = self.params.named("exp_avg", &self.exp_avg);
+        out.extend(self.params.named("exp_avg_sq", &self.exp_avg_sq));
         out.push(("step".into(), Tensor::from_slice(&[self.step as i64])));
         out
     }
 
     /// Restores state saved by [`Adam::state`]; every parameter must be present.
     pub fn load_state(&mut self, saved: &[(String, Tensor)]) -> Result<(), String> {
-        let saved: std::collections::HashMap<&str, &Tensor> =
-            saved.iter().map(|(n, t)| (n.as_str(), t)).collect();
-        for (name, (m, v)) in self
-            .names
+        self.params.restore(saved, "exp_avg", &mut self.exp_avg)?;
+        self.params.restore(saved, "exp_avg_sq", &mut self.exp_avg_sq)?;
+        let step = saved
             .iter()
-            .zip(self.exp_avg.iter_mut().zip(self.exp_avg_sq.iter_mut()))
-        {
-            for (prefix, slot) in [("exp_avg", m), ("exp_avg_sq", v)] {
-                let key = format!("{prefix}.{name}");
-                let t = saved
-                    .get(key.as_str())
-                    .ok_or_else(|| format!("optimizer state has no `{key}`"))?;
-                if t.size() != slot.size() {
-                    return Err(format!(
-                        "optimizer state `{key}` has shape {:?}, the model {:?}",
-                        t.size(),
-                        slot.size()
-                    ));
-                }
-                tch::no_grad(|| slot.copy_(t));
-            }
-        }
-        let step = saved.get("step").ok_or("optimizer state has no `step`")?;
-        self.step = step.int64_value(&[0]) as u64;
+            .find(|(n, _)| n == "step")
+            .ok_or("optimizer state has no `step`")?;
+        self.step = step.1.int64_value(&[0]) as u64;
         Ok(())
     }
 }

@@ -12,6 +12,7 @@ pub mod checkpoint;
 pub mod follower;
 mod layers;
 pub mod losses;
+mod params;
 pub mod rmsprop;
 pub mod speaker;
 pub mod vocab;

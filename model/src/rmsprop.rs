@@ -1,80 +1,46 @@
 //! RMSprop as small tensor code whose state can be saved (tch's optimizers do not expose
 //! theirs), with PyTorch's semantics: v ← α v + (1 − α) g², p ← p − lr · g / (√v + ε).
 
-use tch::{Kind, Tensor};
+use tch::Tensor;
 
-/// Scales the gradients of the `params` whose `names` `group` selects so that their joint
-/// L2 norm is at most `max`; returns the norm before clipping.
-pub(crate) fn clip_named(names: &[String], params: &[Tensor], group: impl Fn(&str) -> bool, max: f64) -> f64 {
-    let grads: Vec<Tensor> = names
-        .iter()
-        .zip(params)
-        .filter(|(name, _)| group(name))
-        .map(|(_, p)| p.grad())
-        .filter(Tensor::defined)
-        .collect();
-    let total: f64 = grads
-        .iter()
-        .map(|g| g.square().sum(Kind::Double).double_value(&[]))
-        .sum::<f64>()
-        .sqrt();
-    if total > max {
-        let scale = max / (total + 1e-6);
-        tch::no_grad(|| {
-            for mut g in grads {
-                let _ = g.g_mul_scalar_(scale);
-            }
-        });
-    }
-    total
-}
+use crate::params::NamedParams;
 
 #[derive(Debug)]
 pub struct RmsProp {
     pub lr: f64,
     pub alpha: f64,
     pub eps: f64,
-    names: Vec<String>,
-    params: Vec<Tensor>,
+    params: NamedParams,
     square_avg: Vec<Tensor>,
 }
 
 impl RmsProp {
     /// Optimises `vars` (name → tensor) in name order, so saved state lines up.
     pub fn new(vars: std::collections::HashMap<String, Tensor>, lr: f64) -> RmsProp {
-        let mut named: Vec<(String, Tensor)> = vars.into_iter().filter(|(_, t)| t.requires_grad()).collect();
-        named.sort_by(|a, b| a.0.cmp(&b.0));
-        let square_avg = named.iter().map(|(_, t)| t.zeros_like()).collect();
-        let (names, params) = named.into_iter().unzip();
+        let params = NamedParams::new(vars);
         RmsProp {
             lr,
             alpha: 0.99,
             eps: 1e-8,
-            names,
+            square_avg: params.zeros(),
             params,
-            square_avg,
         }
     }
 
     pub fn zero_grad(&mut self) {
-        for p in &mut self.params {
-            let mut g = p.grad();
-            if g.defined() {
-                let _ = g.zero_();
-            }
-        }
+        self.params.zero_grad();
     }
 
     /// Scales the gradients of the parameters whose names `group` selects so that their
     /// joint L2 norm is at most `max` (PyTorch's `clip_grad_norm_` over that group);
     /// returns the norm before clipping.
     pub fn clip_grad_norm(&mut self, group: impl Fn(&str) -> bool, max: f64) -> f64 {
-        clip_named(&self.names, &self.params, group, max)
+        self.params.clip_grad_norm(group, max)
     }
 
     pub fn step(&mut self) {
         tch::no_grad(|| {
-            for (p, v) in self.params.iter_mut().zip(self.square_avg.iter_mut()) {
+            for (p, v) in self.params.params.iter_mut().zip(self.square_avg.iter_mut()) {
                 let g = p.grad();
                 if !g.defined() {
                     continue;
@@ -89,43 +55,24 @@ impl RmsProp {
 
     /// Restores state saved by [`RmsProp::state`]; every parameter must be present.
     pub fn load_state(&mut self, saved: &[(String, Tensor)]) -> Result<(), String> {
-        let saved: std::collections::HashMap<&str, &Tensor> =
-            saved.iter().map(|(n, t)| (n.as_str(), t)).collect();
-        for (name, v) in self.names.iter().zip(self.square_avg.iter_mut()) {
-            let key = format!("square_avg.{name}");
-            let t = saved
-                .get(key.as_str())
-                .ok_or_else(|| format!("optimizer state has no `{key}`"))?;
-            if t.size() != v.size() {
-                return Err(format!(
-                    "optimizer state `{key}` has shape {:?}, the model {:?}",
-                    t.size(),
-                    v.size()
-                ));
-            }
-            tch::no_grad(|| v.copy_(t));
-        }
-        Ok(())
+        self.params.restore(saved, "square_avg", &mut self.square_avg)
     }
 
     /// The parameters, in name order.
     pub fn names(&self) -> &[String] {
-        &self.names
+        &self.params.names
     }
 
     /// The optimiser state, named after the parameters.
     pub fn state(&self) -> Vec<(String, Tensor)> {
-        self.names
-            .iter()
-            .zip(&self.square_avg)
-            .map(|(n, v)| (format!("square_avg.{n}"), v.shallow_clone()))
-            .collect()
+        self.params.named("square_avg", &self.square_avg)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use tch::Kind;
 
     /// One step by hand: g = 2, v = 0.01 · 4 = 0.04, p = 1 − 0.1 · 2 / (0.2 + 1e-8) = 0.
     #[test]

@@ -25,9 +25,10 @@ enum Command {
     Speak(SpeakArgs),
 }
 
+/// What both subcommands read and how they run.
 #[derive(Debug, Args)]
-struct RunArgs {
-    /// Checkpoint folder (e.g. runs/latest/best).
+struct Common {
+    /// Checkpoint folder (e.g. runs/latest/best, runs/speaker/best).
     #[arg(long, value_name = "DIR")]
     checkpoint: PathBuf,
     #[arg(long, value_name = "DIR")]
@@ -35,12 +36,9 @@ struct RunArgs {
     /// Feature store (default: the folder's own).
     #[arg(long, value_name = "FILE")]
     features: Option<PathBuf>,
-    /// Splits to evaluate (repeatable).
+    /// Splits (repeatable).
     #[arg(long = "split", required = true)]
     splits: Vec<String>,
-    /// Result file (one split) or folder (default: the checkpoint folder).
-    #[arg(long, value_name = "PATH")]
-    results: Option<PathBuf>,
     #[arg(long)]
     json: bool,
     #[arg(long, default_value = "cpu")]
@@ -49,6 +47,15 @@ struct RunArgs {
     batch: usize,
     #[arg(long, default_value_t = 2)]
     threads: i32,
+}
+
+#[derive(Debug, Args)]
+struct RunArgs {
+    #[command(flatten)]
+    common: Common,
+    /// Result file (one split) or folder (default: the checkpoint folder).
+    #[arg(long, value_name = "PATH")]
+    results: Option<PathBuf>,
     /// Step limit per episode [default: the checkpoint's training run's].
     #[arg(long)]
     max_steps: Option<u16>,
@@ -63,17 +70,8 @@ enum DecodingKind {
 
 #[derive(Debug, Args)]
 struct SpeakArgs {
-    /// Speaker checkpoint folder (e.g. runs/speaker/best).
-    #[arg(long, value_name = "DIR")]
-    checkpoint: PathBuf,
-    #[arg(long, value_name = "DIR")]
-    data_dir: PathBuf,
-    /// Feature store (default: the folder's own).
-    #[arg(long, value_name = "FILE")]
-    features: Option<PathBuf>,
-    /// Splits to describe (repeatable).
-    #[arg(long = "split", required = true)]
-    splits: Vec<String>,
+    #[command(flatten)]
+    common: Common,
     #[arg(long, value_enum, default_value_t = DecodingKind::Greedy)]
     decoding: DecodingKind,
     /// Beam width for --decoding beam.
@@ -94,14 +92,14 @@ struct SpeakArgs {
     /// R2R-format output file (one split) or folder [default: the checkpoint folder].
     #[arg(long, value_name = "PATH")]
     out: Option<PathBuf>,
-    #[arg(long)]
-    json: bool,
-    #[arg(long, default_value = "cpu")]
-    device: String,
-    #[arg(long, default_value_t = 64)]
-    batch: usize,
-    #[arg(long, default_value_t = 2)]
-    threads: i32,
+}
+
+/// Prints one JSON object keyed by split.
+fn print_json<T: serde::Serialize>(rows: impl Iterator<Item = (String, T)>) {
+    let map: serde_json::Map<String, serde_json::Value> = rows
+        .map(|(name, v)| (name, serde_json::to_value(v).expect("serialisable")))
+        .collect();
+    println!("{}", serde_json::Value::Object(map));
 }
 
 fn main() -> std::process::ExitCode {
@@ -117,24 +115,21 @@ fn run(cli: Cli) -> Result<()> {
 }
 
 fn navigate(a: RunArgs) -> Result<()> {
-    tch::set_num_threads(a.threads);
+    let c = a.common;
+    tch::set_num_threads(c.threads);
     let settings = evaluator::RunSettings {
-        checkpoint: a.checkpoint,
-        data_dir: a.data_dir,
-        features: a.features,
-        splits: a.splits,
+        checkpoint: c.checkpoint,
+        data_dir: c.data_dir,
+        features: c.features,
+        splits: c.splits,
         results: a.results,
-        device: model::parse_device(&a.device).map_err(anyhow::Error::msg)?,
-        batch: a.batch,
+        device: model::parse_device(&c.device).map_err(anyhow::Error::msg)?,
+        batch: c.batch,
         max_steps: a.max_steps,
     };
     let scored = evaluator::run(&settings)?;
-    if a.json {
-        let map: serde_json::Map<String, serde_json::Value> = scored
-            .iter()
-            .map(|(name, s, _)| (name.clone(), serde_json::to_value(s).expect("serialisable")))
-            .collect();
-        println!("{}", serde_json::Value::Object(map));
+    if c.json {
+        print_json(scored.iter().map(|(name, s, _)| (name.clone(), s)));
     } else {
         println!("{}", sim::cli::SUMMARY_HEADER);
         for (name, summary, file) in &scored {
@@ -145,7 +140,8 @@ fn navigate(a: RunArgs) -> Result<()> {
 }
 
 fn speak(a: SpeakArgs) -> Result<()> {
-    tch::set_num_threads(a.threads);
+    let c = a.common;
+    tch::set_num_threads(c.threads);
     anyhow::ensure!(a.temperature > 0.0, "--temperature must be positive");
     let decoding = match a.decoding {
         DecodingKind::Greedy => model::speaker::Decoding::Greedy,
@@ -156,23 +152,19 @@ fn speak(a: SpeakArgs) -> Result<()> {
         DecodingKind::Beam => model::speaker::Decoding::Beam(a.beam.max(1)),
     };
     let settings = evaluator::SpeakSettings {
-        checkpoint: a.checkpoint,
-        data_dir: a.data_dir,
-        features: a.features,
-        splits: a.splits,
+        checkpoint: c.checkpoint,
+        data_dir: c.data_dir,
+        features: c.features,
+        splits: c.splits,
         decoding,
         envdrop: a.envdrop_seed.map(|s| (s, a.envdrop_p)),
         out: a.out,
-        device: model::parse_device(&a.device).map_err(anyhow::Error::msg)?,
-        batch: a.batch,
+        device: model::parse_device(&c.device).map_err(anyhow::Error::msg)?,
+        batch: c.batch,
     };
     let spoken = evaluator::speak(&settings)?;
-    if a.json {
-        let map: serde_json::Map<String, serde_json::Value> = spoken
-            .iter()
-            .map(|(name, s)| (name.clone(), serde_json::to_value(s).expect("serialisable")))
-            .collect();
-        println!("{}", serde_json::Value::Object(map));
+    if c.json {
+        print_json(spoken.iter().map(|(name, s)| (name.clone(), s)));
     } else {
         println!("{:<14} {:>7} {:>6}", "split", "bleu", "paths");
         for (name, s) in &spoken {
