@@ -707,12 +707,15 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
         let speaker =
             checkpoint::load_speaker(&bt.speaker, store.dim() as i64, settings.device, Some(&vocab))
                 .with_context(|| format!("--speaker {}", bt.speaker.display()))?;
-        let aug = Split::load(&record.data_dir, &bt.aug_split, &world)?;
+        // A split of the dataset folder by name, or any R2R-format file by path.
+        let aug_file = if bt.aug_split.ends_with(".json") {
+            std::path::PathBuf::from(&bt.aug_split)
+        } else {
+            sim::world::split_path(&record.data_dir, &bt.aug_split)
+        };
+        let aug = Split::load_file(&aug_file, &bt.aug_split, &world)?;
         if aug.routes.is_empty() {
-            bail!(
-                "{}: no augmentation routes",
-                sim::world::split_path(&record.data_dir, &bt.aug_split).display()
-            );
+            bail!("{}: no augmentation routes", aug_file.display());
         }
         tracing::info!(routes = aug.routes.len(), envdrop = ?bt.envdrop, p = bt.envdrop_p, "back translation on {}", bt.aug_split);
         trainer = trainer.with_back_translation(

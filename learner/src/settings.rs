@@ -145,7 +145,8 @@ pub struct Options {
     /// --mode bt: the speaker checkpoint (e.g. runs/speaker/best).
     #[arg(long, value_name = "DIR")]
     pub speaker: Option<PathBuf>,
-    /// --mode bt: split of augmentation routes (their instructions are not read) [default: aug].
+    /// --mode bt: split of augmentation routes, or an R2R-format file (a path ending in
+    /// .json); their instructions are not read [default: aug].
     #[arg(long)]
     pub aug_split: Option<String>,
     /// --mode bt: tied, untied, feat or none [default: tied].
