@@ -10,13 +10,16 @@
 # and val_unseen; `learner ablation` writes DIR/ablation.md and DIR/ablation.png. Seeds
 # run side by side, one libtorch thread each (two seeds fill this 2-core machine).
 #
-# The world: the synthetic world with 6 training buildings of 240 routes each and a
-# per-building style shift of 1.0 (the default world has 18 buildings of 80 routes and
-# 0.5): fewer, more distinct training buildings, so that IL+RL learns their look and the
-# seen/unseen gap the paper's method addresses exists (README "Results").
+# The world: the synthetic world with 6 training buildings of 40 annotated routes each and
+# a per-building style shift of 1.0 (the default world has 18 buildings of 80 routes and
+# 0.5): few, distinct training environments seen many times over, so that IL+RL learns
+# them and the seen/unseen gap the paper's method addresses can open (README "Results":
+# with 240 routes per building there was none at this budget).
 #
-# Budgets (env overrides): IL_ITERS, RL_ITERS, ILRL_ITERS (300), SPEAKER_ITERS (1000),
-# BT_ITERS (100), EVAL_EVERY (100).
+# Running it again with the same --out keeps every row already evaluated and finishes the
+# rest. Budgets (env overrides): IL_ITERS, RL_ITERS, ILRL_ITERS (300), SPEAKER_ITERS (600),
+# SPEAKER_LR (5e-4: five times the paper's 1e-4, so that the speaker reads its routes within
+# this budget), BT_ITERS (50), EVAL_EVERY (100).
 set -euo pipefail
 . "$(dirname "${BASH_SOURCE[0]}")/setup.sh" || exit 1
 cd "$ENVDROP_ROOT"
@@ -35,8 +38,9 @@ done
 ILRL_ITERS="${ILRL_ITERS:-300}"
 IL_ITERS="${IL_ITERS:-$ILRL_ITERS}"
 RL_ITERS="${RL_ITERS:-$ILRL_ITERS}"
-SPEAKER_ITERS="${SPEAKER_ITERS:-1000}"
-BT_ITERS="${BT_ITERS:-100}"
+SPEAKER_ITERS="${SPEAKER_ITERS:-600}"
+SPEAKER_LR="${SPEAKER_LR:-5e-4}"
+BT_ITERS="${BT_ITERS:-50}"
 EVAL_EVERY="${EVAL_EVERY:-100}"
 
 cargo build --release --bins
@@ -46,7 +50,7 @@ for b in r2r learner evaluator; do cp target/release/$b "$OUT/bin/$b"; done
 BIN="$OUT/bin"
 WORLD="$OUT/world"
 if [ ! -f "$WORLD/R2R_train.json" ]; then
-  "$BIN/r2r" synth --seed 0 --buildings 6 --train-routes 240 --val-seen-routes 24 --style 1.0 --out "$WORLD" >/dev/null
+  "$BIN/r2r" synth --seed 0 --buildings 6 --train-routes 40 --val-seen-routes 24 --style 1.0 --out "$WORLD" >/dev/null
 fi
 if [ ! -f "$WORLD/R2R_explore.json" ]; then
   # Pre-exploration: routes in the unseen buildings, without instructions.
@@ -57,25 +61,37 @@ STORE="$WORLD/features/$FEATURES.r2rf"
 
 evaluate() { # run folder
   "$BIN/evaluator" run --checkpoint "$1/best" --data-dir "$WORLD" --features "$STORE" \
-    --split val_seen --split val_unseen --threads 1 --json >"$1/eval.json"
+    --split val_seen --split val_unseen --threads 1 --json >"$1/eval.json.tmp"
+  mv "$1/eval.json.tmp" "$1/eval.json"
+}
+
+# A row whose evaluation exists is kept: running the script again finishes what is missing.
+row() { # run folder, learner args...
+  local dir="$1"; shift
+  [ -f "$dir/eval.json" ] && return 0
+  "$BIN/learner" "$@" --out "$dir" && evaluate "$dir"
 }
 
 one_seed() {
   local seed="$1" dir="$OUT/seed$1"
   local common=(--data-dir "$WORLD" --features "$STORE" --seed "$seed" --threads 1 --eval-every "$EVAL_EVERY" --select-split val_unseen --force)
   mkdir -p "$dir"
-  "$BIN/learner" --mode il --iters "$IL_ITERS" "${common[@]}" --out "$dir/il" && evaluate "$dir/il"
-  "$BIN/learner" --mode rl --iters "$RL_ITERS" "${common[@]}" --out "$dir/rl" && evaluate "$dir/rl"
-  "$BIN/learner" --mode ilrl --iters "$ILRL_ITERS" "${common[@]}" --out "$dir/ilrl" && evaluate "$dir/ilrl"
-  "$BIN/learner" speaker --data-dir "$WORLD" --features "$STORE" --seed "$seed" --threads 1 \
-    --iters "$SPEAKER_ITERS" --eval-every "$SPEAKER_ITERS" --select-split val_seen --force --out "$dir/speaker"
-  "$BIN/evaluator" speak --checkpoint "$dir/speaker/best" --data-dir "$WORLD" --features "$STORE" \
-    --split val_seen --split val_unseen --threads 1 --out "$dir/speaker" --json >"$dir/speaker/bleu.json"
+  row "$dir/il" --mode il --iters "$IL_ITERS" "${common[@]}"
+  row "$dir/rl" --mode rl --iters "$RL_ITERS" "${common[@]}"
+  row "$dir/ilrl" --mode ilrl --iters "$ILRL_ITERS" "${common[@]}"
+  if [ ! -f "$dir/speaker/bleu.json" ]; then
+    "$BIN/learner" speaker --data-dir "$WORLD" --features "$STORE" --seed "$seed" --threads 1 \
+      --iters "$SPEAKER_ITERS" --lr "$SPEAKER_LR" --eval-every "$SPEAKER_ITERS" --select-split val_seen --force \
+      --out "$dir/speaker"
+    "$BIN/evaluator" speak --checkpoint "$dir/speaker/best" --data-dir "$WORLD" --features "$STORE" \
+      --split val_seen --split val_unseen --threads 1 --out "$dir/speaker" --json >"$dir/speaker/bleu.json.tmp"
+    mv "$dir/speaker/bleu.json.tmp" "$dir/speaker/bleu.json"
+  fi
   local bt=(--mode bt --init "$dir/ilrl/best" --speaker "$dir/speaker/best" --iters "$BT_ITERS")
   for kind in none feat untied tied; do
-    "$BIN/learner" "${bt[@]}" --envdrop "$kind" "${common[@]}" --out "$dir/bt-$kind" && evaluate "$dir/bt-$kind"
+    row "$dir/bt-$kind" "${bt[@]}" --envdrop "$kind" "${common[@]}"
   done
-  "$BIN/learner" "${bt[@]}" --envdrop tied --aug-split explore "${common[@]}" --out "$dir/preexplore" && evaluate "$dir/preexplore"
+  row "$dir/preexplore" "${bt[@]}" --envdrop tied --aug-split explore "${common[@]}"
 }
 
 started=$(date +%s)
