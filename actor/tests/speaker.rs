@@ -419,5 +419,11 @@ fn a_back_translation_record_replays_bit_exactly() {
         assert!(a.equal(&b), "{kind:?}: replayed log-probs differ");
         assert!(Graph::stack(&live.graph.values).equal(&Graph::stack(&again.graph.values)));
         assert_eq!(again.trajectory, record);
+        // A draw whose rate is not a probability is refused before anything runs.
+        let mut bad = record.clone();
+        bad.environment = Some(EnvironmentDraw { p: 1.5, ..draw });
+        let mut env = sim::BatchEnv::new(&t.world, EnvConfig::default());
+        let e = replay(fresh_policy, &mut env, &bad, &mut RolloutTimings::default()).unwrap_err();
+        assert!(e.to_string().contains("rate 1.5"), "{e}");
     }
 }
