@@ -411,8 +411,13 @@ pub(crate) struct Checkpoints<'a> {
 }
 
 impl<'a> Checkpoints<'a> {
-    pub(crate) fn new(out: &'a Path, selecting: bool, best: f64) -> Checkpoints<'a> {
-        Checkpoints { out, selecting, best }
+    /// With the selection scores of the evaluations a resumed run already has.
+    pub(crate) fn new(out: &'a Path, selecting: bool, earlier: impl Iterator<Item = f64>) -> Checkpoints<'a> {
+        Checkpoints {
+            out,
+            selecting,
+            best: earlier.fold(f64::NEG_INFINITY, f64::max),
+        }
     }
 
     /// After an evaluation with selection score `score`; `save` writes a folder.
@@ -743,16 +748,10 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
     };
     let mut metrics_file = rewrite_metrics(&out.join("metrics.jsonl"), &metrics)?;
     let select = record.select_split.clone();
-    let best_sr = select
-        .as_ref()
-        .map(|s| {
-            metrics
-                .iter()
-                .filter_map(|r| r.splits.get(s).map(|m| m.sr))
-                .fold(f64::NEG_INFINITY, f64::max)
-        })
-        .unwrap_or(f64::NEG_INFINITY);
-    let mut checkpoints = Checkpoints::new(out, select.is_some(), best_sr);
+    let earlier = metrics
+        .iter()
+        .filter_map(|r| select.as_ref().and_then(|s| r.splits.get(s)).map(|m| m.sr));
+    let mut checkpoints = Checkpoints::new(out, select.is_some(), earlier);
     tracing::info!(
         episodes = train_split.episodes.len(),
         vocab = vocab.len(),

@@ -307,16 +307,10 @@ pub fn train(options: &SpeakerOptions, stop: &AtomicBool) -> Result<Option<Speak
     };
     let mut metrics_file = rewrite_metrics(&out.join("metrics.jsonl"), &metrics)?;
     let select = run.select_split.clone();
-    let best = select
-        .as_ref()
-        .map(|s| {
-            metrics
-                .iter()
-                .filter_map(|r| r.splits.get(s).map(|m| m.bleu))
-                .fold(f64::NEG_INFINITY, f64::max)
-        })
-        .unwrap_or(f64::NEG_INFINITY);
-    let mut checkpoints = Checkpoints::new(out, select.is_some(), best);
+    let earlier = metrics
+        .iter()
+        .filter_map(|r| select.as_ref().and_then(|s| r.splits.get(s)).map(|m| m.bleu));
+    let mut checkpoints = Checkpoints::new(out, select.is_some(), earlier);
     tracing::info!(
         instructions = split.episodes.len(),
         vocab = vocab.len(),
