@@ -137,7 +137,7 @@ pub fn rollout(
     spec: RolloutSpec,
     timings: &mut RolloutTimings,
 ) -> Rollout {
-    run(policy, env, episodes, spec, None, timings)
+    run(policy, env, episodes, spec, None, timings).expect("a live rollout takes its own actions")
 }
 
 /// Runs a recorded trajectory again with its seeds, taking its recorded actions: the
@@ -168,7 +168,7 @@ pub fn replay(
         environment: trajectory.environment,
     };
     let recorded: Vec<&[u16]> = trajectory.episodes.iter().map(|e| e.actions.as_slice()).collect();
-    let out = run(policy, env, &episodes, spec, Some(&recorded), timings);
+    let out = run(policy, env, &episodes, spec, Some(&recorded), timings)?;
     // The environment must have ended each episode where the record did.
     for (e, r) in trajectory.episodes.iter().zip(&out.trajectory.episodes) {
         if r.actions.len() != e.actions.len() {
@@ -220,7 +220,7 @@ fn run(
     spec: RolloutSpec,
     recorded: Option<&[&[u16]]>,
     timings: &mut RolloutTimings,
-) -> Rollout {
+) -> Result<Rollout, RecordError> {
     let Policy {
         follower, featurizer, ..
     } = policy;
@@ -291,6 +291,28 @@ fn run(
         let host = |t: &Tensor| Vec::<i64>::try_from(t.to_device(Device::Cpu)).expect("indices");
         let (chosen, chosen_tensor): (Vec<i64>, Tensor) = match (recorded, &probs) {
             (Some(actions), _) => {
+                // A recorded action must exist and be one of the step's candidates.
+                for &i in &alive {
+                    let count = env.observations()[i].candidate_count as usize;
+                    let instr_id = || episodes[i].instr_id.clone();
+                    match actions[i].get(step) {
+                        None => {
+                            return Err(RecordError::EndsOnMove {
+                                instr_id: instr_id(),
+                                steps: step,
+                            });
+                        }
+                        Some(&a) if a as usize > count => {
+                            return Err(RecordError::Action {
+                                instr_id: instr_id(),
+                                step,
+                                action: a,
+                                candidates: count + 1,
+                            });
+                        }
+                        Some(_) => {}
+                    }
+                }
                 let chosen: Vec<i64> = alive.iter().map(|&i| i64::from(actions[i][step])).collect();
                 let tensor = Tensor::from_slice(&chosen).to_device(device);
                 (chosen, tensor)
@@ -381,7 +403,7 @@ fn run(
         r.success = env.stopped(i) && env.observations()[i].distance < radius;
         r.bootstrap = bootstrap[i];
     }
-    Rollout {
+    Ok(Rollout {
         trajectory: Trajectory {
             actor: spec.actor,
             policy_version: spec.policy_version,
@@ -392,5 +414,5 @@ fn run(
             episodes: records,
         },
         graph,
-    }
+    })
 }

@@ -168,6 +168,25 @@ pub enum RecordError {
     NoTokens { instr_id: String },
     #[error("trajectory: environmental dropout rate {p} outside [0, 1)")]
     BadRate { p: f64 },
+    #[error("trajectory episode {instr_id}: {field} at step {step} is not finite")]
+    NotFinite {
+        instr_id: String,
+        field: &'static str,
+        step: usize,
+    },
+    #[error(
+        "trajectory episode {instr_id}: action {action} at step {step}, but the step has {candidates} candidates"
+    )]
+    Action {
+        instr_id: String,
+        step: usize,
+        action: u16,
+        candidates: usize,
+    },
+    #[error(
+        "trajectory episode {instr_id}: the record ends after {steps} steps on a move (no stop, not at the step limit)"
+    )]
+    EndsOnMove { instr_id: String, steps: usize },
 }
 
 impl EpisodeRecord {
@@ -216,6 +235,22 @@ impl EpisodeRecord {
                     steps,
                 });
             }
+        }
+        for (field, values) in [("log_probs", &self.log_probs), ("rewards", &self.rewards)] {
+            if let Some(step) = values.iter().position(|v| !v.is_finite()) {
+                return Err(RecordError::NotFinite {
+                    instr_id: self.instr_id.clone(),
+                    field,
+                    step,
+                });
+            }
+        }
+        if !self.bootstrap.is_finite() {
+            return Err(RecordError::NotFinite {
+                instr_id: self.instr_id.clone(),
+                field: "bootstrap",
+                step: self.actions.len(),
+            });
         }
         Ok(())
     }

@@ -11,6 +11,7 @@
 pub mod ablation;
 pub mod bench;
 pub mod curve;
+pub mod remote;
 pub mod settings;
 pub mod speaker;
 
@@ -23,7 +24,8 @@ use std::sync::mpsc::{Receiver, Sender};
 use std::time::Instant;
 
 use actor::{
-    Actor, Delivery, Feedback, Graph, Policy, Rollout, RolloutTimings, Trajectory, derive_seed, replay,
+    Actor, Delivery, EpisodeInput, Feedback, Graph, Policy, Rollout, RolloutTimings, Trajectory, derive_seed,
+    replay,
 };
 use anyhow::{Context, Result, bail};
 use model::batch::Featurizer;
@@ -37,6 +39,7 @@ use sim::env::EnvConfig;
 use sim::features::{FeatureStore, default_store_path};
 use sim::{BatchEnv, World};
 use tch::{Tensor, nn};
+use transport::{OrderEpisode, WorkOrder};
 
 pub use settings::{Mode, Options, RunRecord, Settings};
 
@@ -89,6 +92,8 @@ pub struct Trainer<'a> {
     pub rejected: u64,
     /// The second stage's augmentation, in `--mode bt`.
     pub back_translation: Option<BackTranslation<'a>>,
+    /// Actor processes that run the rollouts on annotated episodes (none: in-process).
+    pub remote: Option<remote::Remote>,
 }
 
 /// Back translation's part of an iteration (released `bt.bash`): an IL and an RL rollout
@@ -173,6 +178,7 @@ impl<'a> Trainer<'a> {
             replay_timings: RolloutTimings::default(),
             rejected: 0,
             back_translation: None,
+            remote: None,
         }
     }
 
@@ -306,24 +312,72 @@ impl<'a> Trainer<'a> {
         backward_seconds: &mut f64,
     ) -> Result<IterationReport> {
         let seed = iteration_seed(run_seed, iter);
-        let policy = Policy {
-            follower: &self.follower,
-            featurizer: &self.featurizer,
-            vocab: self.vocab,
+        let version = iter - 1;
+        let weights = IlWeights {
+            annotated: if matches!(mix.mode, Mode::Ilrl | Mode::Bt) {
+                mix.lambda
+            } else {
+                1.0
+            },
+            augmented: mix.aug_lambda,
         };
-        for a in &mut self.actors {
-            let rollout = a.act(
-                policy,
-                split,
-                mix.batch,
-                iter - 1,
-                derive_seed(seed, u64::from(a.id)),
-            );
-            self.sender
-                .send(Delivery::Live(rollout))
-                .expect("the trainer holds the queue");
+        // One rollout per actor slot on annotated episodes: its episodes from the slot's
+        // stream, its draws from the iteration's seed and the slot.
+        let jobs: Vec<(u32, Feedback, Vec<EpisodeInput>, u64)> = self
+            .actors
+            .iter_mut()
+            .map(|a| {
+                let inputs = a
+                    .next_batch(mix.batch)
+                    .into_iter()
+                    .map(|i| EpisodeInput::new(&split.episodes[i], self.vocab))
+                    .collect();
+                (a.id, a.feedback, inputs, derive_seed(seed, u64::from(a.id)))
+            })
+            .collect();
+        let mut parts: Vec<(Tensor, Option<f64>, Trajectory)> = Vec::new();
+        if let Some(mut remote) = self.remote.take() {
+            let world = self.replay_env.world();
+            let orders: Vec<WorkOrder> = jobs
+                .iter()
+                .map(|(slot, feedback, inputs, seed)| WorkOrder {
+                    id: iter * 16 + u64::from(*slot),
+                    policy_version: version,
+                    feedback: *feedback,
+                    slot: *slot,
+                    seed: *seed,
+                    environment: None,
+                    episodes: inputs.iter().map(|e| order_episode(world, e)).collect(),
+                })
+                .collect();
+            remote.publish(version);
+            let collected = remote.collect(orders, version, |arrival| {
+                self.loss(Delivery::Record(arrival.trajectory), weights)
+            });
+            self.remote = Some(remote);
+            parts = collected?;
+        } else {
+            let policy = Policy {
+                follower: &self.follower,
+                featurizer: &self.featurizer,
+                vocab: self.vocab,
+            };
+            let rollouts: Vec<Rollout> = self
+                .actors
+                .iter_mut()
+                .zip(&jobs)
+                .map(|(a, (_, _, inputs, seed))| a.act_on(policy, inputs, version, *seed, None))
+                .collect();
+            for r in rollouts {
+                parts.push(self.loss(Delivery::Live(r), weights)?);
+            }
         }
         if let Some(bt) = &mut self.back_translation {
+            let policy = Policy {
+                follower: &self.follower,
+                featurizer: &self.featurizer,
+                vocab: self.vocab,
+            };
             for a in &mut bt.actors {
                 let actor_seed = derive_seed(seed, u64::from(a.id));
                 let draw = actor::EnvironmentDraw {
@@ -340,40 +394,36 @@ impl<'a> Trainer<'a> {
                 let inputs =
                     actor::speak::back_translate(&bt.speaker, &self.featurizer, bt.world, &routes, &draw)?;
                 bt.speak_seconds += clock.elapsed().as_secs_f64();
-                let rollout = a.act_on(policy, &inputs, iter - 1, actor_seed, Some(draw));
+                let rollout = a.act_on(policy, &inputs, version, actor_seed, Some(draw));
                 self.sender
                     .send(Delivery::Live(rollout))
                     .expect("the trainer holds the queue");
             }
         }
-        let weights = IlWeights {
-            annotated: if matches!(mix.mode, Mode::Ilrl | Mode::Bt) {
-                mix.lambda
-            } else {
-                1.0
-            },
-            augmented: mix.aug_lambda,
-        };
         let mut loss = Tensor::zeros([], (tch::Kind::Float, self.featurizer.device()));
         let mut sampled_sr = f64::NAN;
         let (mut episodes, mut steps) = (0, 0);
-        while let Ok(delivery) = self.queue.try_recv() {
-            // A record from elsewhere that does not fit is dropped, not the run.
-            let from_elsewhere = matches!(delivery, Delivery::Record(_));
-            let (l, sr, t) = match self.loss(delivery, weights) {
-                Ok(taken) => taken,
-                Err(e) if from_elsewhere => {
-                    self.rejected += 1;
-                    tracing::warn!("dropping a trajectory record: {e:#}");
-                    continue;
-                }
-                Err(e) => return Err(e),
-            };
+        let mut add = |(l, sr, t): (Tensor, Option<f64>, Trajectory)| {
             episodes += t.episodes.len();
             steps += t.steps();
             loss += l;
             if t.environment.is_none() {
                 sampled_sr = sr.unwrap_or(sampled_sr);
+            }
+        };
+        for part in parts {
+            add(part);
+        }
+        while let Ok(delivery) = self.queue.try_recv() {
+            // A record from elsewhere that does not fit is dropped, not the run.
+            let from_elsewhere = matches!(delivery, Delivery::Record(_));
+            match self.loss(delivery, weights) {
+                Ok(taken) => add(taken),
+                Err(e) if from_elsewhere => {
+                    self.rejected += 1;
+                    tracing::warn!("dropping a trajectory record: {e:#}");
+                }
+                Err(e) => return Err(e),
             }
         }
         let clock = Instant::now();
@@ -388,6 +438,26 @@ impl<'a> Trainer<'a> {
             episodes,
             steps,
         })
+    }
+}
+
+/// Nanoseconds since the epoch, for run ids.
+fn started_nanos() -> u128 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos())
+}
+
+/// An episode of a work order, by ids.
+fn order_episode(world: &World, e: &EpisodeInput) -> OrderEpisode {
+    let scan = world.scan(e.start.scan);
+    OrderEpisode {
+        instr_id: e.instr_id.clone(),
+        scan: scan.name().to_owned(),
+        start: scan.viewpoint_id(e.start.start).to_owned(),
+        goal: scan.viewpoint_id(e.start.goal).to_owned(),
+        heading: e.start.heading,
+        tokens: e.tokens.clone(),
     }
 }
 
@@ -734,6 +804,30 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
         );
     }
     trainer.skip(start_iter - 1, record.batch);
+    if let Some(d) = &settings.distributed {
+        let mut variables: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+        variables.sort_by(|a, b| a.0.cmp(&b.0));
+        let actor_config = transport::worker::ActorConfig {
+            follower: config.clone(),
+            orientation: ORIENTATION,
+            max_steps: env_config.max_steps,
+            reward: env_config.reward,
+            success_radius: env_config.success_radius,
+        };
+        let info = transport::RunInfo {
+            run: format!("{:x}-{:x}", std::process::id(), started_nanos()),
+            dataset_hash: transport::fingerprint::world_hash(&world),
+            feature_hash: transport::fingerprint::store_hash(&store),
+            config_json: serde_json::to_string(&actor_config)?,
+        };
+        trainer.remote = Some(remote::Remote::start(
+            d,
+            info,
+            variables,
+            &record.data_dir,
+            &record.features,
+        )?);
+    }
     let manifest_for = |iteration: u64| Manifest {
         format: 1,
         follower: config.clone(),
@@ -826,6 +920,8 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
                 checkpoint::save(dir, &vs, &optimizer.state(), &manifest_for(iter))
             })?;
             last_eval = Some(evaluation);
+        } else if iter % settings.save_every == 0 {
+            checkpoint::save(&out.join("last"), &vs, &optimizer.state(), &manifest_for(iter))?;
         }
         if stop.load(Ordering::Relaxed) {
             bar.suspend(|| tracing::info!("stopping after iteration {iter} as asked"));

@@ -158,6 +158,46 @@ pub struct Options {
     /// --mode bt: λ of the IL loss on augmented episodes [default: 0.6].
     #[arg(long)]
     pub aug_lambda: Option<f64>,
+    /// Rollouts in N local actor processes (the `actor` binary's loop, started by the
+    /// learner) instead of in-process; 0: in-process [default: 0].
+    #[arg(long)]
+    pub actors: Option<usize>,
+    /// Transport to the actors: grpc [default: grpc].
+    #[arg(long, value_enum)]
+    pub transport: Option<Transport>,
+    /// Accept actors over gRPC on ADDR (HOST:PORT; port 0: any) [default with --actors:
+    /// 127.0.0.1:0, loopback only].
+    #[arg(long, value_name = "ADDR")]
+    pub listen: Option<String>,
+    /// libtorch threads of each local actor [default: --threads].
+    #[arg(long)]
+    pub actor_threads: Option<u32>,
+    /// Seconds before a silent actor's work order goes to another actor [default: 30].
+    #[arg(long, value_name = "SECONDS")]
+    pub actor_timeout: Option<f64>,
+    /// Write last/ every N iterations as well as after each evaluation [default: 200].
+    #[arg(long)]
+    pub save_every: Option<u64>,
+}
+
+/// `--transport`: how records and snapshots travel between actors and the learner.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Transport {
+    /// gRPC streams (`vln.v1.Rollout`), on one host or many.
+    Grpc,
+}
+
+/// Where rollouts run: in the learner's process, or in actor processes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Distributed {
+    /// Local actor processes the learner starts.
+    pub actors: usize,
+    pub transport: Transport,
+    /// The address the learner serves actors on.
+    pub listen: std::net::SocketAddr,
+    pub actor_threads: u32,
+    pub actor_timeout: std::time::Duration,
 }
 
 impl Options {
@@ -196,6 +236,12 @@ impl Options {
             envdrop: self.envdrop.or(base.envdrop),
             envdrop_p: self.envdrop_p.or(base.envdrop_p),
             aug_lambda: self.aug_lambda.or(base.aug_lambda),
+            actors: self.actors.or(base.actors),
+            transport: self.transport.or(base.transport),
+            listen: self.listen.or(base.listen),
+            actor_threads: self.actor_threads.or(base.actor_threads),
+            actor_timeout: self.actor_timeout.or(base.actor_timeout),
+            save_every: self.save_every.or(base.save_every),
         }
     }
 
@@ -225,8 +271,45 @@ impl Options {
             max_steps: self.max_steps.unwrap_or(35),
             reward: self.reward.unwrap_or_default(),
             back_translation: None,
+            distributed: None,
+            save_every: self.save_every.unwrap_or(200),
             explicit: explicit.clone(),
         };
+        if settings.save_every == 0 {
+            bail!("--save-every must be at least 1");
+        }
+        let actors = explicit.actors.unwrap_or(0);
+        if actors > 0 || explicit.listen.is_some() {
+            let listen = explicit.listen.clone().unwrap_or_else(|| "127.0.0.1:0".into());
+            let listen: std::net::SocketAddr = listen
+                .parse()
+                .with_context(|| format!("--listen {listen}: expected HOST:PORT (an IP address)"))?;
+            let timeout = explicit.actor_timeout.unwrap_or(30.0);
+            if !(timeout.is_finite() && timeout > 0.0) {
+                bail!("--actor-timeout must be a positive number of seconds");
+            }
+            let actor_threads = explicit.actor_threads.unwrap_or(settings.threads.max(1) as u32);
+            if actor_threads == 0 {
+                bail!("--actor-threads must be at least 1");
+            }
+            settings.distributed = Some(Distributed {
+                actors,
+                transport: explicit.transport.unwrap_or(Transport::Grpc),
+                listen,
+                actor_threads,
+                actor_timeout: std::time::Duration::from_secs_f64(timeout),
+            });
+        } else if let Some(flag) = [
+            ("--transport", explicit.transport.is_some()),
+            ("--actor-threads", explicit.actor_threads.is_some()),
+            ("--actor-timeout", explicit.actor_timeout.is_some()),
+        ]
+        .iter()
+        .find(|(_, given)| *given)
+        .map(|(f, _)| f)
+        {
+            bail!("{flag} applies with --actors N or --listen ADDR only");
+        }
         let mode = settings.mode;
         let bt_flags = [
             ("--init", explicit.init.is_some()),
@@ -306,6 +389,10 @@ pub struct Settings {
     pub reward: Reward,
     /// --mode bt's settings (none for other modes, and when resuming: then the run's).
     pub back_translation: Option<BackTranslationRecord>,
+    /// Actor processes (none: rollouts in-process).
+    pub distributed: Option<Distributed>,
+    /// Iterations between last/ checkpoints.
+    pub save_every: u64,
     /// The options as given, before defaults: what `--resume` checks against the run.
     pub explicit: Options,
 }

@@ -32,6 +32,8 @@ enum Command {
         #[arg(long, value_name = "DIR")]
         dir: PathBuf,
     },
+    /// Run as a rollout actor of a learner elsewhere (the `actor` binary's flags).
+    Actor(transport::worker::ActorOptions),
     /// Train the speaker (paper §3.3.3) with teacher forcing.
     Speaker(learner::speaker::SpeakerOptions),
     /// Seconds per training iteration and where they go.
@@ -53,7 +55,11 @@ enum Command {
 }
 
 fn main() -> std::process::ExitCode {
-    sim::cli::exit(run(Cli::parse()))
+    let cli = Cli::parse();
+    if let Some(Command::Actor(options)) = &cli.command {
+        return sim::cli::exit(transport::worker::main(options));
+    }
+    sim::cli::exit(run(cli))
 }
 
 fn run(cli: Cli) -> Result<()> {

@@ -1,0 +1,273 @@
+//! Rollouts in actor processes: the learner's [`Intake`] served over gRPC, the local
+//! actor processes it starts (and stops), and one iteration's work orders sent out and
+//! their records checked and collected. A record must answer its order exactly (slot,
+//! feedback, seeds, policy version, episodes); anything else is dropped, counted, logged
+//! with the actor and the field, and its order goes out again, so the run goes on and
+//! computes what it would have computed in-process.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use actor::{RolloutSeeds, Trajectory};
+use anyhow::{Context, Result, bail};
+use tch::Tensor;
+use transport::{Arrival, Intake, RunInfo, Snapshot, WorkOrder};
+
+use crate::settings::Distributed;
+
+/// Local actor processes, killed when dropped (those that have not exited by then).
+#[derive(Debug, Default)]
+pub struct Children(Vec<Child>);
+
+impl Drop for Children {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            let _ = c.kill();
+        }
+        for c in &mut self.0 {
+            let _ = c.wait();
+        }
+    }
+}
+
+impl Drop for Remote {
+    /// Tells the actors the run is over and gives the local ones a moment to exit.
+    fn drop(&mut self) {
+        self.intake.close();
+        let deadline = Instant::now() + Duration::from_secs(3);
+        while self.children_alive() > 0 && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+/// What the transport cost so far (for logs and benchmarks).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct RemoteStats {
+    /// Building snapshots, seconds.
+    pub snapshot_seconds: f64,
+    pub snapshot_bytes: usize,
+    /// Waiting for records, seconds.
+    pub wait_seconds: f64,
+    /// Records dropped as not answering their order or not fitting the world.
+    pub rejected: u64,
+    pub applied: u64,
+}
+
+/// The learner's end of distributed rollouts.
+#[derive(Debug)]
+pub struct Remote {
+    pub intake: Arc<Intake>,
+    /// The follower's variables (sharing storage with the trained ones), sorted by name.
+    variables: Vec<(String, Tensor)>,
+    pub server: transport::grpc::Server,
+    children: Children,
+    pub stats: RemoteStats,
+}
+
+/// The program that runs a local actor: `$ENVDROP_ACTOR` if set, else the `actor` binary
+/// beside this one, else this program's own `actor` subcommand (the learner binary).
+fn actor_program() -> Result<(PathBuf, Vec<String>)> {
+    if let Some(p) = std::env::var_os("ENVDROP_ACTOR") {
+        return Ok((PathBuf::from(p), Vec::new()));
+    }
+    let exe = std::env::current_exe().context("locating the learner binary")?;
+    let is_learner = exe
+        .file_name()
+        .and_then(|n| n.to_str())
+        .is_some_and(|n| n.starts_with("learner"));
+    if is_learner {
+        return Ok((exe, vec!["actor".into()]));
+    }
+    let sibling = exe.with_file_name("actor");
+    if sibling.is_file() {
+        return Ok((sibling, Vec::new()));
+    }
+    bail!(
+        "no actor program: set ENVDROP_ACTOR or build the `actor` binary beside {}",
+        exe.display()
+    )
+}
+
+impl Remote {
+    /// Serves the intake on `d.listen` and starts `d.actors` local actors on `data_dir`
+    /// and `features`.
+    pub fn start(
+        d: &Distributed,
+        info: RunInfo,
+        variables: Vec<(String, Tensor)>,
+        data_dir: &Path,
+        features: &Path,
+    ) -> Result<Remote> {
+        let intake = Arc::new(Intake::new(info, d.actor_timeout));
+        let server = transport::grpc::serve(Arc::clone(&intake), d.listen)?;
+        let url = format!("grpc://{}", server.addr);
+        let mut children = Children::default();
+        if d.actors > 0 {
+            let (program, prefix) = actor_program()?;
+            for k in 0..d.actors {
+                let mut cmd = Command::new(&program);
+                cmd.args(&prefix)
+                    .arg("--learner")
+                    .arg(&url)
+                    .arg("--data-dir")
+                    .arg(data_dir)
+                    .arg("--features")
+                    .arg(features)
+                    .arg("--threads")
+                    .arg(d.actor_threads.to_string())
+                    .arg("--name")
+                    .arg(format!("local-{k}"))
+                    .arg("--exit-with-parent");
+                // Its own process group: a Ctrl-C reaches the learner, which finishes its
+                // iteration with the actors still there, then stops them.
+                std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
+                let child = cmd
+                    .spawn()
+                    .with_context(|| format!("starting actor {k}: {}", program.display()))?;
+                children.0.push(child);
+            }
+            tracing::info!(actors = d.actors, "started local actors on {url}");
+        }
+        Ok(Remote {
+            intake,
+            variables,
+            server,
+            children,
+            stats: RemoteStats::default(),
+        })
+    }
+
+    /// Local actor processes still running.
+    pub fn children_alive(&mut self) -> usize {
+        self.children
+            .0
+            .iter_mut()
+            .map(|c| matches!(c.try_wait(), Ok(None)))
+            .filter(|&alive| alive)
+            .count()
+    }
+
+    /// Publishes the policy as `version`.
+    pub fn publish(&mut self, version: u64) {
+        let clock = Instant::now();
+        let snapshot = Snapshot::of_variables(&self.variables, version);
+        self.stats.snapshot_bytes = snapshot.len();
+        self.intake.publish(snapshot);
+        self.stats.snapshot_seconds += clock.elapsed().as_secs_f64();
+    }
+
+    /// Sends out `orders` and returns, by order, each accepted answer: `accept` turns a
+    /// checked arrival into what the learner keeps, or an error that drops it (and sends
+    /// its order out again).
+    pub fn collect<T>(
+        &mut self,
+        orders: Vec<WorkOrder>,
+        version: u64,
+        mut accept: impl FnMut(Arrival) -> Result<T>,
+    ) -> Result<Vec<T>> {
+        let mut open: BTreeMap<u64, Option<T>> = orders.iter().map(|o| (o.id, None)).collect();
+        self.intake.dispatch(orders);
+        let clock = Instant::now();
+        let mut last_word = Instant::now();
+        while open.values().any(Option::is_none) {
+            let Some(arrival) = self.intake.next_arrival(Duration::from_millis(200)) else {
+                self.intake.reassign_expired();
+                if last_word.elapsed() > Duration::from_secs(10) {
+                    let s = self.intake.stats();
+                    tracing::warn!(
+                        actors = s.actors_alive,
+                        queued = s.queued,
+                        assigned = s.assigned,
+                        "waiting for actors"
+                    );
+                    last_word = Instant::now();
+                }
+                continue;
+            };
+            let (order, actor) = (arrival.order.clone(), arrival.actor);
+            let checked = check_answer(&arrival.order, &arrival.trajectory, version)
+                .map_err(anyhow::Error::msg)
+                .and_then(|()| accept(arrival));
+            match checked {
+                Ok(kept) => {
+                    self.stats.applied += 1;
+                    open.insert(order.id, Some(kept));
+                }
+                Err(e) => {
+                    self.stats.rejected += 1;
+                    tracing::warn!(actor, order = order.id, "dropping a record: {e:#}");
+                    self.intake.retry(order);
+                }
+            }
+        }
+        self.stats.wait_seconds += clock.elapsed().as_secs_f64();
+        Ok(open
+            .into_values()
+            .map(|v| v.expect("every order answered"))
+            .collect())
+    }
+}
+
+/// Whether `t` answers `order`, acted with a policy no newer than `version`; the error
+/// names the field that does not.
+pub fn check_answer(order: &WorkOrder, t: &Trajectory, version: u64) -> Result<(), String> {
+    let field = |name: &str, got: &dyn std::fmt::Debug, want: &dyn std::fmt::Debug| {
+        Err(format!(
+            "record for order {}: {name} is {got:?}, the order's {want:?}",
+            order.id
+        ))
+    };
+    if t.actor != order.slot {
+        return field("actor", &t.actor, &order.slot);
+    }
+    if t.feedback != order.feedback {
+        return field("feedback", &t.feedback, &order.feedback);
+    }
+    if !t.train {
+        return field("train", &t.train, &true);
+    }
+    let seeds = RolloutSeeds::derive(order.seed);
+    if t.seeds != seeds {
+        return field("seeds", &t.seeds, &seeds);
+    }
+    if t.policy_version > version {
+        return Err(format!(
+            "record for order {}: policy_version {} is from the future (the learner is at {version})",
+            order.id, t.policy_version
+        ));
+    }
+    if t.policy_version != order.policy_version {
+        return field("policy_version", &t.policy_version, &order.policy_version);
+    }
+    if t.environment != order.environment {
+        return field("environment", &t.environment, &order.environment);
+    }
+    if t.episodes.len() != order.episodes.len() {
+        return field("episodes (count)", &t.episodes.len(), &order.episodes.len());
+    }
+    for (k, (e, o)) in t.episodes.iter().zip(&order.episodes).enumerate() {
+        if e.instr_id != o.instr_id {
+            return field(&format!("episodes[{k}].instr_id"), &e.instr_id, &o.instr_id);
+        }
+        for (name, got, want) in [
+            ("scan", &e.scan, &o.scan),
+            ("start", &e.start, &o.start),
+            ("goal", &e.goal, &o.goal),
+        ] {
+            if got != want {
+                return field(&format!("episodes[{k}].{name}"), got, want);
+            }
+        }
+        if e.heading.to_bits() != o.heading.to_bits() {
+            return field(&format!("episodes[{k}].heading"), &e.heading, &o.heading);
+        }
+        if e.tokens != o.tokens {
+            return field(&format!("episodes[{k}].tokens"), &e.tokens, &o.tokens);
+        }
+    }
+    Ok(())
+}

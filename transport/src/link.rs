@@ -1,0 +1,56 @@
+//! The actor's side of a transport: one trait, one implementation per transport.
+
+use std::time::Duration;
+
+use actor::Trajectory;
+use proto::WorkOrder;
+
+use crate::snapshot::Snapshot;
+
+/// What an actor says when it joins.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Hello {
+    pub name: String,
+    pub threads: u32,
+    pub capabilities: Vec<String>,
+    pub dataset_hash: String,
+    pub feature_hash: String,
+}
+
+/// What the learner answers.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Welcome {
+    pub actor_id: u32,
+    pub run: String,
+    pub config_json: String,
+}
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum LinkError {
+    /// The learner will not take this actor (data mismatch): do not retry.
+    #[error("refused: {0}")]
+    Refused(String),
+    /// The learner does not know this actor or run (it restarted): register again.
+    #[error("the learner does not know this actor (it restarted): register again")]
+    StaleRun,
+    /// The learner cannot be reached now: retry with backoff.
+    #[error("learner unavailable: {0}")]
+    Unavailable(String),
+    /// The learner has finished its run: stop.
+    #[error("the learner's run is over")]
+    Finished,
+    /// A message the other side would not take.
+    #[error("invalid: {0}")]
+    Invalid(String),
+}
+
+/// An actor's connection to the learner.
+pub trait ActorLink {
+    fn register(&mut self, hello: &Hello) -> Result<Welcome, LinkError>;
+    /// The newest snapshot at or after `min_version`; `None` if the learner has none yet.
+    fn snapshot(&mut self, min_version: u64) -> Result<Option<Snapshot>, LinkError>;
+    /// The next work order, waiting up to `wait`.
+    fn next_order(&mut self, wait: Duration) -> Result<Option<WorkOrder>, LinkError>;
+    /// Submits the record of order `order_id`; returns whether it was a duplicate.
+    fn submit(&mut self, order_id: u64, trajectory: &Trajectory) -> Result<bool, LinkError>;
+}
