@@ -929,6 +929,18 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
         }
     }
     bar.finish_and_clear();
+    if let Some(r) = &trainer.remote {
+        let s = r.intake.stats();
+        tracing::info!(
+            applied = r.stats.applied,
+            rejected = r.stats.rejected,
+            duplicates = s.duplicates,
+            reassigned = s.reassigned,
+            registered = s.registered,
+            snapshot_bytes = r.stats.snapshot_bytes,
+            "distributed rollouts"
+        );
+    }
     checkpoints.finished(|dir| checkpoint::save(dir, &vs, &optimizer.state(), &manifest_for(completed)))?;
     // Evaluations after the checkpointed iteration are dropped from metrics on resume.
     Ok(last_eval)

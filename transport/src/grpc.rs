@@ -139,14 +139,14 @@ impl Rollout for RolloutService {
 #[derive(Debug)]
 pub struct Server {
     pub addr: SocketAddr,
-    shutdown: Option<tokio::sync::oneshot::Sender<()>>,
+    shutdown: Option<tokio::sync::watch::Sender<bool>>,
     thread: Option<std::thread::JoinHandle<()>>,
 }
 
 impl Drop for Server {
     fn drop(&mut self) {
         if let Some(tx) = self.shutdown.take() {
-            let _ = tx.send(());
+            let _ = tx.send(true);
         }
         if let Some(t) = self.thread.take() {
             let _ = t.join();
@@ -165,7 +165,7 @@ pub fn serve(intake: Arc<Intake>, listen: SocketAddr) -> anyhow::Result<Server> 
         .thread_name("rollout-grpc")
         .enable_all()
         .build()?;
-    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let (tx, rx) = tokio::sync::watch::channel(false);
     let thread = std::thread::Builder::new()
         .name("rollout-server".into())
         .spawn(move || {
@@ -182,20 +182,29 @@ pub fn serve(intake: Arc<Intake>, listen: SocketAddr) -> anyhow::Result<Server> 
                 let service = RolloutServer::new(RolloutService { intake })
                     .max_decoding_message_size(MAX_MESSAGE)
                     .max_encoding_message_size(MAX_MESSAGE);
+                let mut stopping = rx.clone();
                 let served = tonic::transport::Server::builder()
                     .add_service(health)
                     .add_service(service)
                     .serve_with_incoming_shutdown(
                         tokio_stream::wrappers::TcpListenerStream::new(listener),
-                        async {
-                            let _ = rx.await;
+                        async move {
+                            let _ = stopping.changed().await;
                         },
-                    )
-                    .await;
-                if let Err(e) = served {
-                    tracing::error!("rollout server: {e}");
+                    );
+                // Graceful shutdown waits for clients to hang up; a second is enough.
+                let mut deadline = rx;
+                tokio::select! {
+                    r = served => if let Err(e) = r {
+                        tracing::error!("rollout server: {e}");
+                    },
+                    _ = async move {
+                        let _ = deadline.changed().await;
+                        tokio::time::sleep(Duration::from_secs(1)).await;
+                    } => {}
                 }
             });
+            runtime.shutdown_background();
         })?;
     tracing::info!("serving vln.v1.Rollout on {addr}");
     Ok(Server {

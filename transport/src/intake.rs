@@ -327,8 +327,8 @@ impl Intake {
         }
     }
 
-    /// Puts back in the queue every order assigned longer than `actor_timeout` ago, and
-    /// forgets actors silent that long; returns the (order, actor) pairs reassigned.
+    /// Puts back in the queue every order assigned longer than `actor_timeout` ago;
+    /// returns the (order, actor) pairs reassigned. (Its actor may still answer first.)
     pub fn reassign_expired(&self) -> Vec<(u64, u32)> {
         let mut inner = self.lock();
         let now = Instant::now();
@@ -341,27 +341,20 @@ impl Intake {
         let mut out = Vec::new();
         for id in expired {
             let a = inner.assigned.remove(&id).expect("expired assignment");
+            let name = inner.actors.get(&a.actor).map_or("?", |s| s.name.as_str());
+            tracing::warn!(
+                order = id,
+                actor = a.actor,
+                name,
+                "work order reassigned after {:?}",
+                self.actor_timeout
+            );
             out.push((id, a.actor));
             inner.queue.push_front(a.order);
             inner.stats.reassigned += 1;
         }
-        let timeout = self.actor_timeout;
-        let gone: Vec<u32> = inner
-            .actors
-            .iter()
-            .filter(|(_, a)| now.duration_since(a.last_seen) >= timeout)
-            .map(|(&id, _)| id)
-            .collect();
-        for id in gone {
-            if let Some(a) = inner.actors.remove(&id) {
-                tracing::warn!(actor = id, name = %a.name, "actor silent for {timeout:?}: forgotten");
-            }
-        }
         drop(inner);
         if !out.is_empty() {
-            for (order, actor) in &out {
-                tracing::warn!(order, actor, "work order reassigned after {timeout:?}");
-            }
             self.published.notify_all();
             self.published_async.notify_waiters();
         }

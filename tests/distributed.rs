@@ -1,0 +1,311 @@
+//! The learner with actor processes over gRPC on loopback: the same results as in-process
+//! with 1 or 2 actors, an actor killed mid-run, the learner killed and resumed, an actor
+//! with other data refused. Every process a test starts is killed when the test ends.
+
+use std::io::BufRead;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc::Receiver;
+use std::time::{Duration, Instant};
+
+use e2e::binary;
+
+fn s(p: &Path) -> String {
+    p.display().to_string()
+}
+
+/// Kills its process when dropped, pass or fail.
+struct Guard(Child);
+
+impl Drop for Guard {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Starts `name` with `args`; its stderr lines arrive on the receiver.
+fn start(name: &str, args: &[String]) -> (Guard, Receiver<String>) {
+    let mut child = Command::new(binary(name))
+        .args(args)
+        .stderr(Stdio::piped())
+        .stdout(Stdio::null())
+        .spawn()
+        .expect("binary starts");
+    let stderr = child.stderr.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    (Guard(child), rx)
+}
+
+/// The first line containing `needle`, within a deadline.
+fn wait_for(lines: &Receiver<String>, needle: &str, seen: &mut Vec<String>) -> String {
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while Instant::now() < deadline {
+        if let Ok(line) = lines.recv_timeout(Duration::from_millis(100)) {
+            seen.push(line.clone());
+            if line.contains(needle) {
+                return line;
+            }
+        }
+    }
+    panic!(
+        "no line with {needle:?} within the deadline; saw:\n{}",
+        seen.join("\n")
+    );
+}
+
+fn finish(mut g: Guard, lines: &Receiver<String>) -> Vec<String> {
+    let deadline = Instant::now() + Duration::from_secs(300);
+    let mut seen = Vec::new();
+    loop {
+        while let Ok(l) = lines.try_recv() {
+            seen.push(l);
+        }
+        if let Some(status) = g.0.try_wait().unwrap() {
+            std::thread::sleep(Duration::from_millis(50));
+            seen.extend(lines.try_iter());
+            assert!(status.success(), "exited with {status}:\n{}", seen.join("\n"));
+            return seen;
+        }
+        assert!(Instant::now() < deadline, "did not finish:\n{}", seen.join("\n"));
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn world(dir: &Path, seed: &str) -> PathBuf {
+    let w = dir.join(format!("world{seed}"));
+    let out = Command::new(binary("r2r"))
+        .args([
+            "synth",
+            "--seed",
+            seed,
+            "--out",
+            &s(&w),
+            "--buildings",
+            "2",
+            "--unseen-buildings",
+            "1",
+        ])
+        .args([
+            "--feature-dim",
+            "16",
+            "--train-routes",
+            "12",
+            "--val-seen-routes",
+            "3",
+            "--val-unseen-routes",
+            "6",
+        ])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    w
+}
+
+fn learner_args(world: &Path, out: &Path, iters: u32, extra: &[&str]) -> Vec<String> {
+    let mut args: Vec<String> = [
+        "--data-dir",
+        &s(world),
+        "--iters",
+        &iters.to_string(),
+        "--eval-every",
+        "2",
+        "--batch",
+        "6",
+        "--threads",
+        "1",
+        "--min-count",
+        "1",
+        "--out",
+        &s(out),
+    ]
+    .iter()
+    .map(|a| a.to_string())
+    .collect();
+    args.extend(extra.iter().map(|a| a.to_string()));
+    args
+}
+
+fn train(world: &Path, out: &Path, iters: u32, extra: &[&str]) -> Vec<String> {
+    let (g, lines) = start("learner", &learner_args(world, out, iters, extra));
+    finish(g, &lines)
+}
+
+fn metrics(run: &Path) -> String {
+    std::fs::read_to_string(run.join("metrics.jsonl")).unwrap()
+}
+
+/// The number after `key=` in the learner's closing "distributed rollouts" line.
+fn counter(lines: &[String], key: &str) -> u64 {
+    let line = lines
+        .iter()
+        .find(|l| l.contains("distributed rollouts"))
+        .unwrap_or_else(|| panic!("no summary line:\n{}", lines.join("\n")));
+    let at = line
+        .find(&format!("{key}="))
+        .unwrap_or_else(|| panic!("{key} in {line}"))
+        + key.len()
+        + 1;
+    line[at..]
+        .split(|c: char| !c.is_ascii_digit())
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap()
+}
+
+fn actor_args(learner: &str, world: &Path) -> Vec<String> {
+    ["--learner", learner, "--data-dir", &s(world), "--threads", "1"]
+        .iter()
+        .map(|a| a.to_string())
+        .collect()
+}
+
+/// The learner's gRPC address from its log.
+fn address(lines: &Receiver<String>, seen: &mut Vec<String>) -> String {
+    let line = wait_for(lines, "serving vln.v1.Rollout on ", seen);
+    let addr = line.rsplit("serving vln.v1.Rollout on ").next().unwrap().trim();
+    format!("grpc://{addr}")
+}
+
+#[test]
+fn one_or_two_actor_processes_give_the_in_process_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = world(dir.path(), "2");
+    let base = dir.path().join("inproc");
+    train(&w, &base, 4, &[]);
+    for n in ["1", "2"] {
+        let run = dir.path().join(format!("actors{n}"));
+        let lines = train(&w, &run, 4, &["--actors", n, "--transport", "grpc"]);
+        assert_eq!(
+            metrics(&run),
+            metrics(&base),
+            "--actors {n}: metrics.jsonl equals the in-process run's"
+        );
+        assert_eq!(
+            counter(&lines, "applied"),
+            8,
+            "--actors {n}: 4 iterations × 2 rollouts, each once"
+        );
+        assert_eq!(counter(&lines, "rejected"), 0);
+        assert_eq!(
+            std::fs::read(run.join("last/model.safetensors")).unwrap(),
+            std::fs::read(base.join("last/model.safetensors")).unwrap(),
+            "--actors {n}: the same weights"
+        );
+    }
+}
+
+#[test]
+fn a_killed_actor_is_replaced_and_the_run_is_unchanged() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = world(dir.path(), "2");
+    let base = dir.path().join("inproc");
+    train(&w, &base, 6, &[]);
+    let run = dir.path().join("killed");
+    let args = learner_args(&w, &run, 6, &["--listen", "127.0.0.1:0", "--actor-timeout", "1"]);
+    let (learner, lines) = start("learner", &args);
+    let mut seen = Vec::new();
+    let url = address(&lines, &mut seen);
+    let (mut doomed, doomed_lines) = start("actor", &actor_args(&url, &w));
+    let mut doomed_seen = Vec::new();
+    wait_for(&doomed_lines, "registered", &mut doomed_seen);
+    // Let it work an iteration or so, then kill it without warning.
+    wait_for(&lines, "iter 1/", &mut seen);
+    doomed.0.kill().unwrap();
+    doomed.0.wait().unwrap();
+    let (_survivor, _) = start("actor", &actor_args(&url, &w));
+    let mut rest = finish(learner, &lines);
+    seen.append(&mut rest);
+    assert_eq!(
+        metrics(&run),
+        metrics(&base),
+        "the run equals an uninterrupted one"
+    );
+    assert_eq!(
+        counter(&seen, "applied"),
+        12,
+        "every work order applied exactly once"
+    );
+    assert_eq!(counter(&seen, "registered"), 2);
+}
+
+#[test]
+fn a_killed_learner_resumes_and_its_actor_comes_back_by_itself() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = world(dir.path(), "2");
+    let base = dir.path().join("inproc");
+    train(&w, &base, 6, &[]);
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let listen = format!("127.0.0.1:{port}");
+    let run = dir.path().join("killed");
+    let (_actor, _actor_lines) = start("actor", &actor_args(&format!("grpc://{listen}"), &w));
+    let args = learner_args(&w, &run, 6, &["--listen", &listen, "--save-every", "1"]);
+    let (mut first, lines) = start("learner", &args);
+    let mut seen = Vec::new();
+    wait_for(&lines, "iter 1/", &mut seen);
+    // Killed -9 once last/ holds some iteration.
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while !run.join("last/manifest.json").exists() {
+        assert!(Instant::now() < deadline, "no last/ written");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    first.0.kill().unwrap();
+    first.0.wait().unwrap();
+    let resumed = learner_args(&w, &run, 6, &["--listen", &listen, "--resume"]);
+    let (second, lines) = start("learner", &resumed[2..]);
+    let rest = finish(second, &lines);
+    assert!(
+        counter(&rest, "registered") >= 1,
+        "the actor joined the new learner by itself"
+    );
+    assert_eq!(
+        metrics(&run),
+        metrics(&base),
+        "the resumed run equals an uninterrupted one"
+    );
+    assert_eq!(
+        std::fs::read(run.join("last/model.safetensors")).unwrap(),
+        std::fs::read(base.join("last/model.safetensors")).unwrap(),
+        "the final checkpoint equals an uninterrupted run's"
+    );
+}
+
+#[test]
+fn an_actor_with_other_data_is_refused_with_both_hashes() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = world(dir.path(), "2");
+    let other = world(dir.path(), "3");
+    let run = dir.path().join("run");
+    let args = learner_args(&w, &run, 2, &["--listen", "127.0.0.1:0"]);
+    let (_learner, lines) = start("learner", &args);
+    let mut seen = Vec::new();
+    let url = address(&lines, &mut seen);
+    let out = Command::new(binary("actor"))
+        .args(actor_args(&url, &other))
+        .output()
+        .unwrap();
+    assert!(!out.status.success(), "the actor exits with an error");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("dataset_hash mismatch"), "{err}");
+    let line = wait_for(&lines, "refusing an actor", &mut seen);
+    let hashes: Vec<&str> = line
+        .split_whitespace()
+        .filter(|w| w.len() == 16 && w.chars().all(|c| c.is_ascii_hexdigit()))
+        .collect();
+    assert_eq!(hashes.len(), 2, "{line}");
+    for h in hashes {
+        assert!(err.contains(h), "the actor's error names {h}: {err}");
+    }
+}

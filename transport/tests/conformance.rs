@@ -1,0 +1,249 @@
+//! One suite, every transport: the in-process link and gRPC on loopback, each against a
+//! real learner-side `Intake` (and, for gRPC, a real server).
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use actor::{EpisodeRecord, Feedback, RolloutSeeds, Trajectory};
+use tch::{Device, Kind, Tensor, nn};
+use transport::grpc::GrpcLink;
+use transport::inproc::InProcLink;
+use transport::{ActorLink, Hello, Intake, LinkError, OrderEpisode, RunInfo, Snapshot, WorkOrder};
+
+fn info() -> RunInfo {
+    RunInfo {
+        run: "run-1".into(),
+        dataset_hash: "d1".into(),
+        feature_hash: "f1".into(),
+        config_json: "{}".into(),
+    }
+}
+
+fn hello(dataset: &str) -> Hello {
+    Hello {
+        name: "test".into(),
+        threads: 1,
+        capabilities: vec!["il".into()],
+        dataset_hash: dataset.into(),
+        feature_hash: "f1".into(),
+    }
+}
+
+fn order(id: u64) -> WorkOrder {
+    WorkOrder {
+        id,
+        policy_version: 0,
+        feedback: Feedback::Teacher,
+        slot: 0,
+        seed: id * 7,
+        environment: None,
+        episodes: vec![OrderEpisode {
+            instr_id: format!("e{id}"),
+            scan: "s".into(),
+            start: "a".into(),
+            goal: "b".into(),
+            heading: 0.5,
+            tokens: vec![1, 2, 3],
+        }],
+    }
+}
+
+fn record(o: &WorkOrder) -> Trajectory {
+    Trajectory {
+        actor: o.slot,
+        policy_version: o.policy_version,
+        feedback: o.feedback,
+        train: true,
+        seeds: RolloutSeeds::derive(o.seed),
+        environment: None,
+        episodes: vec![EpisodeRecord {
+            instr_id: o.episodes[0].instr_id.clone(),
+            scan: "s".into(),
+            start: "a".into(),
+            goal: "b".into(),
+            heading: 0.5,
+            tokens: vec![1, 2, 3],
+            actions: vec![1, 0],
+            log_probs: vec![-0.5, -0.25],
+            rewards: vec![1.0, 3.0],
+            bootstrap: 0.0,
+            success: true,
+        }],
+    }
+}
+
+type Connect = fn(&Arc<Intake>) -> (Box<dyn ActorLink>, Option<transport::grpc::Server>);
+
+fn inproc(intake: &Arc<Intake>) -> (Box<dyn ActorLink>, Option<transport::grpc::Server>) {
+    (Box::new(InProcLink::new(Arc::clone(intake))), None)
+}
+
+fn grpc(intake: &Arc<Intake>) -> (Box<dyn ActorLink>, Option<transport::grpc::Server>) {
+    let server = transport::grpc::serve(Arc::clone(intake), "127.0.0.1:0".parse().unwrap()).unwrap();
+    let link = GrpcLink::new(&format!("grpc://{}", server.addr)).unwrap();
+    (Box::new(link), Some(server))
+}
+
+const TRANSPORTS: [(&str, Connect); 2] = [("inproc", inproc), ("grpc", grpc)];
+
+/// A second link to the same learner (another actor process).
+fn another(name: &str, intake: &Arc<Intake>, server: &Option<transport::grpc::Server>) -> Box<dyn ActorLink> {
+    match (name, server) {
+        ("grpc", Some(s)) => Box::new(GrpcLink::new(&format!("grpc://{}", s.addr)).unwrap()),
+        _ => Box::new(InProcLink::new(Arc::clone(intake))),
+    }
+}
+
+#[test]
+fn registration_checks_the_hashes_and_names_both() {
+    for (name, connect) in TRANSPORTS {
+        let intake = Arc::new(Intake::new(info(), Duration::from_secs(30)));
+        let (mut link, _server) = connect(&intake);
+        let err = link.register(&hello("other")).unwrap_err();
+        let LinkError::Refused(message) = err else {
+            panic!("{name}: {err:?}")
+        };
+        assert!(
+            message.contains("other") && message.contains("d1"),
+            "{name}: {message}"
+        );
+        let w = link.register(&hello("d1")).unwrap();
+        assert_eq!(w.run, "run-1", "{name}");
+        assert_eq!(intake.stats().refused, 1, "{name}");
+    }
+}
+
+#[test]
+fn orders_come_in_order_and_each_record_is_applied_once() {
+    for (name, connect) in TRANSPORTS {
+        let intake = Arc::new(Intake::new(info(), Duration::from_secs(30)));
+        let (mut link, _server) = connect(&intake);
+        link.register(&hello("d1")).unwrap();
+        assert_eq!(
+            link.next_order(Duration::from_millis(10)).unwrap(),
+            None,
+            "{name}: nothing queued"
+        );
+        intake.dispatch((1..=3).map(order));
+        for id in 1..=3 {
+            let o = link
+                .next_order(Duration::from_secs(1))
+                .unwrap()
+                .expect("an order");
+            assert_eq!(o, order(id), "{name}: FIFO, and the order survives the wire");
+            assert!(!link.submit(o.id, &record(&o)).unwrap(), "{name}");
+        }
+        for id in 1..=3 {
+            let a = intake.next_arrival(Duration::from_secs(1)).expect("an arrival");
+            assert_eq!(a.order.id, id, "{name}");
+            assert_eq!(
+                a.trajectory,
+                record(&order(id)),
+                "{name}: the record survives the wire"
+            );
+        }
+        // A second submission of an answered order is a duplicate and arrives nowhere.
+        assert!(link.submit(2, &record(&order(2))).unwrap(), "{name}");
+        assert!(intake.next_arrival(Duration::from_millis(50)).is_none(), "{name}");
+        assert_eq!(intake.stats().duplicates, 1, "{name}");
+    }
+}
+
+#[test]
+fn an_order_whose_actor_disappears_goes_to_another() {
+    for (name, connect) in TRANSPORTS {
+        let intake = Arc::new(Intake::new(info(), Duration::from_millis(200)));
+        let (mut first, server) = connect(&intake);
+        first.register(&hello("d1")).unwrap();
+        intake.dispatch([order(9)]);
+        let o = first.next_order(Duration::from_secs(1)).unwrap().unwrap();
+        drop(first); // the actor dies holding the order
+        let mut second = another(name, &intake, &server);
+        second.register(&hello("d1")).unwrap();
+        assert_eq!(
+            second.next_order(Duration::from_millis(20)).unwrap(),
+            None,
+            "{name}: still assigned"
+        );
+        std::thread::sleep(Duration::from_millis(250));
+        assert_eq!(intake.reassign_expired(), vec![(9, 0)], "{name}");
+        let again = second.next_order(Duration::from_secs(1)).unwrap().unwrap();
+        assert_eq!(again, o, "{name}: the same order, the same seeds");
+        assert!(!second.submit(9, &record(&again)).unwrap(), "{name}");
+        assert_eq!(
+            intake.next_arrival(Duration::from_secs(1)).unwrap().actor,
+            1,
+            "{name}"
+        );
+    }
+}
+
+#[test]
+fn a_snapshot_larger_than_a_chunk_arrives_whole() {
+    let vs = nn::VarStore::new(Device::Cpu);
+    let root = vs.root();
+    // 3 MB: more than one gRPC chunk.
+    let big = root.var("big", &[750_000], nn::Init::Uniform { lo: -1.0, up: 1.0 });
+    let small = root.var("small", &[3, 4], nn::Init::Uniform { lo: -1.0, up: 1.0 });
+    let snapshot = Snapshot::of(&vs, 5);
+    assert!(snapshot.len() > 3 * transport::grpc::CHUNK / 2);
+    for (name, connect) in TRANSPORTS {
+        let intake = Arc::new(Intake::new(info(), Duration::from_secs(30)));
+        let (mut link, _server) = connect(&intake);
+        link.register(&hello("d1")).unwrap();
+        assert!(link.snapshot(0).unwrap().is_none(), "{name}: none published yet");
+        intake.publish(snapshot.clone());
+        assert!(link.snapshot(6).unwrap().is_none(), "{name}: not that new yet");
+        let got = link.snapshot(5).unwrap().expect("a snapshot");
+        assert_eq!(got.version, 5, "{name}");
+        assert_eq!(got.blob, snapshot.blob, "{name}");
+        let other = nn::VarStore::new(Device::Cpu);
+        let b = other.root().var("big", &[750_000], nn::Init::Const(0.0));
+        let s = other.root().var("small", &[3, 4], nn::Init::Const(0.0));
+        got.load_into(&other).unwrap();
+        assert!(b.equal(&big) && s.equal(&small), "{name}: loaded bit for bit");
+        // A model of another shape is refused, naming the variable.
+        let wrong = nn::VarStore::new(Device::Cpu);
+        let _ = wrong.root().var("small", &[4, 3], nn::Init::Const(0.0));
+        let _ = wrong.root().var("big", &[750_000], nn::Init::Const(0.0));
+        let err = got.load_into(&wrong).unwrap_err().to_string();
+        assert!(err.contains("small"), "{name}: {err}");
+        let _ = Tensor::zeros([1], (Kind::Float, Device::Cpu));
+    }
+}
+
+#[test]
+fn a_restarted_learner_is_noticed_and_a_finished_run_ends_the_actor() {
+    for (name, connect) in TRANSPORTS {
+        let intake = Arc::new(Intake::new(info(), Duration::from_secs(30)));
+        let (mut link, _server) = connect(&intake);
+        // No registration yet, or a registration with another run: register again.
+        assert_eq!(
+            link.next_order(Duration::from_millis(10)),
+            Err(LinkError::StaleRun),
+            "{name}"
+        );
+        link.register(&hello("d1")).unwrap();
+        intake.close();
+        assert_eq!(
+            link.next_order(Duration::from_millis(10)),
+            Err(LinkError::Finished),
+            "{name}"
+        );
+        assert_eq!(link.register(&hello("d1")), Err(LinkError::Finished), "{name}");
+    }
+}
+
+#[test]
+fn an_unreachable_learner_is_unavailable_not_fatal() {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let mut link = GrpcLink::new(&format!("grpc://127.0.0.1:{port}")).unwrap();
+    assert!(matches!(
+        link.register(&hello("d1")),
+        Err(LinkError::Unavailable(_))
+    ));
+}
