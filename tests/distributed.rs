@@ -181,9 +181,14 @@ fn one_or_two_actor_processes_give_the_in_process_run() {
     let w = world(dir.path(), "2");
     let base = dir.path().join("inproc");
     train(&w, &base, 4, &[]);
-    for n in ["1", "2"] {
-        let run = dir.path().join(format!("actors{n}"));
-        let lines = train(&w, &run, 4, &["--actors", n, "--transport", "grpc"]);
+    for (n, extra) in [("1", None), ("2", None), ("2", Some("0"))] {
+        let run = dir.path().join(format!("actors{n}-{extra:?}"));
+        let mut flags = vec!["--actors", n, "--transport", "grpc"];
+        // Asynchronous with lag bound 0 is the synchronous run exactly.
+        if let Some(k) = extra {
+            flags.extend(["--max-lag", k]);
+        }
+        let lines = train(&w, &run, 4, &flags);
         assert_eq!(
             metrics(&run),
             metrics(&base),
@@ -201,6 +206,20 @@ fn one_or_two_actor_processes_give_the_in_process_run() {
             "--actors {n}: the same weights"
         );
     }
+}
+
+#[test]
+fn asynchronous_actors_train_within_their_lag_bound() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = world(dir.path(), "2");
+    let run = dir.path().join("async");
+    let lines = train(&w, &run, 8, &["--actors", "2", "--max-lag", "2"]);
+    assert_eq!(counter(&lines, "applied"), 16);
+    assert!(
+        counter(&lines, "lag_max") <= 2,
+        "no record older than --max-lag is applied"
+    );
+    assert_eq!(metrics(&run).lines().count(), 4, "evaluated every 2 iterations");
 }
 
 #[test]

@@ -11,6 +11,7 @@
 pub mod ablation;
 pub mod bench;
 pub mod curve;
+pub mod metrics;
 pub mod remote;
 pub mod settings;
 pub mod speaker;
@@ -30,7 +31,7 @@ use actor::{
 use anyhow::{Context, Result, bail};
 use model::batch::Featurizer;
 use model::checkpoint::{self, Manifest};
-use model::losses::{a2c_loss, discounted_returns, il_loss};
+use model::losses::{a2c_loss, discounted_returns, il_loss, vtrace, vtrace_loss};
 use model::rmsprop::RmsProp;
 use model::{Follower, FollowerConfig, Vocab};
 use serde::{Deserialize, Serialize};
@@ -94,6 +95,20 @@ pub struct Trainer<'a> {
     pub back_translation: Option<BackTranslation<'a>>,
     /// Actor processes that run the rollouts on annotated episodes (none: in-process).
     pub remote: Option<remote::Remote>,
+    /// Rollouts planned, by iteration, not yet trained on.
+    planned: BTreeMap<u64, Vec<Job>>,
+    planned_through: u64,
+    /// The policy version being trained (the iteration's number less one).
+    version: u64,
+}
+
+/// One planned rollout of an iteration.
+#[derive(Debug)]
+struct Job {
+    slot: u32,
+    feedback: Feedback,
+    inputs: Vec<EpisodeInput>,
+    seed: u64,
 }
 
 /// Back translation's part of an iteration (released `bt.bash`): an IL and an RL rollout
@@ -140,6 +155,8 @@ pub struct IterationReport {
     pub episodes: usize,
     /// Decoder steps over the iteration's rollouts (each as long as its longest episode).
     pub steps: usize,
+    /// Steps acted, summed over every episode of the iteration.
+    pub episode_steps: usize,
 }
 
 impl<'a> Trainer<'a> {
@@ -179,6 +196,9 @@ impl<'a> Trainer<'a> {
             rejected: 0,
             back_translation: None,
             remote: None,
+            planned: BTreeMap::new(),
+            planned_through: 0,
+            version: 0,
         }
     }
 
@@ -219,6 +239,28 @@ impl<'a> Trainer<'a> {
         for a in self.actors.iter_mut().chain(bt) {
             a.skip(iterations, batch);
         }
+        self.planned.clear();
+        self.planned_through = iterations;
+    }
+
+    /// Iteration `it`'s rollouts on annotated episodes, one per actor slot: its episodes
+    /// from the slot's stream, its draws from the iteration's seed and the slot.
+    fn plan(&mut self, split: &Split, batch: usize, it: u64, run_seed: u64) -> Vec<Job> {
+        let seed = iteration_seed(run_seed, it);
+        let vocab = self.vocab;
+        self.actors
+            .iter_mut()
+            .map(|a| Job {
+                slot: a.id,
+                feedback: a.feedback,
+                inputs: a
+                    .next_batch(batch)
+                    .into_iter()
+                    .map(|i| EpisodeInput::new(&split.episodes[i], vocab))
+                    .collect(),
+                seed: derive_seed(seed, u64::from(a.id)),
+            })
+            .collect()
     }
 
     /// A sender into the learner's queue.
@@ -283,6 +325,44 @@ impl<'a> Trainer<'a> {
                 let loss = il_loss(&Graph::stack(&g.teacher_log_probs), &valid, n as i64);
                 Ok((loss * il_weight, None, t))
             }
+            Feedback::Sample if t.policy_version < self.version => {
+                // Acted by an older policy (asynchronous actors): V-trace corrects for it.
+                let (log_probs, values) = (Graph::stack(&g.log_probs), Graph::stack(&g.values));
+                let host = |x: &Tensor| -> Vec<Vec<f32>> {
+                    let flat = Vec::<f32>::try_from(x.detach().to_device(tch::Device::Cpu).view([-1]))
+                        .expect("f32 rows");
+                    flat.chunks(n.max(1)).map(<[f32]>::to_vec).collect()
+                };
+                let target = host(&log_probs);
+                let log_rho: Vec<Vec<f32>> = target
+                    .iter()
+                    .enumerate()
+                    .map(|(step, row)| {
+                        row.iter()
+                            .zip(&t.episodes)
+                            .map(|(lp, e)| e.log_probs.get(step).map_or(0.0, |mu| lp - mu))
+                            .collect()
+                    })
+                    .collect();
+                let (targets, advantages) = vtrace(
+                    &t.rewards(),
+                    &host(&values),
+                    &log_rho,
+                    &t.valid(),
+                    &t.bootstrap(),
+                    GAMMA,
+                );
+                let loss = vtrace_loss(
+                    &log_probs,
+                    &values,
+                    &Graph::stack(&g.entropies),
+                    &actor::rollout::matrix(&targets, n, device),
+                    &actor::rollout::matrix(&advantages, n, device),
+                    &valid,
+                );
+                let success_rate = t.success_rate();
+                Ok((loss, Some(success_rate), t))
+            }
             Feedback::Sample => {
                 let returns = discounted_returns(&t.rewards(), &t.bootstrap(), GAMMA);
                 let returns = actor::rollout::matrix(&returns, n, device);
@@ -321,42 +401,48 @@ impl<'a> Trainer<'a> {
             },
             augmented: mix.aug_lambda,
         };
-        // One rollout per actor slot on annotated episodes: its episodes from the slot's
-        // stream, its draws from the iteration's seed and the slot.
-        let jobs: Vec<(u32, Feedback, Vec<EpisodeInput>, u64)> = self
-            .actors
-            .iter_mut()
-            .map(|a| {
-                let inputs = a
-                    .next_batch(mix.batch)
-                    .into_iter()
-                    .map(|i| EpisodeInput::new(&split.episodes[i], self.vocab))
-                    .collect();
-                (a.id, a.feedback, inputs, derive_seed(seed, u64::from(a.id)))
-            })
-            .collect();
+        self.version = version;
+        // This iteration's rollouts on annotated episodes, and with asynchronous actors
+        // the next `max_lag` iterations' too, planned in order.
+        let ahead = self.remote.as_ref().and_then(|r| r.max_lag).unwrap_or(0);
+        while self.planned_through < iter + ahead {
+            let it = self.planned_through + 1;
+            let jobs = self.plan(split, mix.batch, it, run_seed);
+            self.planned.insert(it, jobs);
+            self.planned_through = it;
+        }
         let mut parts: Vec<(Tensor, Option<f64>, Trajectory)> = Vec::new();
         if let Some(mut remote) = self.remote.take() {
             let world = self.replay_env.world();
-            let orders: Vec<WorkOrder> = jobs
-                .iter()
-                .map(|(slot, feedback, inputs, seed)| WorkOrder {
-                    id: iter * 16 + u64::from(*slot),
-                    policy_version: version,
-                    feedback: *feedback,
-                    slot: *slot,
-                    seed: *seed,
-                    environment: None,
-                    episodes: inputs.iter().map(|e| order_episode(world, e)).collect(),
-                })
-                .collect();
             remote.publish(version);
-            let collected = remote.collect(orders, version, |arrival| {
+            for (&it, jobs) in self.planned.range(iter..) {
+                if it <= remote.dispatched_through {
+                    continue;
+                }
+                let orders: Vec<WorkOrder> = jobs
+                    .iter()
+                    .map(|j| WorkOrder {
+                        id: it * 16 + u64::from(j.slot),
+                        policy_version: version,
+                        feedback: j.feedback,
+                        slot: j.slot,
+                        seed: j.seed,
+                        environment: None,
+                        episodes: j.inputs.iter().map(|e| order_episode(world, e)).collect(),
+                    })
+                    .collect();
+                remote.dispatch(orders);
+                remote.dispatched_through = it;
+            }
+            let jobs = self.planned.remove(&iter).expect("planned");
+            let ids = jobs.iter().map(|j| iter * 16 + u64::from(j.slot)).collect();
+            let collected = remote.collect(ids, version, |arrival| {
                 self.loss(Delivery::Record(arrival.trajectory), weights)
             });
             self.remote = Some(remote);
             parts = collected?;
         } else {
+            let jobs = self.planned.remove(&iter).expect("planned");
             let policy = Policy {
                 follower: &self.follower,
                 featurizer: &self.featurizer,
@@ -366,7 +452,7 @@ impl<'a> Trainer<'a> {
                 .actors
                 .iter_mut()
                 .zip(&jobs)
-                .map(|(a, (_, _, inputs, seed))| a.act_on(policy, inputs, version, *seed, None))
+                .map(|(a, j)| a.act_on(policy, &j.inputs, version, j.seed, None))
                 .collect();
             for r in rollouts {
                 parts.push(self.loss(Delivery::Live(r), weights)?);
@@ -402,10 +488,11 @@ impl<'a> Trainer<'a> {
         }
         let mut loss = Tensor::zeros([], (tch::Kind::Float, self.featurizer.device()));
         let mut sampled_sr = f64::NAN;
-        let (mut episodes, mut steps) = (0, 0);
+        let (mut episodes, mut steps, mut episode_steps) = (0, 0, 0);
         let mut add = |(l, sr, t): (Tensor, Option<f64>, Trajectory)| {
             episodes += t.episodes.len();
             steps += t.steps();
+            episode_steps += t.episodes.iter().map(|e| e.actions.len()).sum::<usize>();
             loss += l;
             if t.environment.is_none() {
                 sampled_sr = sr.unwrap_or(sampled_sr);
@@ -437,6 +524,7 @@ impl<'a> Trainer<'a> {
             sampled_sr,
             episodes,
             steps,
+            episode_steps,
         })
     }
 }
@@ -862,6 +950,11 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
         lambda: record.lambda,
         aug_lambda: record.back_translation.as_ref().map_or(0.0, |b| b.aug_lambda),
     };
+    let exported = Arc::new(metrics::LearnerMetrics::default());
+    if let Some(addr) = settings.metrics_addr {
+        exported.serve(addr)?;
+    }
+    let mut steps_done = 0usize;
     let started = Instant::now();
     let mut episodes_done = 0usize;
     let mut backward = 0.0;
@@ -878,6 +971,14 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
         )?;
         completed = iter;
         episodes_done += report.episodes;
+        steps_done += report.episode_steps;
+        exported.iterations.inc();
+        exported
+            .episode_steps_per_second
+            .set(steps_done as f64 / started.elapsed().as_secs_f64());
+        if let Some(r) = &mut trainer.remote {
+            r.export(&exported);
+        }
         let rate = episodes_done as f64 / started.elapsed().as_secs_f64();
         let last_sr = last_eval
             .as_ref()
@@ -938,6 +1039,8 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
             reassigned = s.reassigned,
             registered = s.registered,
             snapshot_bytes = r.stats.snapshot_bytes,
+            lag_max = r.stats.lag_max,
+            lag_mean = r.stats.lag_sum as f64 / r.stats.applied.max(1) as f64,
             "distributed rollouts"
         );
     }

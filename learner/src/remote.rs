@@ -55,6 +55,16 @@ pub struct RemoteStats {
     /// Records dropped as not answering their order or not fitting the world.
     pub rejected: u64,
     pub applied: u64,
+    /// Sum and largest policy lag of applied records.
+    pub lag_sum: u64,
+    pub lag_max: u64,
+}
+
+/// What [`Remote::export`] last reported.
+#[derive(Debug, Clone, Copy, Default)]
+struct Exported {
+    intake: transport::IntakeStats,
+    remote: RemoteStats,
 }
 
 /// The learner's end of distributed rollouts.
@@ -66,6 +76,15 @@ pub struct Remote {
     pub server: transport::grpc::Server,
     children: Children,
     pub stats: RemoteStats,
+    /// Policy lag of each record applied since the last export.
+    lags: Vec<u64>,
+    /// Asynchronous actors: records at most this many versions old are used.
+    pub max_lag: Option<u64>,
+    /// The last iteration whose orders are out.
+    pub dispatched_through: u64,
+    /// Records of later iterations' orders, kept until then.
+    early: std::collections::HashMap<u64, Arrival>,
+    exported: Exported,
 }
 
 /// The program that runs a local actor: `$ENVDROP_ACTOR` if set, else the `actor` binary
@@ -138,6 +157,11 @@ impl Remote {
             server,
             children,
             stats: RemoteStats::default(),
+            lags: Vec::new(),
+            exported: Exported::default(),
+            max_lag: d.max_lag,
+            dispatched_through: 0,
+            early: std::collections::HashMap::new(),
         })
     }
 
@@ -151,6 +175,28 @@ impl Remote {
             .count()
     }
 
+    /// Brings the Prometheus metrics up to date.
+    pub fn export(&mut self, m: &crate::metrics::LearnerMetrics) {
+        let (i, r) = (self.intake.stats(), self.stats);
+        let before = self.exported;
+        m.records_received.inc_by(i.received - before.intake.received);
+        m.records_duplicate
+            .inc_by(i.duplicates - before.intake.duplicates);
+        m.orders_reassigned
+            .inc_by(i.reassigned - before.intake.reassigned);
+        m.records_applied.inc_by(r.applied - before.remote.applied);
+        m.records_dropped.inc_by(r.rejected - before.remote.rejected);
+        m.snapshot_seconds
+            .observe(r.snapshot_seconds - before.remote.snapshot_seconds);
+        m.snapshot_bytes.set(r.snapshot_bytes as i64);
+        m.queue_depth.set(i.queued as i64);
+        m.actors_alive.set(i.actors_alive as i64);
+        for lag in self.lags.drain(..) {
+            m.policy_lag.observe(lag as f64);
+        }
+        self.exported = Exported { intake: i, remote: r };
+    }
+
     /// Publishes the policy as `version`.
     pub fn publish(&mut self, version: u64) {
         let clock = Instant::now();
@@ -160,41 +206,61 @@ impl Remote {
         self.stats.snapshot_seconds += clock.elapsed().as_secs_f64();
     }
 
-    /// Sends out `orders` and returns, by order, each accepted answer: `accept` turns a
-    /// checked arrival into what the learner keeps, or an error that drops it (and sends
-    /// its order out again).
+    /// Queues orders for the actors.
+    pub fn dispatch(&mut self, orders: Vec<WorkOrder>) {
+        self.intake.dispatch(orders);
+    }
+
+    /// Waits for the records of orders `ids` and returns, by order, each accepted answer:
+    /// `accept` turns a checked arrival into what the learner keeps, or an error that drops
+    /// it (and sends its order out again). Records of other (later) orders that arrive
+    /// meanwhile are kept for their own iteration.
     pub fn collect<T>(
         &mut self,
-        orders: Vec<WorkOrder>,
+        ids: Vec<u64>,
         version: u64,
         mut accept: impl FnMut(Arrival) -> Result<T>,
     ) -> Result<Vec<T>> {
-        let mut open: BTreeMap<u64, Option<T>> = orders.iter().map(|o| (o.id, None)).collect();
-        self.intake.dispatch(orders);
+        let mut open: BTreeMap<u64, Option<T>> = ids.iter().map(|&id| (id, None)).collect();
         let clock = Instant::now();
         let mut last_word = Instant::now();
+        let mut early: Vec<Arrival> = ids.iter().filter_map(|id| self.early.remove(id)).collect();
         while open.values().any(Option::is_none) {
-            let Some(arrival) = self.intake.next_arrival(Duration::from_millis(200)) else {
-                self.intake.reassign_expired();
-                if last_word.elapsed() > Duration::from_secs(10) {
-                    let s = self.intake.stats();
-                    tracing::warn!(
-                        actors = s.actors_alive,
-                        queued = s.queued,
-                        assigned = s.assigned,
-                        "waiting for actors"
-                    );
-                    last_word = Instant::now();
-                }
-                continue;
+            let arrival = match early.pop() {
+                Some(a) => a,
+                None => match self.intake.next_arrival(Duration::from_millis(200)) {
+                    Some(a) => a,
+                    None => {
+                        self.intake.reassign_expired();
+                        if last_word.elapsed() > Duration::from_secs(10) {
+                            let s = self.intake.stats();
+                            tracing::warn!(
+                                actors = s.actors_alive,
+                                queued = s.queued,
+                                assigned = s.assigned,
+                                "waiting for actors"
+                            );
+                            last_word = Instant::now();
+                        }
+                        continue;
+                    }
+                },
             };
+            if !open.contains_key(&arrival.order.id) {
+                self.early.insert(arrival.order.id, arrival);
+                continue;
+            }
             let (order, actor) = (arrival.order.clone(), arrival.actor);
-            let checked = check_answer(&arrival.order, &arrival.trajectory, version)
+            let lag = version.saturating_sub(arrival.trajectory.policy_version);
+            let checked = check_answer(&arrival.order, &arrival.trajectory, version, self.max_lag)
                 .map_err(anyhow::Error::msg)
                 .and_then(|()| accept(arrival));
             match checked {
                 Ok(kept) => {
                     self.stats.applied += 1;
+                    self.lags.push(lag);
+                    self.stats.lag_sum += lag;
+                    self.stats.lag_max = self.stats.lag_max.max(lag);
                     open.insert(order.id, Some(kept));
                 }
                 Err(e) => {
@@ -214,7 +280,14 @@ impl Remote {
 
 /// Whether `t` answers `order`, acted with a policy no newer than `version`; the error
 /// names the field that does not.
-pub fn check_answer(order: &WorkOrder, t: &Trajectory, version: u64) -> Result<(), String> {
+/// Synchronous (`max_lag` none): exactly the order's version; asynchronous: any version
+/// from the order's to the learner's, at most `max_lag` behind the learner.
+pub fn check_answer(
+    order: &WorkOrder,
+    t: &Trajectory,
+    version: u64,
+    max_lag: Option<u64>,
+) -> Result<(), String> {
     let field = |name: &str, got: &dyn std::fmt::Debug, want: &dyn std::fmt::Debug| {
         Err(format!(
             "record for order {}: {name} is {got:?}, the order's {want:?}",
@@ -240,8 +313,22 @@ pub fn check_answer(order: &WorkOrder, t: &Trajectory, version: u64) -> Result<(
             order.id, t.policy_version
         ));
     }
-    if t.policy_version != order.policy_version {
-        return field("policy_version", &t.policy_version, &order.policy_version);
+    match max_lag {
+        None if t.policy_version != order.policy_version => {
+            return field("policy_version", &t.policy_version, &order.policy_version);
+        }
+        Some(_) if t.policy_version < order.policy_version => {
+            return field("policy_version", &t.policy_version, &order.policy_version);
+        }
+        Some(k) if version - t.policy_version > k => {
+            return Err(format!(
+                "record for order {}: policy_version {} is {} versions old (--max-lag {k})",
+                order.id,
+                t.policy_version,
+                version - t.policy_version
+            ));
+        }
+        _ => {}
     }
     if t.environment != order.environment {
         return field("environment", &t.environment, &order.environment);

@@ -178,6 +178,14 @@ pub struct Options {
     /// Write last/ every N iterations as well as after each evaluation [default: 200].
     #[arg(long)]
     pub save_every: Option<u64>,
+    /// Asynchronous actors: they act on the newest snapshot they hold, up to K iterations
+    /// ahead of the learner; older records are dropped; the RL loss uses V-trace. 0 is the
+    /// synchronous loss exactly [default: synchronous].
+    #[arg(long, value_name = "K")]
+    pub max_lag: Option<u64>,
+    /// Serve Prometheus metrics at http://ADDR/metrics (HOST:PORT).
+    #[arg(long, value_name = "ADDR")]
+    pub metrics_addr: Option<String>,
 }
 
 /// `--transport`: how records and snapshots travel between actors and the learner.
@@ -198,6 +206,8 @@ pub struct Distributed {
     pub listen: std::net::SocketAddr,
     pub actor_threads: u32,
     pub actor_timeout: std::time::Duration,
+    /// Asynchronous actors with this lag bound (none: synchronous).
+    pub max_lag: Option<u64>,
 }
 
 impl Options {
@@ -242,6 +252,8 @@ impl Options {
             actor_threads: self.actor_threads.or(base.actor_threads),
             actor_timeout: self.actor_timeout.or(base.actor_timeout),
             save_every: self.save_every.or(base.save_every),
+            metrics_addr: self.metrics_addr.or(base.metrics_addr),
+            max_lag: self.max_lag.or(base.max_lag),
         }
     }
 
@@ -273,6 +285,13 @@ impl Options {
             back_translation: None,
             distributed: None,
             save_every: self.save_every.unwrap_or(200),
+            metrics_addr: match &self.metrics_addr {
+                Some(a) => Some(
+                    a.parse()
+                        .with_context(|| format!("--metrics-addr {a}: expected HOST:PORT"))?,
+                ),
+                None => None,
+            },
             explicit: explicit.clone(),
         };
         if settings.save_every == 0 {
@@ -298,11 +317,13 @@ impl Options {
                 listen,
                 actor_threads,
                 actor_timeout: std::time::Duration::from_secs_f64(timeout),
+                max_lag: explicit.max_lag,
             });
         } else if let Some(flag) = [
             ("--transport", explicit.transport.is_some()),
             ("--actor-threads", explicit.actor_threads.is_some()),
             ("--actor-timeout", explicit.actor_timeout.is_some()),
+            ("--max-lag", explicit.max_lag.is_some()),
         ]
         .iter()
         .find(|(_, given)| *given)
@@ -393,6 +414,8 @@ pub struct Settings {
     pub distributed: Option<Distributed>,
     /// Iterations between last/ checkpoints.
     pub save_every: u64,
+    /// Where Prometheus metrics are served.
+    pub metrics_addr: Option<std::net::SocketAddr>,
     /// The options as given, before defaults: what `--resume` checks against the run.
     pub explicit: Options,
 }

@@ -111,6 +111,7 @@ fn bad_records_are_dropped_counted_and_their_orders_redone() {
         listen: "127.0.0.1:0".parse().unwrap(),
         actor_threads: 1,
         actor_timeout: Duration::from_secs(30),
+        max_lag: None,
     };
     let info = transport::RunInfo {
         run: "test".into(),

@@ -13,6 +13,7 @@
 //! Depends on `actor`, `model`, `sim`, `proto`, tokio and tonic; must not depend on the
 //! learner.
 
+pub mod exporter;
 pub mod fingerprint;
 pub mod grpc;
 pub mod inproc;
