@@ -5,7 +5,6 @@
 //! with the actor and the field, and its order goes out again, so the run goes on and
 //! computes what it would have computed in-process.
 
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command};
 use std::sync::Arc;
@@ -211,70 +210,73 @@ impl Remote {
         self.intake.dispatch(orders);
     }
 
-    /// Waits for the records of orders `ids` and returns, by order, each accepted answer:
-    /// `accept` turns a checked arrival into what the learner keeps, or an error that drops
-    /// it (and sends its order out again). Records of other (later) orders that arrive
-    /// meanwhile are kept for their own iteration.
+    /// Waits for the records of orders `ids` and returns, in the order of `ids`, each
+    /// accepted answer: `accept` turns a checked arrival into what the learner keeps, or an
+    /// error that drops it (and sends its order out again). Answers are accepted strictly
+    /// in that order, whatever order they arrive in, so the loss's graph (and the order in
+    /// which backward sums gradients) is the in-process one. Records of later iterations'
+    /// orders that arrive meanwhile are kept for their own iteration.
     pub fn collect<T>(
         &mut self,
         ids: Vec<u64>,
         version: u64,
         mut accept: impl FnMut(Arrival) -> Result<T>,
     ) -> Result<Vec<T>> {
-        let mut open: BTreeMap<u64, Option<T>> = ids.iter().map(|&id| (id, None)).collect();
         let clock = Instant::now();
         let mut last_word = Instant::now();
-        let mut early: Vec<Arrival> = ids.iter().filter_map(|id| self.early.remove(id)).collect();
-        while open.values().any(Option::is_none) {
-            let arrival = match early.pop() {
-                Some(a) => a,
-                None => match self.intake.next_arrival(Duration::from_millis(200)) {
-                    Some(a) => a,
-                    None => {
-                        self.intake.reassign_expired();
-                        if last_word.elapsed() > Duration::from_secs(10) {
-                            let s = self.intake.stats();
-                            tracing::warn!(
-                                actors = s.actors_alive,
-                                queued = s.queued,
-                                assigned = s.assigned,
-                                "waiting for actors"
-                            );
-                            last_word = Instant::now();
+        let mut arrived: std::collections::HashMap<u64, Arrival> =
+            ids.iter().filter_map(|id| self.early.remove_entry(id)).collect();
+        let mut kept = Vec::with_capacity(ids.len());
+        for &id in &ids {
+            loop {
+                let Some(arrival) = arrived.remove(&id) else {
+                    match self.intake.next_arrival(Duration::from_millis(200)) {
+                        Some(a) if ids.contains(&a.order.id) => {
+                            arrived.insert(a.order.id, a);
                         }
-                        continue;
+                        Some(a) => {
+                            self.early.insert(a.order.id, a);
+                        }
+                        None => {
+                            self.intake.reassign_expired();
+                            if last_word.elapsed() > Duration::from_secs(10) {
+                                let s = self.intake.stats();
+                                tracing::warn!(
+                                    actors = s.actors_alive,
+                                    queued = s.queued,
+                                    assigned = s.assigned,
+                                    "waiting for actors"
+                                );
+                                last_word = Instant::now();
+                            }
+                        }
                     }
-                },
-            };
-            if !open.contains_key(&arrival.order.id) {
-                self.early.insert(arrival.order.id, arrival);
-                continue;
-            }
-            let (order, actor) = (arrival.order.clone(), arrival.actor);
-            let lag = version.saturating_sub(arrival.trajectory.policy_version);
-            let checked = check_answer(&arrival.order, &arrival.trajectory, version, self.max_lag)
-                .map_err(anyhow::Error::msg)
-                .and_then(|()| accept(arrival));
-            match checked {
-                Ok(kept) => {
-                    self.stats.applied += 1;
-                    self.lags.push(lag);
-                    self.stats.lag_sum += lag;
-                    self.stats.lag_max = self.stats.lag_max.max(lag);
-                    open.insert(order.id, Some(kept));
-                }
-                Err(e) => {
-                    self.stats.rejected += 1;
-                    tracing::warn!(actor, order = order.id, "dropping a record: {e:#}");
-                    self.intake.retry(order);
+                    continue;
+                };
+                let (order, actor) = (arrival.order.clone(), arrival.actor);
+                let lag = version.saturating_sub(arrival.trajectory.policy_version);
+                let checked = check_answer(&arrival.order, &arrival.trajectory, version, self.max_lag)
+                    .map_err(anyhow::Error::msg)
+                    .and_then(|()| accept(arrival));
+                match checked {
+                    Ok(k) => {
+                        self.stats.applied += 1;
+                        self.lags.push(lag);
+                        self.stats.lag_sum += lag;
+                        self.stats.lag_max = self.stats.lag_max.max(lag);
+                        kept.push(k);
+                        break;
+                    }
+                    Err(e) => {
+                        self.stats.rejected += 1;
+                        tracing::warn!(actor, order = order.id, "dropping a record: {e:#}");
+                        self.intake.retry(order);
+                    }
                 }
             }
         }
         self.stats.wait_seconds += clock.elapsed().as_secs_f64();
-        Ok(open
-            .into_values()
-            .map(|v| v.expect("every order answered"))
-            .collect())
+        Ok(kept)
     }
 }
 

@@ -129,6 +129,7 @@ fn bad_records_are_dropped_counted_and_their_orders_redone() {
         let bad = &bad;
         let follower_config = follower_config.clone();
         let actor = scope.spawn(move || {
+            tch::set_num_threads(1);
             let mut link = GrpcLink::new(&url).unwrap();
             link.register(&Hello {
                 name: "mischief".into(),
