@@ -18,6 +18,7 @@ use sim::dataset::Split;
 use sim::env::EnvConfig;
 use sim::features::FeatureStore;
 use tch::{Device, nn};
+use transport::ActorLink;
 
 use crate::{Mix, Mode, ORIENTATION, Trainer};
 
@@ -45,10 +46,41 @@ pub enum BenchMode {
     Bt,
 }
 
+/// `--transport` of the benchmark: the in-process path, or actor processes over gRPC.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BenchTransport {
+    Inproc,
+    Grpc,
+}
+
+/// Where the benchmarked rollouts run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct BenchActors {
+    /// Local actor processes (0: in-process).
+    pub actors: usize,
+    pub transport: BenchTransport,
+    /// Asynchronous actors' lag bound (none: synchronous).
+    pub max_lag: Option<u64>,
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchReport {
     pub preset: Preset,
     pub mode: BenchMode,
+    pub actors: usize,
+    pub transport: BenchTransport,
+    pub max_lag: Option<u64>,
+    /// Episode steps trained on per second (every episode's actions, summed).
+    pub episode_steps_per_s: f64,
+    /// Share of the learner's iteration spent on the transport's own work (building and
+    /// publishing the snapshot); waiting for actors excluded, decoding records on the
+    /// server's threads not counted.
+    pub transport_share: f64,
+    /// One snapshot fetched by every actor at once over the transport (N clients in
+    /// threads of this process), milliseconds; 0 in-process.
+    pub snapshot_ms: f64,
+    pub snapshot_mb: f64,
     /// Share of the iteration in the speaker writing back-translation instructions.
     pub speaker_share: f64,
     pub s_per_iter: f64,
@@ -73,7 +105,13 @@ const WARMUP: usize = 3;
 const TIMED: usize = 20;
 
 /// Runs the benchmark. `shared_data` is the real dataset folder when there is one.
-pub fn run(preset: Preset, mode: BenchMode, shared_data: Option<&Path>, threads: i32) -> Result<BenchReport> {
+pub fn run(
+    preset: Preset,
+    mode: BenchMode,
+    shared_data: Option<&Path>,
+    threads: i32,
+    actors: BenchActors,
+) -> Result<BenchReport> {
     tch::set_num_threads(threads);
     tch::manual_seed(0);
     let scratch = std::env::temp_dir().join(format!("learner-bench-{}", std::process::id()));
@@ -100,9 +138,37 @@ pub fn run(preset: Preset, mode: BenchMode, shared_data: Option<&Path>, threads:
     let split = Split::load(&data_dir, "train", &world)?;
     let vocab = Vocab::build(split.episodes.iter().map(|e| e.instruction.as_str()), 5);
     let featurizer = Featurizer::new(&store, &world, ORIENTATION, Device::Cpu)?;
+    let remote = if actors.actors > 0 {
+        if mode == BenchMode::Speaker {
+            anyhow::bail!("--actors applies to the follower's modes (ilrl, bt)");
+        }
+        // Actors read the same store from a file.
+        let features = match preset {
+            Preset::Synth => data_dir.join("features/default.r2rf"),
+            Preset::Paper => {
+                std::fs::create_dir_all(&scratch)?;
+                let f = scratch.join("bench-features.r2rf");
+                store.write(&f, sim::features::Dtype::F16)?;
+                f
+            }
+        };
+        Some((data_dir.clone(), features))
+    } else {
+        None
+    };
     let measured = match mode {
         BenchMode::Speaker => speaker_iterations(&world, &split, &vocab, &store, featurizer)?,
-        _ => follower_iterations(&world, &split, &vocab, &store, featurizer, mode)?,
+        _ => follower_iterations(
+            &world,
+            &split,
+            &vocab,
+            &store,
+            featurizer,
+            mode,
+            actors,
+            remote.as_ref(),
+            threads,
+        )?,
     };
     let _ = std::fs::remove_dir_all(&scratch);
     let Measured {
@@ -112,12 +178,23 @@ pub fn run(preset: Preset, mode: BenchMode, shared_data: Option<&Path>, threads:
         backward,
         speak,
         steps,
+        episode_steps,
+        transport,
+        snapshot_ms,
+        snapshot_bytes,
     } = measured;
     per_iter.sort_by(f64::total_cmp);
     let share = |x: f64| x / total;
     Ok(BenchReport {
         preset,
         mode,
+        actors: actors.actors,
+        transport: actors.transport,
+        max_lag: actors.max_lag,
+        episode_steps_per_s: episode_steps as f64 / total,
+        transport_share: share(transport),
+        snapshot_ms,
+        snapshot_mb: snapshot_bytes as f64 / 1e6,
         speaker_share: share(speak),
         s_per_iter: per_iter[per_iter.len() / 2],
         env_share: share(parts.env),
@@ -146,8 +223,14 @@ struct Measured {
     backward: f64,
     speak: f64,
     steps: usize,
+    episode_steps: usize,
+    /// The learner's own transport work over the timed iterations, seconds.
+    transport: f64,
+    snapshot_ms: f64,
+    snapshot_bytes: usize,
 }
 
+#[allow(clippy::too_many_arguments)]
 fn follower_iterations(
     world: &World,
     split: &Split,
@@ -155,6 +238,9 @@ fn follower_iterations(
     store: &FeatureStore,
     featurizer: Featurizer,
     mode: BenchMode,
+    actors: BenchActors,
+    remote: Option<&(PathBuf, PathBuf)>,
+    threads: i32,
 ) -> Result<Measured> {
     let vs = nn::VarStore::new(Device::Cpu);
     let follower = Follower::new(
@@ -193,6 +279,39 @@ fn follower_iterations(
             0,
         );
     }
+    let config = FollowerConfig::paper(vocab.len() as i64, store.dim() as i64);
+    if let Some((data_dir, features)) = remote {
+        let mut variables: Vec<(String, tch::Tensor)> = vs.variables().into_iter().collect();
+        variables.sort_by(|a, b| a.0.cmp(&b.0));
+        let env = EnvConfig::default();
+        let actor_config = transport::worker::ActorConfig {
+            follower: config,
+            orientation: ORIENTATION,
+            max_steps: env.max_steps,
+            reward: env.reward,
+            success_radius: env.success_radius,
+        };
+        let info = transport::RunInfo {
+            run: format!("bench-{}", std::process::id()),
+            dataset_hash: transport::fingerprint::world_hash(world),
+            feature_hash: transport::fingerprint::store_hash(&FeatureStore::open(features)?),
+            config_json: serde_json::to_string(&actor_config)?,
+        };
+        let d = crate::settings::Distributed {
+            actors: actors.actors,
+            transport: crate::settings::Transport::Grpc,
+            listen: "127.0.0.1:0".parse().expect("address"),
+            actor_threads: threads as u32,
+            actor_timeout: std::time::Duration::from_secs(30),
+            max_lag: actors.max_lag,
+        };
+        trainer.remote = Some(crate::remote::Remote::start(
+            &d, info, variables, data_dir, features,
+        )?);
+    }
+    let transport_seconds = |t: &Trainer| t.remote.as_ref().map_or(0.0, |r| r.stats.snapshot_seconds);
+    let mut transport_at_start = 0.0;
+    let mut episode_steps = 0usize;
     let speak_seconds = |t: &Trainer| t.back_translation.as_ref().map_or(0.0, |b| b.speak_seconds);
     let mut per_iter = Vec::with_capacity(TIMED);
     let (mut total, mut backward) = (0.0, 0.0);
@@ -204,6 +323,7 @@ fn follower_iterations(
             timings_at_start = trainer.timings();
             timed_backward = backward;
             speak_at_start = speak_seconds(&trainer);
+            transport_at_start = transport_seconds(&trainer);
         }
         let clock = Instant::now();
         let mix = Mix {
@@ -217,9 +337,15 @@ fn follower_iterations(
         if i >= WARMUP {
             per_iter.push(seconds);
             steps += report.steps;
+            episode_steps += report.episode_steps;
             total += seconds;
         }
     }
+    let transport = transport_seconds(&trainer) - transport_at_start;
+    let (snapshot_ms, snapshot_bytes) = match &trainer.remote {
+        Some(r) => snapshot_to_all(r, actors.actors)?,
+        None => (0.0, 0),
+    };
     let t = trainer.timings();
     Ok(Measured {
         per_iter,
@@ -232,7 +358,48 @@ fn follower_iterations(
         backward: backward - timed_backward,
         speak: speak_seconds(&trainer) - speak_at_start,
         steps,
+        episode_steps,
+        transport,
+        snapshot_ms,
+        snapshot_bytes,
     })
+}
+
+/// Milliseconds for `n` gRPC clients at once to fetch the newest snapshot from the
+/// learner's server (the median of 5), and its size.
+fn snapshot_to_all(remote: &crate::remote::Remote, n: usize) -> Result<(f64, usize)> {
+    let url = format!("grpc://{}", remote.server.addr);
+    let hash = remote.intake.info().clone();
+    let hello = transport::Hello {
+        name: "bench".into(),
+        threads: 1,
+        capabilities: Vec::new(),
+        dataset_hash: hash.dataset_hash,
+        feature_hash: hash.feature_hash,
+    };
+    let mut links: Vec<transport::grpc::GrpcLink> = (0..n)
+        .map(|_| {
+            let mut l = transport::grpc::GrpcLink::new(&url)?;
+            l.register(&hello).map_err(anyhow::Error::msg)?;
+            Ok(l)
+        })
+        .collect::<Result<_>>()?;
+    let mut times = Vec::new();
+    let mut bytes = 0;
+    for _ in 0..5 {
+        let clock = Instant::now();
+        let sizes: Vec<usize> = std::thread::scope(|scope| {
+            let handles: Vec<_> = links
+                .iter_mut()
+                .map(|l| scope.spawn(move || l.snapshot(0).ok().flatten().map_or(0, |s| s.len())))
+                .collect();
+            handles.into_iter().map(|h| h.join().unwrap_or(0)).collect()
+        });
+        times.push(clock.elapsed().as_secs_f64() * 1e3);
+        bytes = sizes.into_iter().min().unwrap_or(0);
+    }
+    times.sort_by(f64::total_cmp);
+    Ok((times[times.len() / 2], bytes))
 }
 
 fn speaker_iterations(
@@ -296,5 +463,9 @@ fn speaker_iterations(
         backward,
         speak: 0.0,
         steps,
+        episode_steps: 0,
+        transport: 0.0,
+        snapshot_ms: 0.0,
+        snapshot_bytes: 0,
     })
 }

@@ -49,6 +49,15 @@ enum Command {
         data_dir: Option<PathBuf>,
         #[arg(long, default_value_t = 2)]
         threads: i32,
+        /// Rollouts in N local actor processes (0: in-process).
+        #[arg(long, default_value_t = 0)]
+        actors: usize,
+        /// inproc, or grpc with --actors [default: grpc with --actors, else inproc].
+        #[arg(long, value_enum)]
+        transport: Option<learner::bench::BenchTransport>,
+        /// Asynchronous actors with this lag bound.
+        #[arg(long)]
+        max_lag: Option<u64>,
         #[arg(long)]
         json: bool,
     },
@@ -80,9 +89,26 @@ fn run(cli: Cli) -> Result<()> {
         mode,
         data_dir,
         threads,
+        actors,
+        transport,
+        max_lag,
         json,
     }) = cli.command
     {
+        use learner::bench::BenchTransport;
+        let transport = transport.unwrap_or(if actors > 0 {
+            BenchTransport::Grpc
+        } else {
+            BenchTransport::Inproc
+        });
+        if (transport == BenchTransport::Inproc) != (actors == 0) {
+            anyhow::bail!("--transport inproc runs without --actors; grpc needs --actors N");
+        }
+        let actors = learner::bench::BenchActors {
+            actors,
+            transport,
+            max_lag,
+        };
         let shared = data_dir.or_else(|| {
             let base = std::env::var_os("ENVDROP_SHARED")
                 .map(PathBuf::from)
@@ -94,7 +120,7 @@ fn run(cli: Cli) -> Result<()> {
                 "no real dataset folder (../shared/data): benchmarking on the synthetic world instead"
             );
         }
-        let report = learner::bench::run(preset, mode, shared.as_deref(), threads)?;
+        let report = learner::bench::run(preset, mode, shared.as_deref(), threads, actors)?;
         let text = serde_json::to_string(&report)?;
         if json {
             println!("{text}");
