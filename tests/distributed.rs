@@ -181,9 +181,15 @@ fn one_or_two_actor_processes_give_the_in_process_run() {
     let w = world(dir.path(), "2");
     let base = dir.path().join("inproc");
     train(&w, &base, 4, &[]);
-    for (n, extra) in [("1", None), ("2", None), ("2", Some("0"))] {
-        let run = dir.path().join(format!("actors{n}-{extra:?}"));
-        let mut flags = vec!["--actors", n, "--transport", "grpc"];
+    for (transport, n, extra) in [
+        ("iox", "1", None),
+        ("iox", "2", None),
+        ("grpc", "1", None),
+        ("grpc", "2", None),
+        ("iox", "2", Some("0")),
+    ] {
+        let run = dir.path().join(format!("{transport}{n}-{extra:?}"));
+        let mut flags = vec!["--actors", n, "--transport", transport];
         // Asynchronous with lag bound 0 is the synchronous run exactly.
         if let Some(k) = extra {
             flags.extend(["--max-lag", k]);
@@ -228,11 +234,40 @@ fn a_killed_actor_is_replaced_and_the_run_is_unchanged() {
     let w = world(dir.path(), "2");
     let base = dir.path().join("inproc");
     train(&w, &base, 6, &[]);
-    let run = dir.path().join("killed");
-    let args = learner_args(&w, &run, 6, &["--listen", "127.0.0.1:0", "--actor-timeout", "1"]);
+    for transport in ["iox", "grpc"] {
+        killed_actor(
+            &w,
+            &base,
+            &dir.path().join(format!("killed-{transport}")),
+            transport,
+        );
+    }
+}
+
+fn killed_actor(w: &Path, base: &Path, run: &Path, transport: &str) {
+    let w = w.to_owned();
+    let iox_name = format!("killed-actor-{}", std::process::id());
+    let flags: Vec<&str> = match transport {
+        "grpc" => vec!["--listen", "127.0.0.1:0", "--actor-timeout", "1"],
+        _ => vec![
+            "--transport",
+            "iox",
+            "--iox-name",
+            &iox_name,
+            "--actor-timeout",
+            "1",
+        ],
+    };
+    let args = learner_args(&w, run, 6, &flags);
     let (learner, lines) = start("learner", &args);
     let mut seen = Vec::new();
-    let url = address(&lines, &mut seen);
+    let url = match transport {
+        "grpc" => address(&lines, &mut seen),
+        _ => {
+            wait_for(&lines, "over iceoryx2", &mut seen);
+            format!("iox://{iox_name}")
+        }
+    };
     let (mut doomed, doomed_lines) = start("actor", &actor_args(&url, &w));
     let mut doomed_seen = Vec::new();
     wait_for(&doomed_lines, "registered", &mut doomed_seen);
@@ -240,7 +275,7 @@ fn a_killed_actor_is_replaced_and_the_run_is_unchanged() {
     wait_for(&lines, "iter 1/", &mut seen);
     doomed.0.kill().unwrap();
     doomed.0.wait().unwrap();
-    let (_survivor, _) = start("actor", &actor_args(&url, &w));
+    let (_survivor, _survivor_lines) = start("actor", &actor_args(&url, &w));
     let mut rest = finish(learner, &lines);
     seen.append(&mut rest);
     assert_eq!(

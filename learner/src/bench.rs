@@ -51,6 +51,7 @@ pub enum BenchMode {
 #[serde(rename_all = "lowercase")]
 pub enum BenchTransport {
     Inproc,
+    Iox,
     Grpc,
 }
 
@@ -299,11 +300,17 @@ fn follower_iterations(
         };
         let d = crate::settings::Distributed {
             actors: actors.actors,
-            transport: crate::settings::Transport::Grpc,
+            transport: if actors.transport == BenchTransport::Iox {
+                crate::settings::Transport::Iox
+            } else {
+                crate::settings::Transport::Grpc
+            },
             listen: "127.0.0.1:0".parse().expect("address"),
+            listen_given: false,
             actor_threads: threads as u32,
             actor_timeout: std::time::Duration::from_secs(30),
             max_lag: actors.max_lag,
+            iox_name: None,
         };
         trainer.remote = Some(crate::remote::Remote::start(
             &d, info, variables, data_dir, features,
@@ -342,7 +349,7 @@ fn follower_iterations(
         }
     }
     let transport = transport_seconds(&trainer) - transport_at_start;
-    let (snapshot_ms, snapshot_bytes) = match &trainer.remote {
+    let (snapshot_ms, snapshot_bytes) = match &mut trainer.remote {
         Some(r) => snapshot_to_all(r, actors.actors)?,
         None => (0.0, 0),
     };
@@ -365,10 +372,9 @@ fn follower_iterations(
     })
 }
 
-/// Milliseconds for `n` gRPC clients at once to fetch the newest snapshot from the
-/// learner's server (the median of 5), and its size.
-fn snapshot_to_all(remote: &crate::remote::Remote, n: usize) -> Result<(f64, usize)> {
-    let url = format!("grpc://{}", remote.server.addr);
+/// Milliseconds for `n` clients of the run's transport at once to fetch the newest
+/// snapshot (the median of 5; each round a fresh version), and its size.
+fn snapshot_to_all(remote: &mut crate::remote::Remote, n: usize) -> Result<(f64, usize)> {
     let hash = remote.intake.info().clone();
     let hello = transport::Hello {
         name: "bench".into(),
@@ -377,24 +383,39 @@ fn snapshot_to_all(remote: &crate::remote::Remote, n: usize) -> Result<(f64, usi
         dataset_hash: hash.dataset_hash,
         feature_hash: hash.feature_hash,
     };
-    let mut links: Vec<transport::grpc::GrpcLink> = (0..n)
-        .map(|_| {
-            let mut l = transport::grpc::GrpcLink::new(&url)?;
-            l.register(&hello).map_err(anyhow::Error::msg)?;
-            Ok(l)
-        })
-        .collect::<Result<_>>()?;
+    let grpc = remote.server.as_ref().map(|s| format!("grpc://{}", s.addr));
+    let iox = remote.iox.as_ref().map(|i| i.name.clone());
     let mut times = Vec::new();
     let mut bytes = 0;
-    for _ in 0..5 {
+    for round in 0..5u64 {
+        let version = 1_000_000 + round;
+        remote.publish(version);
+        let (tx, rx) = std::sync::mpsc::channel();
         let clock = Instant::now();
+        // Each client in its own thread (iceoryx2 ports stay on the thread that made them).
         let sizes: Vec<usize> = std::thread::scope(|scope| {
-            let handles: Vec<_> = links
-                .iter_mut()
-                .map(|l| scope.spawn(move || l.snapshot(0).ok().flatten().map_or(0, |s| s.len())))
+            let handles: Vec<_> = (0..n)
+                .map(|_| {
+                    let (grpc, iox, hello, tx) = (grpc.clone(), iox.clone(), hello.clone(), tx.clone());
+                    scope.spawn(move || -> Result<usize> {
+                        let mut link: Box<dyn ActorLink> = match (&iox, &grpc) {
+                            (Some(name), _) => Box::new(transport::iox::IoxLink::new(name)?),
+                            (None, Some(url)) => Box::new(transport::grpc::GrpcLink::new(url)?),
+                            (None, None) => anyhow::bail!("no transport"),
+                        };
+                        link.register(&hello).map_err(anyhow::Error::msg)?;
+                        tx.send(()).ok();
+                        let s = link.snapshot(version).map_err(anyhow::Error::msg)?;
+                        Ok(s.map_or(0, |s| s.len()))
+                    })
+                })
                 .collect();
-            handles.into_iter().map(|h| h.join().unwrap_or(0)).collect()
+            handles
+                .into_iter()
+                .map(|h| h.join().ok().and_then(Result::ok).unwrap_or(0))
+                .collect()
         });
+        drop(rx);
         times.push(clock.elapsed().as_secs_f64() * 1e3);
         bytes = sizes.into_iter().min().unwrap_or(0);
     }

@@ -15,7 +15,7 @@ use anyhow::{Context, Result, bail};
 use tch::Tensor;
 use transport::{Arrival, Intake, RunInfo, Snapshot, WorkOrder};
 
-use crate::settings::Distributed;
+use crate::settings::{Distributed, Transport};
 
 /// Local actor processes, killed when dropped (those that have not exited by then).
 #[derive(Debug, Default)]
@@ -72,7 +72,10 @@ pub struct Remote {
     pub intake: Arc<Intake>,
     /// The follower's variables (sharing storage with the trained ones), sorted by name.
     variables: Vec<(String, Tensor)>,
-    pub server: transport::grpc::Server,
+    /// The gRPC server (with `--transport grpc` or `--listen`).
+    pub server: Option<transport::grpc::Server>,
+    /// The iceoryx2 pump (with `--transport iox`).
+    pub iox: Option<transport::iox::IoxServer>,
     children: Children,
     pub stats: RemoteStats,
     /// Policy lag of each record applied since the last export.
@@ -121,8 +124,28 @@ impl Remote {
         features: &Path,
     ) -> Result<Remote> {
         let intake = Arc::new(Intake::new(info, d.actor_timeout));
-        let server = transport::grpc::serve(Arc::clone(&intake), d.listen)?;
-        let url = format!("grpc://{}", server.addr);
+        let server = if d.transport == Transport::Grpc || d.listen_given {
+            Some(transport::grpc::serve(Arc::clone(&intake), d.listen)?)
+        } else {
+            None
+        };
+        let iox = if d.transport == Transport::Iox {
+            let name = d.iox_name.clone().unwrap_or_else(|| {
+                format!(
+                    "envdrop-{}-{:x}",
+                    std::process::id(),
+                    xxhash_rust::xxh3::xxh3_64(intake.info().run.as_bytes())
+                )
+            });
+            Some(transport::iox::serve(Arc::clone(&intake), &name)?)
+        } else {
+            None
+        };
+        let url = match (&iox, &server) {
+            (Some(i), _) => format!("iox://{}", i.name),
+            (None, Some(s)) => format!("grpc://{}", s.addr),
+            (None, None) => unreachable!("a transport is served"),
+        };
         let mut children = Children::default();
         if d.actors > 0 {
             let (program, prefix) = actor_program()?;
@@ -154,6 +177,7 @@ impl Remote {
             intake,
             variables,
             server,
+            iox,
             children,
             stats: RemoteStats::default(),
             lags: Vec::new(),

@@ -159,10 +159,11 @@ pub struct Options {
     #[arg(long)]
     pub aug_lambda: Option<f64>,
     /// Rollouts in N local actor processes (the `actor` binary's loop, started by the
-    /// learner) instead of in-process; 0: in-process [default: 0].
+    /// learner) instead of in-process. With 0, rollouts run in-process unless --transport
+    /// or --listen is given: then only actors started by hand [default: 0].
     #[arg(long)]
     pub actors: Option<usize>,
-    /// Transport to the actors: grpc [default: grpc].
+    /// Transport to the local actors: iox (shared memory) or grpc [default: iox].
     #[arg(long, value_enum)]
     pub transport: Option<Transport>,
     /// Accept actors over gRPC on ADDR (HOST:PORT; port 0: any) [default with --actors:
@@ -183,6 +184,10 @@ pub struct Options {
     /// synchronous loss exactly [default: synchronous].
     #[arg(long, value_name = "K")]
     pub max_lag: Option<u64>,
+    /// Name of the iceoryx2 services actors join as iox://NAME; give one to let actors
+    /// started by hand find a restarted learner [default: one per learner process].
+    #[arg(long, value_name = "NAME")]
+    pub iox_name: Option<String>,
     /// Serve Prometheus metrics at http://ADDR/metrics (HOST:PORT).
     #[arg(long, value_name = "ADDR")]
     pub metrics_addr: Option<String>,
@@ -192,7 +197,9 @@ pub struct Options {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Transport {
-    /// gRPC streams (`vln.v1.Rollout`), on one host or many.
+    /// iceoryx2 shared memory, actors on the learner's host.
+    Iox,
+    /// gRPC (`vln.v1.Rollout`), on one host or many.
     Grpc,
 }
 
@@ -202,12 +209,17 @@ pub struct Distributed {
     /// Local actor processes the learner starts.
     pub actors: usize,
     pub transport: Transport,
-    /// The address the learner serves actors on.
+    /// The address the learner serves actors on over gRPC (also with iox, when
+    /// `--listen` is given, for actors on other hosts).
     pub listen: std::net::SocketAddr,
+    /// `--listen` was given.
+    pub listen_given: bool,
     pub actor_threads: u32,
     pub actor_timeout: std::time::Duration,
     /// Asynchronous actors with this lag bound (none: synchronous).
     pub max_lag: Option<u64>,
+    /// The iceoryx2 services' name (default: one per learner process).
+    pub iox_name: Option<String>,
 }
 
 impl Options {
@@ -254,6 +266,7 @@ impl Options {
             save_every: self.save_every.or(base.save_every),
             metrics_addr: self.metrics_addr.or(base.metrics_addr),
             max_lag: self.max_lag.or(base.max_lag),
+            iox_name: self.iox_name.or(base.iox_name),
         }
     }
 
@@ -298,7 +311,7 @@ impl Options {
             bail!("--save-every must be at least 1");
         }
         let actors = explicit.actors.unwrap_or(0);
-        if actors > 0 || explicit.listen.is_some() {
+        if actors > 0 || explicit.listen.is_some() || explicit.transport.is_some() {
             let listen = explicit.listen.clone().unwrap_or_else(|| "127.0.0.1:0".into());
             let listen: std::net::SocketAddr = listen
                 .parse()
@@ -313,14 +326,16 @@ impl Options {
             }
             settings.distributed = Some(Distributed {
                 actors,
-                transport: explicit.transport.unwrap_or(Transport::Grpc),
+                transport: explicit.transport.unwrap_or(Transport::Iox),
                 listen,
+                listen_given: explicit.listen.is_some(),
                 actor_threads,
                 actor_timeout: std::time::Duration::from_secs_f64(timeout),
                 max_lag: explicit.max_lag,
+                iox_name: explicit.iox_name.clone(),
             });
         } else if let Some(flag) = [
-            ("--transport", explicit.transport.is_some()),
+            ("--iox-name", explicit.iox_name.is_some()),
             ("--actor-threads", explicit.actor_threads.is_some()),
             ("--actor-timeout", explicit.actor_timeout.is_some()),
             ("--max-lag", explicit.max_lag.is_some()),

@@ -109,9 +109,11 @@ fn bad_records_are_dropped_counted_and_their_orders_redone() {
         actors: 0,
         transport: Transport::Grpc,
         listen: "127.0.0.1:0".parse().unwrap(),
+        listen_given: true,
         actor_threads: 1,
         actor_timeout: Duration::from_secs(30),
         max_lag: None,
+        iox_name: None,
     };
     let info = transport::RunInfo {
         run: "test".into(),
@@ -120,7 +122,10 @@ fn bad_records_are_dropped_counted_and_their_orders_redone() {
         config_json: "{}".into(),
     };
     remote.remote = Some(learner::remote::Remote::start(&d, info, variables, dir.path(), &features).unwrap());
-    let url = format!("grpc://{}", remote.remote.as_ref().unwrap().server.addr);
+    let url = format!(
+        "grpc://{}",
+        remote.remote.as_ref().unwrap().server.as_ref().unwrap().addr
+    );
     let mut opt = RmsProp::new(vs.variables(), 1e-4);
     let bad = mutations();
     let (report, duplicate) = std::thread::scope(|scope| {

@@ -162,6 +162,11 @@ impl Intake {
         }
     }
 
+    /// The newest snapshot published (for transports that push it).
+    pub fn newest_snapshot(&self) -> Option<Snapshot> {
+        self.lock().snapshot.clone()
+    }
+
     /// The newest snapshot if it is at least `min_version`.
     pub fn snapshot(&self, actor: u32, run: &str, min_version: u64) -> Result<Option<Snapshot>, LinkError> {
         let mut inner = self.lock();

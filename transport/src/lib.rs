@@ -2,7 +2,8 @@
 //! policy [`Snapshot`], hands out work orders (one batched rollout each), takes records
 //! back exactly once, and reassigns an order whose actor went silent. The actor side is
 //! one trait, [`ActorLink`] (register, fetch a snapshot, take an order, submit a record),
-//! with one implementation per transport: in-process ([`inproc`]), gRPC ([`grpc`]) — the
+//! with one implementation per transport: in-process ([`inproc`]), iceoryx2 shared memory
+//! ([`iox`]), gRPC ([`grpc`]) — the
 //! server half of each exposes the same `Intake`. [`worker`] is the actor process's loop
 //! over any link.
 //!
@@ -10,7 +11,7 @@
 //! seeds and policy version; a record answers it; the learner replays records with its
 //! own weights (`actor::replay`).
 //!
-//! Depends on `actor`, `model`, `sim`, `proto`, tokio and tonic; must not depend on the
+//! Depends on `actor`, `model`, `sim`, `proto`, tokio, tonic and iceoryx2; must not depend on the
 //! learner.
 
 pub mod exporter;
@@ -18,6 +19,7 @@ pub mod fingerprint;
 pub mod grpc;
 pub mod inproc;
 pub mod intake;
+pub mod iox;
 pub mod link;
 pub mod snapshot;
 pub mod worker;

@@ -236,7 +236,7 @@ pub fn run(
     about = "A rollout actor: runs the learner's work orders and submits the records"
 )]
 pub struct ActorOptions {
-    /// The learner: grpc://HOST:PORT (or http://HOST:PORT).
+    /// The learner: iox://NAME (shared memory, same host) or grpc://HOST:PORT.
     #[arg(long, value_name = "URL")]
     pub learner: String,
     /// Dataset folder: the same navigation graphs as the learner's.
@@ -289,12 +289,16 @@ pub fn main(options: &ActorOptions) -> Result<()> {
         .name
         .clone()
         .unwrap_or_else(|| format!("{}:{}", hostname(), std::process::id()));
-    let mut link: Box<dyn ActorLink> =
-        if options.learner.starts_with("grpc://") || options.learner.starts_with("http://") {
-            Box::new(crate::grpc::GrpcLink::new(&options.learner)?)
-        } else {
-            bail!("--learner {}: expected grpc://HOST:PORT", options.learner);
-        };
+    let mut link: Box<dyn ActorLink> = if let Some(name) = options.learner.strip_prefix("iox://") {
+        Box::new(crate::iox::IoxLink::new(name)?)
+    } else if options.learner.starts_with("grpc://") || options.learner.starts_with("http://") {
+        Box::new(crate::grpc::GrpcLink::new(&options.learner)?)
+    } else {
+        bail!(
+            "--learner {}: expected iox://NAME or grpc://HOST:PORT",
+            options.learner
+        );
+    };
     let worker = WorkerOptions {
         name,
         threads: options.threads,

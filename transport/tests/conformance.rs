@@ -72,25 +72,45 @@ fn record(o: &WorkOrder) -> Trajectory {
     }
 }
 
-type Connect = fn(&Arc<Intake>) -> (Box<dyn ActorLink>, Option<transport::grpc::Server>);
-
-fn inproc(intake: &Arc<Intake>) -> (Box<dyn ActorLink>, Option<transport::grpc::Server>) {
-    (Box::new(InProcLink::new(Arc::clone(intake))), None)
+/// The learner's server, kept alive for the test, and how to reach it.
+enum Server {
+    None,
+    Grpc(transport::grpc::Server),
+    Iox(transport::iox::IoxServer),
 }
 
-fn grpc(intake: &Arc<Intake>) -> (Box<dyn ActorLink>, Option<transport::grpc::Server>) {
+type Connect = fn(&Arc<Intake>) -> (Box<dyn ActorLink>, Server);
+
+fn inproc(intake: &Arc<Intake>) -> (Box<dyn ActorLink>, Server) {
+    (Box::new(InProcLink::new(Arc::clone(intake))), Server::None)
+}
+
+fn grpc(intake: &Arc<Intake>) -> (Box<dyn ActorLink>, Server) {
     let server = transport::grpc::serve(Arc::clone(intake), "127.0.0.1:0".parse().unwrap()).unwrap();
     let link = GrpcLink::new(&format!("grpc://{}", server.addr)).unwrap();
-    (Box::new(link), Some(server))
+    (Box::new(link), Server::Grpc(server))
 }
 
-const TRANSPORTS: [(&str, Connect); 2] = [("inproc", inproc), ("grpc", grpc)];
+fn iox(intake: &Arc<Intake>) -> (Box<dyn ActorLink>, Server) {
+    static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+    let name = format!(
+        "conformance-{}-{}",
+        std::process::id(),
+        NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+    );
+    let server = transport::iox::serve(Arc::clone(intake), &name).unwrap();
+    let link = transport::iox::IoxLink::new(&name).unwrap();
+    (Box::new(link), Server::Iox(server))
+}
+
+const TRANSPORTS: [(&str, Connect); 3] = [("inproc", inproc), ("grpc", grpc), ("iox", iox)];
 
 /// A second link to the same learner (another actor process).
-fn another(name: &str, intake: &Arc<Intake>, server: &Option<transport::grpc::Server>) -> Box<dyn ActorLink> {
-    match (name, server) {
-        ("grpc", Some(s)) => Box::new(GrpcLink::new(&format!("grpc://{}", s.addr)).unwrap()),
-        _ => Box::new(InProcLink::new(Arc::clone(intake))),
+fn another(intake: &Arc<Intake>, server: &Server) -> Box<dyn ActorLink> {
+    match server {
+        Server::Grpc(s) => Box::new(GrpcLink::new(&format!("grpc://{}", s.addr)).unwrap()),
+        Server::Iox(s) => Box::new(transport::iox::IoxLink::new(&s.name).unwrap()),
+        Server::None => Box::new(InProcLink::new(Arc::clone(intake))),
     }
 }
 
@@ -158,7 +178,7 @@ fn an_order_whose_actor_disappears_goes_to_another() {
         intake.dispatch([order(9)]);
         let o = first.next_order(Duration::from_secs(1)).unwrap().unwrap();
         drop(first); // the actor dies holding the order
-        let mut second = another(name, &intake, &server);
+        let mut second = another(&intake, &server);
         second.register(&hello("d1")).unwrap();
         assert_eq!(
             second.next_order(Duration::from_millis(20)).unwrap(),

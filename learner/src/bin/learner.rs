@@ -52,7 +52,7 @@ enum Command {
         /// Rollouts in N local actor processes (0: in-process).
         #[arg(long, default_value_t = 0)]
         actors: usize,
-        /// inproc, or grpc with --actors [default: grpc with --actors, else inproc].
+        /// inproc, or iox or grpc with --actors [default: iox with --actors, else inproc].
         #[arg(long, value_enum)]
         transport: Option<learner::bench::BenchTransport>,
         /// Asynchronous actors with this lag bound.
@@ -97,12 +97,12 @@ fn run(cli: Cli) -> Result<()> {
     {
         use learner::bench::BenchTransport;
         let transport = transport.unwrap_or(if actors > 0 {
-            BenchTransport::Grpc
+            BenchTransport::Iox
         } else {
             BenchTransport::Inproc
         });
         if (transport == BenchTransport::Inproc) != (actors == 0) {
-            anyhow::bail!("--transport inproc runs without --actors; grpc needs --actors N");
+            anyhow::bail!("--transport inproc runs without --actors; iox and grpc need --actors N");
         }
         let actors = learner::bench::BenchActors {
             actors,
