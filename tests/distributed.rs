@@ -279,14 +279,14 @@ fn killed_actor(w: &Path, base: &Path, run: &Path, transport: &str) {
     let mut rest = finish(learner, &lines);
     seen.append(&mut rest);
     assert_eq!(
-        metrics(&run),
-        metrics(&base),
-        "the run equals an uninterrupted one"
+        metrics(run),
+        metrics(base),
+        "{transport}: the run equals an uninterrupted one"
     );
     assert_eq!(
         counter(&seen, "applied"),
         12,
-        "every work order applied exactly once"
+        "{transport}: every work order applied exactly once"
     );
     assert_eq!(counter(&seen, "registered"), 2);
 }
