@@ -389,34 +389,52 @@ fn snapshot_to_all(remote: &mut crate::remote::Remote, n: usize) -> Result<(f64,
     let mut bytes = 0;
     for round in 0..5u64 {
         let version = 1_000_000 + round;
-        remote.publish(version);
-        let (tx, rx) = std::sync::mpsc::channel();
-        let clock = Instant::now();
-        // Each client in its own thread (iceoryx2 ports stay on the thread that made them).
-        let sizes: Vec<usize> = std::thread::scope(|scope| {
+        // Clients connect and register first; the clock runs from the publication (the
+        // blob built from the weights) to the moment the last client holds it.
+        let ready = std::sync::Barrier::new(n + 1);
+        let (sizes, elapsed): (Vec<usize>, f64) = std::thread::scope(|scope| {
             let handles: Vec<_> = (0..n)
                 .map(|_| {
-                    let (grpc, iox, hello, tx) = (grpc.clone(), iox.clone(), hello.clone(), tx.clone());
-                    scope.spawn(move || -> Result<usize> {
-                        let mut link: Box<dyn ActorLink> = match (&iox, &grpc) {
-                            (Some(name), _) => Box::new(transport::iox::IoxLink::new(name)?),
-                            (None, Some(url)) => Box::new(transport::grpc::GrpcLink::new(url)?),
-                            (None, None) => anyhow::bail!("no transport"),
-                        };
-                        link.register(&hello).map_err(anyhow::Error::msg)?;
-                        tx.send(()).ok();
-                        let s = link.snapshot(version).map_err(anyhow::Error::msg)?;
-                        Ok(s.map_or(0, |s| s.len()))
+                    let (grpc, iox, hello, ready) = (grpc.clone(), iox.clone(), hello.clone(), &ready);
+                    // Each client in its own thread (iceoryx2 ports stay on the thread that made them).
+                    scope.spawn(move || -> Result<(usize, Instant)> {
+                        let link: Result<Box<dyn ActorLink>> =
+                            match (&iox, &grpc) {
+                                (Some(name), _) => transport::iox::IoxLink::new(name)
+                                    .map(|l| Box::new(l) as Box<dyn ActorLink>),
+                                (None, Some(url)) => transport::grpc::GrpcLink::new(url)
+                                    .map(|l| Box::new(l) as Box<dyn ActorLink>),
+                                (None, None) => Err(anyhow::anyhow!("no transport")),
+                            };
+                        let registered = link.and_then(|mut l| {
+                            l.register(&hello).map_err(anyhow::Error::msg)?;
+                            Ok(l)
+                        });
+                        ready.wait();
+                        let mut link = registered?;
+                        loop {
+                            if let Some(s) = link.snapshot(version).map_err(anyhow::Error::msg)? {
+                                return Ok((s.len(), Instant::now()));
+                            }
+                            std::thread::sleep(std::time::Duration::from_micros(200));
+                        }
                     })
                 })
                 .collect();
-            handles
+            ready.wait();
+            let clock = Instant::now();
+            remote.publish(version);
+            let done: Vec<(usize, Instant)> = handles
                 .into_iter()
-                .map(|h| h.join().ok().and_then(Result::ok).unwrap_or(0))
-                .collect()
+                .map(|h| h.join().ok().and_then(Result::ok).unwrap_or((0, clock)))
+                .collect();
+            let last = done.iter().map(|d| d.1).max().unwrap_or(clock);
+            (
+                done.into_iter().map(|d| d.0).collect(),
+                last.duration_since(clock).as_secs_f64(),
+            )
         });
-        drop(rx);
-        times.push(clock.elapsed().as_secs_f64() * 1e3);
+        times.push(elapsed * 1e3);
         bytes = sizes.into_iter().min().unwrap_or(0);
     }
     times.sort_by(f64::total_cmp);
