@@ -363,3 +363,137 @@ fn an_actor_with_other_data_is_refused_with_both_hashes() {
         assert!(err.contains(h), "the actor's error names {h}: {err}");
     }
 }
+
+/// A network namespace with a veth link to this one, deleted when dropped.
+struct Netns {
+    name: String,
+    host_link: String,
+}
+
+impl Drop for Netns {
+    fn drop(&mut self) {
+        let _ = Command::new("ip").args(["link", "del", &self.host_link]).output();
+        let _ = Command::new("ip").args(["netns", "del", &self.name]).output();
+    }
+}
+
+fn ip(args: &[&str]) -> bool {
+    Command::new("ip")
+        .args(args)
+        .output()
+        .is_ok_and(|o| o.status.success())
+}
+
+/// A second host: a namespace at `10.231.N.2` reaching this one at `10.231.N.1`.
+fn second_host() -> Option<(Netns, String, String)> {
+    let id = std::process::id();
+    let ns = Netns {
+        name: format!("envdrop-{id}"),
+        host_link: format!("evh{}", id % 100_000),
+    };
+    let peer = format!("evn{}", id % 100_000);
+    let net = format!("10.231.{}", id % 250);
+    let (host_ip, ns_ip) = (format!("{net}.1"), format!("{net}.2"));
+    let steps: [Vec<String>; 8] = [
+        vec!["netns".into(), "add".into(), ns.name.clone()],
+        vec![
+            "link".into(),
+            "add".into(),
+            ns.host_link.clone(),
+            "type".into(),
+            "veth".into(),
+            "peer".into(),
+            "name".into(),
+            peer.clone(),
+        ],
+        vec![
+            "link".into(),
+            "set".into(),
+            peer.clone(),
+            "netns".into(),
+            ns.name.clone(),
+        ],
+        vec![
+            "addr".into(),
+            "add".into(),
+            format!("{host_ip}/24"),
+            "dev".into(),
+            ns.host_link.clone(),
+        ],
+        vec!["link".into(), "set".into(), ns.host_link.clone(), "up".into()],
+        vec![
+            "-n".into(),
+            ns.name.clone(),
+            "addr".into(),
+            "add".into(),
+            format!("{ns_ip}/24"),
+            "dev".into(),
+            peer.clone(),
+        ],
+        vec![
+            "-n".into(),
+            ns.name.clone(),
+            "link".into(),
+            "set".into(),
+            peer.clone(),
+            "up".into(),
+        ],
+        vec![
+            "-n".into(),
+            ns.name.clone(),
+            "link".into(),
+            "set".into(),
+            "lo".into(),
+            "up".into(),
+        ],
+    ];
+    for step in &steps {
+        let args: Vec<&str> = step.iter().map(String::as_str).collect();
+        if !ip(&args) {
+            eprintln!("SKIPPED: `ip {}` is not permitted here", args.join(" "));
+            return None;
+        }
+    }
+    Some((ns, host_ip, ns_ip))
+}
+
+#[test]
+fn an_actor_on_another_host_trains_the_same_run() {
+    let Some((ns, host_ip, _)) = second_host() else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let w = world(dir.path(), "2");
+    let base = dir.path().join("inproc");
+    train(&w, &base, 4, &[]);
+    let run = dir.path().join("two-hosts");
+    let listen = format!("{host_ip}:0");
+    let (learner, lines) = start("learner", &learner_args(&w, &run, 4, &["--listen", &listen]));
+    let mut seen = Vec::new();
+    let url = address(&lines, &mut seen);
+    assert!(url.contains(&host_ip), "{url}");
+    // The actor runs in the other namespace: it reaches the learner only over the veth link.
+    let mut args = vec![
+        "netns".to_string(),
+        "exec".into(),
+        ns.name.clone(),
+        s(&binary("actor")),
+    ];
+    args.extend(actor_args(&url, &w));
+    let mut child = Command::new("ip")
+        .args(&args)
+        .stderr(Stdio::null())
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut rest = finish(learner, &lines);
+    let _ = child.kill();
+    let _ = child.wait();
+    seen.append(&mut rest);
+    assert_eq!(
+        metrics(&run),
+        metrics(&base),
+        "the run across hosts equals the in-process run"
+    );
+    assert_eq!(counter(&seen, "applied"), 8);
+}
