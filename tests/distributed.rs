@@ -80,33 +80,7 @@ fn finish(mut g: Guard, lines: &Receiver<String>) -> Vec<String> {
 }
 
 fn world(dir: &Path, seed: &str) -> PathBuf {
-    let w = dir.join(format!("world{seed}"));
-    let out = Command::new(binary("r2r"))
-        .args([
-            "synth",
-            "--seed",
-            seed,
-            "--out",
-            &s(&w),
-            "--buildings",
-            "2",
-            "--unseen-buildings",
-            "1",
-        ])
-        .args([
-            "--feature-dim",
-            "16",
-            "--train-routes",
-            "12",
-            "--val-seen-routes",
-            "3",
-            "--val-unseen-routes",
-            "6",
-        ])
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    w
+    e2e::tiny_world(dir, seed)
 }
 
 fn learner_args(world: &Path, out: &Path, iters: u32, extra: &[&str]) -> Vec<String> {

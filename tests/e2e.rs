@@ -29,30 +29,7 @@ fn s(p: &Path) -> String {
 
 /// A tiny synthetic world: 2 training and 1 held-out building, 16-d features.
 fn world(dir: &Path) -> String {
-    let w = dir.join("world");
-    ok(run(
-        "r2r",
-        &[
-            "synth",
-            "--seed",
-            "2",
-            "--out",
-            &s(&w),
-            "--buildings",
-            "2",
-            "--unseen-buildings",
-            "1",
-            "--feature-dim",
-            "16",
-            "--train-routes",
-            "12",
-            "--val-seen-routes",
-            "3",
-            "--val-unseen-routes",
-            "6",
-        ],
-    ));
-    s(&w)
+    s(&e2e::tiny_world(dir, "2"))
 }
 
 fn learner(world: &str, out: &Path, iters: &str, extra: &[&str]) -> Output {

@@ -60,20 +60,9 @@ impl Rollout for RolloutService {
         &self,
         request: Request<v1::RegisterRequest>,
     ) -> Result<Response<v1::RegisterReply>, Status> {
-        let r = request.into_inner();
-        let hello = Hello {
-            name: r.name,
-            threads: r.threads,
-            capabilities: r.capabilities,
-            dataset_hash: r.dataset_hash,
-            feature_hash: r.feature_hash,
-        };
+        let hello = Hello::from(request.into_inner());
         let w = self.intake.register(&hello).map_err(status)?;
-        Ok(Response::new(v1::RegisterReply {
-            actor_id: w.actor_id,
-            run: w.run,
-            config_json: w.config_json,
-        }))
+        Ok(Response::new(v1::RegisterReply::from(w)))
     }
 
     type GetSnapshotStream = ChunkStream;
@@ -258,13 +247,7 @@ impl GrpcLink {
 
 impl ActorLink for GrpcLink {
     fn register(&mut self, hello: &Hello) -> Result<Welcome, LinkError> {
-        let request = v1::RegisterRequest {
-            name: hello.name.clone(),
-            threads: hello.threads,
-            capabilities: hello.capabilities.clone(),
-            dataset_hash: hello.dataset_hash.clone(),
-            feature_hash: hello.feature_hash.clone(),
-        };
+        let request = v1::RegisterRequest::from(hello);
         let mut client = self.client.clone();
         let r = self
             .runtime
@@ -272,11 +255,7 @@ impl ActorLink for GrpcLink {
             .map_err(link_error)?
             .into_inner();
         self.session = Some((r.actor_id, r.run.clone()));
-        Ok(Welcome {
-            actor_id: r.actor_id,
-            run: r.run,
-            config_json: r.config_json,
-        })
+        Ok(Welcome::from(r))
     }
 
     fn snapshot(&mut self, min_version: u64) -> Result<Option<Snapshot>, LinkError> {

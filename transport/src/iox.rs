@@ -294,24 +294,9 @@ fn pump(node: &Node<ipc::Service>, intake: &Intake, ports: &Ports, stop: &Atomic
                         fail(token, &LinkError::Invalid("RegisterRequest".into()))?;
                         continue;
                     };
-                    let hello = Hello {
-                        name: r.name,
-                        threads: r.threads,
-                        capabilities: r.capabilities,
-                        dataset_hash: r.dataset_hash,
-                        feature_hash: r.feature_hash,
-                    };
+                    let hello = Hello::from(r);
                     match intake.register(&hello) {
-                        Ok(w) => reply(
-                            kind::REGISTER,
-                            token,
-                            &v1::RegisterReply {
-                                actor_id: w.actor_id,
-                                run: w.run,
-                                config_json: w.config_json,
-                            }
-                            .encode_to_vec(),
-                        )?,
+                        Ok(w) => reply(kind::REGISTER, token, &v1::RegisterReply::from(w).encode_to_vec())?,
                         Err(e) => fail(token, &e)?,
                     }
                 }
@@ -491,22 +476,11 @@ fn invalid(e: prost::DecodeError) -> LinkError {
 
 impl ActorLink for IoxLink {
     fn register(&mut self, hello: &Hello) -> Result<Welcome, LinkError> {
-        let body = v1::RegisterRequest {
-            name: hello.name.clone(),
-            threads: hello.threads,
-            capabilities: hello.capabilities.clone(),
-            dataset_hash: hello.dataset_hash.clone(),
-            feature_hash: hello.feature_hash.clone(),
-        }
-        .encode_to_vec();
+        let body = v1::RegisterRequest::from(hello).encode_to_vec();
         let (_, reply) = self.call(kind::REGISTER, &body, Duration::ZERO)?;
         let r = v1::RegisterReply::decode(reply.as_slice()).map_err(invalid)?;
         self.session = Some((r.actor_id, r.run.clone()));
-        Ok(Welcome {
-            actor_id: r.actor_id,
-            run: r.run,
-            config_json: r.config_json,
-        })
+        Ok(Welcome::from(r))
     }
 
     fn snapshot(&mut self, min_version: u64) -> Result<Option<Snapshot>, LinkError> {

@@ -44,6 +44,50 @@ pub enum LinkError {
     Invalid(String),
 }
 
+impl From<&Hello> for proto::v1::RegisterRequest {
+    fn from(h: &Hello) -> Self {
+        proto::v1::RegisterRequest {
+            name: h.name.clone(),
+            threads: h.threads,
+            capabilities: h.capabilities.clone(),
+            dataset_hash: h.dataset_hash.clone(),
+            feature_hash: h.feature_hash.clone(),
+        }
+    }
+}
+
+impl From<proto::v1::RegisterRequest> for Hello {
+    fn from(r: proto::v1::RegisterRequest) -> Self {
+        Hello {
+            name: r.name,
+            threads: r.threads,
+            capabilities: r.capabilities,
+            dataset_hash: r.dataset_hash,
+            feature_hash: r.feature_hash,
+        }
+    }
+}
+
+impl From<Welcome> for proto::v1::RegisterReply {
+    fn from(w: Welcome) -> Self {
+        proto::v1::RegisterReply {
+            actor_id: w.actor_id,
+            run: w.run,
+            config_json: w.config_json,
+        }
+    }
+}
+
+impl From<proto::v1::RegisterReply> for Welcome {
+    fn from(r: proto::v1::RegisterReply) -> Self {
+        Welcome {
+            actor_id: r.actor_id,
+            run: r.run,
+            config_json: r.config_json,
+        }
+    }
+}
+
 /// An actor's connection to the learner.
 pub trait ActorLink {
     fn register(&mut self, hello: &Hello) -> Result<Welcome, LinkError>;
