@@ -14,11 +14,21 @@ fn s(p: &Path) -> String {
     p.display().to_string()
 }
 
-/// Kills its process when dropped, pass or fail.
+/// Stops its process when dropped, pass or fail: SIGTERM first, so that it exits cleanly
+/// and removes its shared-memory resources, then SIGKILL after a deadline.
 struct Guard(Child);
 
 impl Drop for Guard {
     fn drop(&mut self) {
+        if matches!(self.0.try_wait(), Ok(None)) {
+            let _ = Command::new("kill")
+                .args(["-TERM", &self.0.id().to_string()])
+                .status();
+            let deadline = Instant::now() + Duration::from_secs(5);
+            while matches!(self.0.try_wait(), Ok(None)) && Instant::now() < deadline {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        }
         let _ = self.0.kill();
         let _ = self.0.wait();
     }

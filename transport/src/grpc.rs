@@ -111,15 +111,7 @@ impl Rollout for RolloutService {
     }
 
     async fn submit(&self, request: Request<v1::Submission>) -> Result<Response<v1::SubmitReply>, Status> {
-        let r = request.into_inner();
-        let wire = r
-            .trajectory
-            .ok_or_else(|| Status::invalid_argument("trajectory: missing"))?;
-        let t = Trajectory::try_from(wire).map_err(|e| Status::invalid_argument(e.to_string()))?;
-        let duplicate = self
-            .intake
-            .submit(r.actor_id, &r.run, r.order_id, t)
-            .map_err(status)?;
+        let duplicate = self.intake.submit_wire(request.into_inner()).map_err(status)?;
         Ok(Response::new(v1::SubmitReply { duplicate }))
     }
 }

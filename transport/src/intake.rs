@@ -281,6 +281,16 @@ impl Intake {
         Ok(false)
     }
 
+    /// [`Intake::submit`] of a submission as it came over a wire: its record converted
+    /// (and checked) first.
+    pub fn submit_wire(&self, s: proto::v1::Submission) -> Result<bool, LinkError> {
+        let wire = s
+            .trajectory
+            .ok_or_else(|| LinkError::Invalid("trajectory: missing".into()))?;
+        let t = Trajectory::try_from(wire).map_err(|e| LinkError::Invalid(e.to_string()))?;
+        self.submit(s.actor_id, &s.run, s.order_id, t)
+    }
+
     // ---- the learner's side ----------------------------------------------------------
 
     /// Makes `snapshot` the one actors fetch.

@@ -185,6 +185,14 @@ fn send(publisher: &BytesPublisher, bytes: &[u8]) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Puts `s` into shared memory once: its version (u64) then the blob.
+fn publish(publisher: &BytesPublisher, s: &Snapshot) -> anyhow::Result<()> {
+    let mut bytes = Vec::with_capacity(8 + s.len());
+    bytes.extend_from_slice(&s.version.to_le_bytes());
+    bytes.extend_from_slice(&s.blob);
+    send(publisher, &bytes)
+}
+
 /// The learner's side: a pump thread between the iceoryx2 services and an [`Intake`].
 /// Stops when dropped.
 #[derive(Debug)]
@@ -269,10 +277,7 @@ fn pump(node: &Node<ipc::Service>, intake: &Intake, ports: &Ports, stop: &Atomic
         if let Some(s) = intake.newest_snapshot()
             && published != Some(s.version)
         {
-            let mut bytes = Vec::with_capacity(8 + s.len());
-            bytes.extend_from_slice(&s.version.to_le_bytes());
-            bytes.extend_from_slice(&s.blob);
-            send(snapshots, &bytes)?;
+            publish(snapshots, &s)?;
             published = Some(s.version);
             busy = true;
         }
@@ -315,14 +320,7 @@ fn pump(node: &Node<ipc::Service>, intake: &Intake, ports: &Ports, stop: &Atomic
                 kind::SUBMIT => {
                     let submitted = v1::Submission::decode(body)
                         .map_err(|e| LinkError::Invalid(format!("Submission: {e}")))
-                        .and_then(|s| {
-                            let wire = s
-                                .trajectory
-                                .ok_or_else(|| LinkError::Invalid("trajectory: missing".into()))?;
-                            let t =
-                                Trajectory::try_from(wire).map_err(|e| LinkError::Invalid(e.to_string()))?;
-                            intake.submit(s.actor_id, &s.run, s.order_id, t)
-                        });
+                        .and_then(|s| intake.submit_wire(s));
                     match submitted {
                         Ok(duplicate) => reply(
                             kind::SUBMIT,
@@ -341,10 +339,7 @@ fn pump(node: &Node<ipc::Service>, intake: &Intake, ports: &Ports, stop: &Atomic
                     match intake.snapshot(r.actor_id, &run, r.min_version) {
                         Ok(Some(s)) => {
                             if published != Some(s.version) {
-                                let mut bytes = Vec::with_capacity(8 + s.len());
-                                bytes.extend_from_slice(&s.version.to_le_bytes());
-                                bytes.extend_from_slice(&s.blob);
-                                send(snapshots, &bytes)?;
+                                publish(snapshots, &s)?;
                                 published = Some(s.version);
                             } else {
                                 // A subscriber that joined after the send gets the history
