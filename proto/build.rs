@@ -9,6 +9,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .filter(|p| p.extension().is_some_and(|x| x == "proto"))
         .map(|p| p.display().to_string())
         .collect();
+    println!("cargo:rerun-if-changed=vln/v1");
     for f in &files {
         println!("cargo:rerun-if-changed={f}");
     }

@@ -5,7 +5,10 @@
 //! `evaluator speak` loads a speaker checkpoint and writes instructions for a split's
 //! paths (R2R-format files), scored with BLEU-4 against the human ones.
 //!
-//! Depends on `sim`, `model` and `actor`; serving (`Navigate`) and beam search come later.
+//! `evaluator serve` serves the follower as `vln.v1.Navigator` (continuous batching on
+//! one model thread; see [`navigator`]).
+//!
+//! Depends on `sim`, `model`, `actor`, `proto` and `serving`; never on the learner.
 
 use std::path::{Path, PathBuf};
 
@@ -18,6 +21,11 @@ use sim::dataset::Split;
 use sim::features::{FeatureStore, default_store_path};
 use sim::metrics::Summary;
 use tch::{Device, nn};
+
+pub mod client;
+mod navigator;
+
+pub use navigator::{NavigatorService, ServeSettings, serve};
 
 /// A checkpoint loaded for inference.
 #[derive(Debug)]
@@ -46,6 +54,16 @@ pub fn load_agent(dir: &Path, feature_dim: usize, device: Device) -> Result<Agen
     })
 }
 
+/// The step limit of the checkpoint's training run (35 if it has none).
+pub fn checkpoint_max_steps(manifest: &Manifest) -> u16 {
+    manifest
+        .training
+        .get("max_steps")
+        .and_then(|v| v.as_u64())
+        .and_then(|v| u16::try_from(v).ok())
+        .unwrap_or(sim::env::EnvConfig::default().max_steps)
+}
+
 /// What `evaluator run` does, as a value.
 #[derive(Debug, Clone)]
 pub struct RunSettings {
@@ -59,10 +77,65 @@ pub struct RunSettings {
     pub batch: usize,
     /// Step limit per episode; default: the checkpoint's training run's (35 if it has none).
     pub max_steps: Option<u16>,
+    /// Navigate through this `vln.v1.Navigator` service instead of a local model.
+    pub endpoint: Option<String>,
+    /// Requests in flight at once through the endpoint.
+    pub concurrency: usize,
+}
+
+/// Where a split's result file goes.
+fn result_file(settings: &RunSettings, name: &str) -> PathBuf {
+    match &settings.results {
+        Some(p) if settings.splits.len() == 1 && p.extension().is_some_and(|e| e == "json") => p.clone(),
+        Some(dir) => dir.join(format!("results_{name}.json")),
+        None => settings.checkpoint.join(format!("results_{name}.json")),
+    }
+}
+
+/// Writes a split's results and scores them.
+fn write_and_score(
+    settings: &RunSettings,
+    world: &World,
+    split: &Split,
+    results: &[sim::metrics::ResultEntry],
+) -> Result<(Summary, PathBuf)> {
+    let file = result_file(settings, &split.name);
+    if let Some(parent) = file.parent() {
+        std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+    }
+    sim::metrics::write_results(&file, results)?;
+    let report = sim::metrics::score_results(world, split, results, false, false)?;
+    Ok((report.summary, file))
+}
+
+/// `evaluator run --endpoint`: every split through the service, written and scored as
+/// the local run writes and scores them.
+fn run_remote(settings: &RunSettings, endpoint: &str) -> Result<Vec<(String, Summary, PathBuf)>> {
+    let world = world_of(&settings.data_dir, &settings.splits)?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    runtime.block_on(async {
+        let client = client::connect(endpoint).await?;
+        let mut out = Vec::new();
+        for name in &settings.splits {
+            let split = Split::load(&settings.data_dir, name, &world)?;
+            let results =
+                client::navigate_split(&client, &world, &split, settings.max_steps, settings.concurrency)
+                    .await?;
+            let (summary, file) = write_and_score(settings, &world, &split, &results)?;
+            out.push((name.clone(), summary, file));
+        }
+        Ok(out)
+    })
 }
 
 /// Evaluates every split; returns (split, summary, result file) in order.
 pub fn run(settings: &RunSettings) -> Result<Vec<(String, Summary, PathBuf)>> {
+    if let Some(endpoint) = &settings.endpoint {
+        return run_remote(settings, endpoint);
+    }
     let store = FeatureStore::open(&store_path(settings.features.as_deref(), &settings.data_dir)?)?;
     let agent = load_agent(&settings.checkpoint, store.dim(), settings.device)
         .with_context(|| format!("loading checkpoint {}", settings.checkpoint.display()))?;
@@ -70,11 +143,7 @@ pub fn run(settings: &RunSettings) -> Result<Vec<(String, Summary, PathBuf)>> {
     let orientation = agent.manifest.follower.orientation as usize;
     let max_steps = settings
         .max_steps
-        .or_else(|| {
-            let saved = agent.manifest.training.get("max_steps")?.as_u64()?;
-            u16::try_from(saved).ok()
-        })
-        .unwrap_or(sim::env::EnvConfig::default().max_steps);
+        .unwrap_or_else(|| checkpoint_max_steps(&agent.manifest));
     anyhow::ensure!(max_steps >= 1, "--max-steps must be at least 1");
     let featurizer = Featurizer::new(&store, &world, orientation, settings.device)?;
     let mut out = Vec::new();
@@ -89,17 +158,9 @@ pub fn run(settings: &RunSettings) -> Result<Vec<(String, Summary, PathBuf)>> {
             max_steps,
             ..Default::default()
         };
-        let (results, report) = actor::eval::evaluate(policy, &world, &split, settings.batch, env_config)?;
-        let file = match &settings.results {
-            Some(p) if settings.splits.len() == 1 && p.extension().is_some_and(|e| e == "json") => p.clone(),
-            Some(dir) => dir.join(format!("results_{name}.json")),
-            None => settings.checkpoint.join(format!("results_{name}.json")),
-        };
-        if let Some(parent) = file.parent() {
-            std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
-        }
-        sim::metrics::write_results(&file, &results)?;
-        out.push((name.clone(), report.summary, file));
+        let (results, _) = actor::eval::evaluate(policy, &world, &split, settings.batch, env_config)?;
+        let (summary, file) = write_and_score(settings, &world, &split, &results)?;
+        out.push((name.clone(), summary, file));
     }
     Ok(out)
 }
@@ -130,7 +191,7 @@ pub struct Spoken {
 }
 
 /// The scans that `splits` of `data_dir` use, loaded.
-fn world_of(data_dir: &Path, splits: &[String]) -> Result<World> {
+pub(crate) fn world_of(data_dir: &Path, splits: &[String]) -> Result<World> {
     let mut scans = Vec::new();
     for s in splits {
         scans.extend(Split::scans_in(&sim::world::split_path(data_dir, s))?);
@@ -141,7 +202,7 @@ fn world_of(data_dir: &Path, splits: &[String]) -> Result<World> {
 }
 
 /// The feature store a run reads: the one named, else the dataset folder's own.
-fn store_path(features: Option<&Path>, data_dir: &Path) -> Result<PathBuf> {
+pub(crate) fn store_path(features: Option<&Path>, data_dir: &Path) -> Result<PathBuf> {
     match features {
         Some(f) => Ok(f.to_owned()),
         None => default_store_path(data_dir).with_context(|| {

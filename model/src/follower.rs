@@ -92,7 +92,53 @@ impl DecoderState {
     }
 }
 
+impl DecoderState {
+    /// The rows of `parts`, in order, as one batch.
+    pub fn cat(parts: &[&DecoderState]) -> DecoderState {
+        let join =
+            |f: fn(&DecoderState) -> &Tensor| Tensor::cat(&parts.iter().map(|p| f(p)).collect::<Vec<_>>(), 0);
+        DecoderState {
+            h_tilde: join(|s| &s.h_tilde),
+            cell: join(|s| &s.cell),
+            output: join(|s| &s.output),
+        }
+    }
+}
+
 impl Context {
+    /// The rows of `parts`, in order, as one batch, each padded to the longest
+    /// instruction (zero words, marked as padding, which attention never weighs).
+    pub fn cat(parts: &[&Context]) -> Context {
+        let longest = parts.iter().map(|p| p.words.size()[1]).max().unwrap_or(0);
+        let padded = |p: &Context| {
+            let extra = longest - p.words.size()[1];
+            if extra == 0 {
+                return (p.words.shallow_clone(), p.padding.shallow_clone());
+            }
+            let size = p.words.size();
+            let words = Tensor::cat(
+                &[
+                    &p.words,
+                    &Tensor::zeros([size[0], extra, size[2]], (p.words.kind(), p.words.device())),
+                ],
+                1,
+            );
+            let padding = Tensor::cat(
+                &[
+                    &p.padding,
+                    &Tensor::ones([size[0], extra], (Kind::Bool, p.padding.device())),
+                ],
+                1,
+            );
+            (words, padding)
+        };
+        let (words, padding): (Vec<Tensor>, Vec<Tensor>) = parts.iter().map(|p| padded(p)).unzip();
+        Context {
+            words: Tensor::cat(&words, 0),
+            padding: Tensor::cat(&padding, 0),
+        }
+    }
+
     /// The rows `index`.
     pub fn select(&self, index: &Tensor) -> Context {
         Context {

@@ -193,39 +193,60 @@ impl<'w> BatchEnv<'w> {
     {
         self.observations.clear();
         self.rewards.clear();
-        for (slot_index, e) in episodes.into_iter().enumerate() {
-            let scan = self.world.scan(e.scan);
-            for v in [e.start, e.goal] {
-                if v as usize >= scan.len() {
-                    return Err(EnvError::BadStart {
-                        slot: slot_index,
-                        scan: e.scan,
-                        viewpoint: v,
-                    });
-                }
-            }
-            if self.slots.len() <= slot_index {
-                self.slots.push(Slot {
-                    goal: 0,
-                    stopped: false,
-                    trajectory: Vec::with_capacity(self.config.max_steps as usize + 1),
-                });
-            }
-            let view = ViewIndex::start(e.heading);
-            let slot = &mut self.slots[slot_index];
-            slot.goal = e.goal;
-            slot.stopped = false;
-            slot.trajectory.clear();
-            slot.trajectory.push(TrajectoryPoint {
-                viewpoint: e.start,
-                heading: view.heading(),
-                elevation: view.elevation(),
-            });
-            let obs = self.observe(e.scan, e.start, view, e.goal, 0, false);
-            self.observations.push(obs);
-            self.rewards.push(0.0);
+        for e in episodes {
+            self.join(e)?;
         }
         Ok(&self.observations)
+    }
+
+    /// Adds one episode to the running batch (continuous batching: an episode joins at
+    /// the next step); returns its slot, the last one.
+    pub fn join(&mut self, e: EpisodeStart) -> Result<usize, EnvError> {
+        let slot_index = self.observations.len();
+        let scan = self.world.scan(e.scan);
+        for v in [e.start, e.goal] {
+            if v as usize >= scan.len() {
+                return Err(EnvError::BadStart {
+                    slot: slot_index,
+                    scan: e.scan,
+                    viewpoint: v,
+                });
+            }
+        }
+        if self.slots.len() <= slot_index {
+            self.slots.push(Slot {
+                goal: 0,
+                stopped: false,
+                trajectory: Vec::with_capacity(self.config.max_steps as usize + 1),
+            });
+        }
+        let view = ViewIndex::start(e.heading);
+        let slot = &mut self.slots[slot_index];
+        slot.goal = e.goal;
+        slot.stopped = false;
+        slot.trajectory.clear();
+        slot.trajectory.push(TrajectoryPoint {
+            viewpoint: e.start,
+            heading: view.heading(),
+            elevation: view.elevation(),
+        });
+        let obs = self.observe(e.scan, e.start, view, e.goal, 0, false);
+        self.observations.push(obs);
+        self.rewards.push(0.0);
+        Ok(slot_index)
+    }
+
+    /// Keeps only the slots `keep` (strictly increasing), renumbered 0.. in that order.
+    pub fn retain(&mut self, keep: &[usize]) {
+        debug_assert!(keep.windows(2).all(|w| w[0] < w[1]));
+        for (new, &old) in keep.iter().enumerate() {
+            // Every earlier swap touched slots below `old`, so `old` still holds its own.
+            self.observations[new] = self.observations[old];
+            self.rewards[new] = self.rewards[old];
+            self.slots.swap(new, old);
+        }
+        self.observations.truncate(keep.len());
+        self.rewards.truncate(keep.len());
     }
 
     fn observe(

@@ -14,7 +14,7 @@
 //! Depends on `actor`, `model`, `sim`, `proto`, tokio, tonic and iceoryx2; must not depend on the
 //! learner.
 
-pub mod exporter;
+pub use serving::exporter;
 pub mod fingerprint;
 pub mod grpc;
 pub mod inproc;

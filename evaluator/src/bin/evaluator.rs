@@ -23,14 +23,54 @@ enum Command {
     Run(RunArgs),
     /// Write instructions for a split's paths with a speaker checkpoint; BLEU-4 per split.
     Speak(SpeakArgs),
+    /// Serve the follower as vln.v1.Navigator (gRPC), with continuous batching.
+    Serve(ServeArgs),
+    /// Load an `evaluator serve`: qps and latency percentiles at a concurrency.
+    Load(LoadArgs),
+}
+
+#[derive(Debug, Args)]
+struct ServeArgs {
+    /// Follower checkpoint folder (e.g. runs/latest/best).
+    #[arg(long, value_name = "DIR")]
+    checkpoint: PathBuf,
+    #[arg(long, value_name = "DIR")]
+    data_dir: PathBuf,
+    /// Feature store (default: the folder's own).
+    #[arg(long, value_name = "FILE")]
+    features: Option<PathBuf>,
+    /// Address to serve on (loopback unless another is given; port 0 picks one).
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    listen: std::net::SocketAddr,
+    /// Most episodes in one model step.
+    #[arg(long, default_value_t = 64)]
+    max_batch: usize,
+    /// How long a request arriving at an idle server waits for others, milliseconds.
+    #[arg(long, default_value_t = 5)]
+    max_wait_ms: u64,
+    /// Most requests waiting for the model [default: 4 × --max-batch]; beyond it,
+    /// RESOURCE_EXHAUSTED.
+    #[arg(long)]
+    queue: Option<usize>,
+    /// Largest max_steps a request may ask for.
+    #[arg(long, default_value_t = 100)]
+    max_steps_cap: u16,
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    #[arg(long, default_value_t = 2)]
+    threads: i32,
+    /// Prometheus metrics at http://ADDR/metrics.
+    #[arg(long, value_name = "ADDR")]
+    metrics_addr: Option<std::net::SocketAddr>,
 }
 
 /// What both subcommands read and how they run.
 #[derive(Debug, Args)]
 struct Common {
-    /// Checkpoint folder (e.g. runs/latest/best, runs/speaker/best).
+    /// Checkpoint folder (e.g. runs/latest/best, runs/speaker/best); `run --endpoint`
+    /// needs none (results then go to the current folder unless --results says).
     #[arg(long, value_name = "DIR")]
-    checkpoint: PathBuf,
+    checkpoint: Option<PathBuf>,
     #[arg(long, value_name = "DIR")]
     data_dir: PathBuf,
     /// Feature store (default: the folder's own).
@@ -59,6 +99,33 @@ struct RunArgs {
     /// Step limit per episode [default: the checkpoint's training run's].
     #[arg(long)]
     max_steps: Option<u16>,
+    /// Navigate through a `evaluator serve` at this URL (e.g. http://127.0.0.1:50051)
+    /// instead of loading the checkpoint here.
+    #[arg(long, value_name = "URL")]
+    endpoint: Option<String>,
+    /// Requests in flight at once with --endpoint.
+    #[arg(long, default_value_t = 64)]
+    concurrency: usize,
+}
+
+#[derive(Debug, Args)]
+struct LoadArgs {
+    /// The `evaluator serve` to load, e.g. http://127.0.0.1:50051.
+    #[arg(long, value_name = "URL")]
+    endpoint: String,
+    #[arg(long, value_name = "DIR")]
+    data_dir: PathBuf,
+    /// Split whose episodes are sent (cycled).
+    #[arg(long)]
+    split: String,
+    /// Clients sending at once, each its next request when its last is answered.
+    #[arg(long, default_value_t = 64)]
+    concurrency: usize,
+    /// Requests in all [default: 4 × --concurrency, at least 64].
+    #[arg(long)]
+    requests: Option<usize>,
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -111,14 +178,66 @@ fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Run(args) => navigate(args),
         Command::Speak(args) => speak(args),
+        Command::Serve(args) => serve(args),
+        Command::Load(args) => load(args),
     }
+}
+
+fn load(a: LoadArgs) -> Result<()> {
+    let (world, split) = evaluator::client::split_of(&a.data_dir, &a.split)?;
+    let requests = a.requests.unwrap_or((4 * a.concurrency).max(64));
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    let report = runtime.block_on(async {
+        let client = evaluator::client::connect(&a.endpoint).await?;
+        evaluator::client::load(&client, &world, &split, a.concurrency, requests).await
+    })?;
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        println!(
+            "concurrency {}  requests {}  qps {:.1}  p50 {:.1} ms  p95 {:.1} ms  p99 {:.1} ms  errors {}  mean steps {:.2}",
+            report.concurrency,
+            report.requests,
+            report.qps,
+            report.p50_ms,
+            report.p95_ms,
+            report.p99_ms,
+            report.errors,
+            report.mean_steps
+        );
+    }
+    Ok(())
+}
+
+fn serve(a: ServeArgs) -> Result<()> {
+    tch::set_num_threads(a.threads);
+    anyhow::ensure!(a.max_batch >= 1, "--max-batch must be at least 1");
+    evaluator::serve(evaluator::ServeSettings {
+        checkpoint: a.checkpoint,
+        data_dir: a.data_dir,
+        features: a.features,
+        listen: a.listen,
+        max_batch: a.max_batch,
+        max_wait: std::time::Duration::from_millis(a.max_wait_ms),
+        queue: a.queue.unwrap_or(4 * a.max_batch),
+        max_steps_cap: a.max_steps_cap,
+        device: model::parse_device(&a.device).map_err(anyhow::Error::msg)?,
+        metrics_addr: a.metrics_addr,
+    })
 }
 
 fn navigate(a: RunArgs) -> Result<()> {
     let c = a.common;
     tch::set_num_threads(c.threads);
+    anyhow::ensure!(
+        c.checkpoint.is_some() || a.endpoint.is_some(),
+        "--checkpoint is required (or --endpoint URL to navigate through a service)"
+    );
     let settings = evaluator::RunSettings {
-        checkpoint: c.checkpoint,
+        checkpoint: c.checkpoint.unwrap_or_else(|| PathBuf::from(".")),
         data_dir: c.data_dir,
         features: c.features,
         splits: c.splits,
@@ -126,6 +245,8 @@ fn navigate(a: RunArgs) -> Result<()> {
         device: model::parse_device(&c.device).map_err(anyhow::Error::msg)?,
         batch: c.batch,
         max_steps: a.max_steps,
+        endpoint: a.endpoint,
+        concurrency: a.concurrency,
     };
     let scored = evaluator::run(&settings)?;
     if c.json {
@@ -152,7 +273,9 @@ fn speak(a: SpeakArgs) -> Result<()> {
         DecodingKind::Beam => model::speaker::Decoding::Beam(a.beam.max(1)),
     };
     let settings = evaluator::SpeakSettings {
-        checkpoint: c.checkpoint,
+        checkpoint: c
+            .checkpoint
+            .ok_or_else(|| anyhow::anyhow!("--checkpoint is required"))?,
         data_dir: c.data_dir,
         features: c.features,
         splits: c.splits,

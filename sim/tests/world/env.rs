@@ -145,3 +145,37 @@ fn step_limit_ends_episodes_without_stop_and_bad_actions_are_errors() {
         })
     ));
 }
+
+/// Continuous batching: an episode joining a running batch, and finished ones leaving it,
+/// walk exactly as they would alone.
+#[test]
+fn joined_and_retained_episodes_walk_as_alone() {
+    let (dir, world) = fixture::dataset();
+    let split = Split::load(dir.path(), "val_seen", &world).unwrap();
+    let start = EpisodeStart::from(&split.episodes[0]);
+    let mut alone = BatchEnv::new(&world, EnvConfig::default());
+    alone.reset([start]).unwrap();
+    let mut walked = Vec::new();
+    while !alone.all_done() {
+        walked.push(alone.observations()[0]);
+        alone.step(&teacher(&alone)).unwrap();
+    }
+    let mut env = BatchEnv::new(&world, EnvConfig::default());
+    assert_eq!(env.join(start).unwrap(), 0);
+    env.step(&teacher(&env)).unwrap();
+    assert_eq!(env.join(start).unwrap(), 1, "joins at the next step");
+    assert_eq!(env.observations()[1], walked[0]);
+    env.step(&teacher(&env)).unwrap();
+    assert_eq!(env.observations()[1], walked[1]);
+    // The first leaves; the second is renumbered 0 and carries its trajectory along.
+    env.retain(&[1]);
+    assert_eq!(env.observations().len(), 1);
+    assert_eq!(env.observations()[0], walked[1]);
+    while !env.all_done() {
+        env.step(&teacher(&env)).unwrap();
+    }
+    assert_eq!(env.trajectory(0), alone.trajectory(0));
+    assert_eq!(env.rewards(), alone.rewards());
+    let bad = EpisodeStart { start: 99, ..start };
+    assert!(matches!(env.join(bad), Err(EnvError::BadStart { slot: 1, .. })));
+}

@@ -1,0 +1,543 @@
+//! `evaluator serve`: `vln.v1.Navigator` over one follower, with continuous batching.
+//!
+//! The follower lives on one model thread. Requests are checked on the network threads
+//! (scan, viewpoint, heading, instruction, step limit) and queued; the model thread runs
+//! one batched decoder step after another over every running episode. A request joins the
+//! running batch at the next step (its instruction encoded with the others that arrived
+//! meanwhile) and leaves it when it stops, reaches its step limit, or its caller goes
+//! away (deadline, cancellation): a late request never waits for a whole batch. When no
+//! episode runs, the first arrival waits up to `--max-wait-ms` for others to start with.
+//!
+//! Decoding is greedy, as `evaluator run` decodes, so the service's trajectories are the
+//! local run's (`evaluator run --endpoint` checks it).
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::pin::Pin;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicI64, Ordering};
+use std::sync::mpsc as channel;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context as _, Result};
+use model::Vocab;
+use model::batch::{Featurizer, pad_tokens};
+use model::follower::{Context, DecoderState};
+use proto::v1;
+use proto::v1::navigator_server::{Navigator, NavigatorServer};
+use serving::ServiceMetrics;
+use sim::World;
+use sim::env::{Action, BatchEnv, EnvConfig, EpisodeStart};
+use sim::features::FeatureStore;
+use tch::{Device, Kind, Tensor};
+use tokio::sync::mpsc;
+use tokio_stream::Stream;
+use tonic::{Request, Response, Status};
+
+/// What `evaluator serve` does, as a value.
+#[derive(Debug, Clone)]
+pub struct ServeSettings {
+    pub checkpoint: PathBuf,
+    pub data_dir: PathBuf,
+    pub features: Option<PathBuf>,
+    pub listen: SocketAddr,
+    /// Most episodes in one model step.
+    pub max_batch: usize,
+    /// How long an arrival at an idle server waits for company.
+    pub max_wait: Duration,
+    /// Most requests admitted and waiting; beyond, RESOURCE_EXHAUSTED.
+    pub queue: usize,
+    /// Largest `max_steps` a request may ask for.
+    pub max_steps_cap: u16,
+    pub device: Device,
+    pub metrics_addr: Option<SocketAddr>,
+}
+
+/// One admitted episode, checked: indices into the world and the vocabulary.
+#[derive(Debug)]
+struct Job {
+    start: EpisodeStart,
+    tokens: Vec<i64>,
+    max_steps: u16,
+    events: mpsc::Sender<Result<v1::NavigateStep, Status>>,
+}
+
+/// What the network threads need: the world and vocabulary to check requests against,
+/// and the queue to the model thread.
+#[derive(Debug, Clone)]
+pub struct NavigatorService {
+    world: Arc<World>,
+    vocab: Arc<Vocab>,
+    default_max_steps: u16,
+    max_steps_cap: u16,
+    queue: channel::SyncSender<Job>,
+    queued: Arc<AtomicI64>,
+    metrics: Arc<ServiceMetrics>,
+}
+
+impl NavigatorService {
+    /// Checks a request; every refusal names the field.
+    fn check(&self, r: &v1::NavigateRequest) -> Result<(EpisodeStart, Vec<i64>, u16), Status> {
+        let scan_index = self
+            .world
+            .scan_index(&r.scan)
+            .ok_or_else(|| Status::not_found(format!("scan {:?} is not served", r.scan)))?;
+        let scan = self.world.scan(scan_index);
+        let start = scan.index_of(&r.start_viewpoint).ok_or_else(|| {
+            Status::not_found(format!(
+                "start_viewpoint {:?} is not in scan {}",
+                r.start_viewpoint, r.scan
+            ))
+        })?;
+        if !r.heading.is_finite() {
+            return Err(Status::invalid_argument(format!(
+                "heading {}: must be a finite number of radians",
+                r.heading
+            )));
+        }
+        let encoded = self.vocab.encode(&r.instruction);
+        let words = encoded.tokens.len() - 1; // without <EOS>
+        if words == 0 {
+            return Err(Status::invalid_argument("instruction: empty"));
+        }
+        if encoded.unknown == words {
+            return Err(Status::invalid_argument(format!(
+                "instruction: none of its {words} words is in the model's vocabulary"
+            )));
+        }
+        let max_steps = match r.max_steps {
+            None => self.default_max_steps,
+            Some(n) if n >= 1 && n <= u32::from(self.max_steps_cap) => n as u16,
+            Some(n) => {
+                return Err(Status::invalid_argument(format!(
+                    "max_steps {n}: must be in 1..={}",
+                    self.max_steps_cap
+                )));
+            }
+        };
+        match v1::NavigateDecoding::try_from(r.decoding) {
+            Ok(v1::NavigateDecoding::Unspecified | v1::NavigateDecoding::Greedy) => {}
+            Ok(v1::NavigateDecoding::Beam) => {
+                return Err(Status::unimplemented(
+                    "decoding: beam search is not served yet; use greedy",
+                ));
+            }
+            Err(_) => {
+                return Err(Status::invalid_argument(format!(
+                    "decoding {}: unknown value",
+                    r.decoding
+                )));
+            }
+        }
+        let start = EpisodeStart {
+            scan: scan_index,
+            start,
+            goal: start,
+            heading: r.heading,
+        };
+        Ok((start, encoded.tokens, max_steps))
+    }
+
+    /// Checks and queues a request; the receiver gets one message per step.
+    fn admit(
+        &self,
+        r: &v1::NavigateRequest,
+    ) -> Result<mpsc::Receiver<Result<v1::NavigateStep, Status>>, Status> {
+        let (start, tokens, max_steps) = self.check(r)?;
+        // Room for every step an episode can take: the model thread never waits on a reader.
+        let (events, receiver) = mpsc::channel(max_steps as usize + 1);
+        let job = Job {
+            start,
+            tokens,
+            max_steps,
+            events,
+        };
+        match self.queue.try_send(job) {
+            Ok(()) => {
+                let depth = self.queued.fetch_add(1, Ordering::SeqCst) + 1;
+                self.metrics.queue_depth.set(depth);
+                Ok(receiver)
+            }
+            Err(channel::TrySendError::Full(_)) => Err(Status::resource_exhausted(
+                "the navigator's queue is full: retry later",
+            )),
+            Err(channel::TrySendError::Disconnected(_)) => {
+                Err(Status::unavailable("the navigator is shutting down"))
+            }
+        }
+    }
+}
+
+type StepStream = Pin<Box<dyn Stream<Item = Result<v1::NavigateStep, Status>> + Send>>;
+
+/// Collects an episode's steps into the unary reply.
+async fn collect(
+    mut steps: mpsc::Receiver<Result<v1::NavigateStep, Status>>,
+) -> Result<v1::NavigateReply, Status> {
+    let mut reply = v1::NavigateReply::default();
+    while let Some(step) = steps.recv().await {
+        let step = step?;
+        reply.trajectory.extend(step.points);
+        reply.steps.extend(step.decision);
+        reply.model_version = step.model_version;
+        if step.stop_reason != v1::StopReason::Unspecified as i32 {
+            reply.stop_reason = step.stop_reason;
+            return Ok(reply);
+        }
+    }
+    Err(Status::unavailable(
+        "the navigator stopped before the episode ended",
+    ))
+}
+
+#[tonic::async_trait]
+impl Navigator for NavigatorService {
+    async fn navigate(
+        &self,
+        request: Request<v1::NavigateRequest>,
+    ) -> Result<Response<v1::NavigateReply>, Status> {
+        let arrived = Instant::now();
+        let r = request.into_inner();
+        let span = tracing::info_span!("navigate", request_id = %r.request_id, scan = %r.scan);
+        let _guard = span.enter();
+        let answer = match self.admit(&r) {
+            Ok(steps) => collect(steps).await.map(|mut reply| {
+                reply.request_id = r.request_id.clone();
+                reply
+            }),
+            Err(e) => Err(e),
+        };
+        let code = answer.as_ref().map_or_else(|s| s.code(), |_| tonic::Code::Ok);
+        self.metrics.answered(arrived, code);
+        match &answer {
+            Ok(reply) => tracing::debug!(steps = reply.steps.len(), "answered"),
+            Err(s) => tracing::info!(code = ?s.code(), "refused: {}", s.message()),
+        }
+        answer.map(Response::new)
+    }
+
+    type NavigateStreamStream = StepStream;
+
+    async fn navigate_stream(
+        &self,
+        request: Request<v1::NavigateRequest>,
+    ) -> Result<Response<StepStream>, Status> {
+        let arrived = Instant::now();
+        let r = request.into_inner();
+        let steps = self.admit(&r).inspect_err(|s| {
+            self.metrics.answered(arrived, s.code());
+            tracing::info!(request_id = %r.request_id, code = ?s.code(), "refused: {}", s.message());
+        })?;
+        let metrics = self.metrics.clone();
+        let (out, stream) = mpsc::channel(16);
+        // Forwards each step as it comes; counted when the last has gone out. A caller
+        // that leaves closes `out`, and with it the model's channel, at the next step.
+        tokio::spawn(async move {
+            let mut steps = steps;
+            while let Some(step) = steps.recv().await {
+                if out.send(step).await.is_err() {
+                    break;
+                }
+            }
+            metrics.answered(arrived, tonic::Code::Ok);
+        });
+        Ok(Response::new(Box::pin(
+            tokio_stream::wrappers::ReceiverStream::new(stream),
+        )))
+    }
+}
+
+/// The follower on its thread, and what it needs to step episodes.
+struct Model {
+    agent: crate::Agent,
+    featurizer: Featurizer,
+    version: String,
+}
+
+/// An episode in the running batch.
+struct Running {
+    job: Job,
+    steps: u16,
+    started: bool,
+}
+
+fn point(scan: &sim::graph::Scan, p: &sim::env::TrajectoryPoint) -> v1::TrajectoryPoint {
+    v1::TrajectoryPoint {
+        viewpoint: scan.viewpoint_id(p.viewpoint).to_owned(),
+        heading: p.heading,
+        elevation: p.elevation,
+    }
+}
+
+/// The model thread's loop: admit, join, step, answer, until the queue closes and the
+/// last episode has ended.
+fn run_model(
+    model: Model,
+    world: &World,
+    jobs: channel::Receiver<Job>,
+    settings: &ServeSettings,
+    queued: &AtomicI64,
+    metrics: &ServiceMetrics,
+) {
+    let Model {
+        agent,
+        featurizer,
+        version,
+    } = model;
+    let device = featurizer.device();
+    let mut env = BatchEnv::new(
+        world,
+        EnvConfig {
+            max_steps: settings.max_steps_cap,
+            ..Default::default()
+        },
+    );
+    let mut running: Vec<Running> = Vec::new();
+    let mut context: Option<Context> = None;
+    let mut state: Option<DecoderState> = None;
+    let mut open = true;
+    loop {
+        // Admission: block when idle (then wait a little for company), else take what is there.
+        let mut arrivals = Vec::new();
+        if running.is_empty() {
+            if !open {
+                return;
+            }
+            match jobs.recv() {
+                Ok(j) => arrivals.push(j),
+                Err(_) => return,
+            }
+            let deadline = Instant::now() + settings.max_wait;
+            while arrivals.len() < settings.max_batch {
+                let left = deadline.saturating_duration_since(Instant::now());
+                match jobs.recv_timeout(left) {
+                    Ok(j) => arrivals.push(j),
+                    Err(channel::RecvTimeoutError::Timeout) => break,
+                    Err(channel::RecvTimeoutError::Disconnected) => {
+                        open = false;
+                        break;
+                    }
+                }
+            }
+        } else {
+            while running.len() + arrivals.len() < settings.max_batch {
+                match jobs.try_recv() {
+                    Ok(j) => arrivals.push(j),
+                    Err(channel::TryRecvError::Empty) => break,
+                    Err(channel::TryRecvError::Disconnected) => {
+                        open = false;
+                        break;
+                    }
+                }
+            }
+        }
+        if !arrivals.is_empty() {
+            let depth = queued.fetch_sub(arrivals.len() as i64, Ordering::SeqCst) - arrivals.len() as i64;
+            metrics.queue_depth.set(depth);
+        }
+        // Callers gone while queued (deadline, cancellation) never start.
+        arrivals.retain(|j| !j.events.is_closed());
+        if !arrivals.is_empty() {
+            for j in &arrivals {
+                env.join(j.start).expect("checked on admission");
+            }
+            let tokens: Vec<&[i64]> = arrivals.iter().map(|j| j.tokens.as_slice()).collect();
+            let (tokens, lengths) = pad_tokens(&tokens, device);
+            let (c, s) = tch::no_grad(|| agent.follower.encode(&tokens, &lengths, None));
+            context = Some(match context.take() {
+                Some(old) => Context::cat(&[&old, &c]),
+                None => c,
+            });
+            state = Some(match state.take() {
+                Some(old) => DecoderState::cat(&[&old, &s]),
+                None => s,
+            });
+            running.extend(arrivals.into_iter().map(|job| Running {
+                job,
+                steps: 0,
+                started: false,
+            }));
+        }
+        let (Some(c), Some(s)) = (&context, &state) else {
+            continue;
+        };
+        // One step of every running episode.
+        let b = running.len();
+        metrics.batch_size.observe(b as f64);
+        let alive: Vec<usize> = (0..b).collect();
+        let (input, _) = featurizer.step_input(&env, &alive);
+        let (next, logits) = tch::no_grad(|| agent.follower.step(c, s, &input, None));
+        let k = logits.size()[1] as usize;
+        let chosen = Vec::<i64>::try_from(logits.argmax(1, false).to_device(Device::Cpu)).expect("argmax");
+        let probs = Vec::<f32>::try_from(logits.softmax(1, Kind::Float).to_device(Device::Cpu).view([-1]))
+            .expect("probabilities");
+        let mut actions = Vec::with_capacity(b);
+        let mut decisions = Vec::with_capacity(b);
+        for i in 0..b {
+            let o = env.observations()[i];
+            let count = o.candidate_count as usize;
+            let scan = world.scan(o.scan);
+            let mut candidates: Vec<String> = env
+                .candidates(i)
+                .iter()
+                .map(|c| scan.viewpoint_id(c.to).to_owned())
+                .collect();
+            candidates.push(String::new());
+            decisions.push(v1::StepDecision {
+                candidates,
+                probabilities: probs[i * k..i * k + count + 1].to_vec(),
+                chosen: chosen[i] as u32,
+            });
+            actions.push(Action::from_index(chosen[i] as usize, count).unwrap_or(Action::Stop));
+        }
+        env.step(&actions)
+            .expect("actions are the model's own candidates");
+        let mut keep = Vec::with_capacity(b);
+        for (i, (r, decision)) in running.iter_mut().zip(decisions).enumerate() {
+            let o = env.observations()[i];
+            let scan = world.scan(o.scan);
+            let trajectory = env.trajectory(i);
+            let mut points = Vec::new();
+            if !r.started {
+                points.push(point(scan, &trajectory[0]));
+                r.started = true;
+            }
+            let moved = matches!(actions[i], Action::Move(_));
+            if moved {
+                points.push(point(scan, trajectory.last().expect("a start")));
+            }
+            r.steps += 1;
+            let stop = if !moved {
+                v1::StopReason::Stop
+            } else if r.steps >= r.job.max_steps || o.done {
+                v1::StopReason::MaxSteps
+            } else {
+                v1::StopReason::Unspecified
+            };
+            let message = v1::NavigateStep {
+                step: u32::from(r.steps - 1),
+                decision: Some(decision),
+                points,
+                stop_reason: stop as i32,
+                model_version: version.clone(),
+            };
+            let delivered = r.job.events.try_send(Ok(message)).is_ok();
+            if delivered && stop == v1::StopReason::Unspecified {
+                keep.push(i);
+            }
+        }
+        if keep.len() < b {
+            env.retain(&keep);
+            let survivors: Vec<Running> = running
+                .drain(..)
+                .enumerate()
+                .filter(|(i, _)| keep.binary_search(i).is_ok())
+                .map(|(_, r)| r)
+                .collect();
+            running = survivors;
+            if keep.is_empty() {
+                context = None;
+                state = None;
+                continue;
+            }
+            let index =
+                Tensor::from_slice(&keep.iter().map(|&i| i as i64).collect::<Vec<_>>()).to_device(device);
+            context = Some(c.select(&index));
+            state = Some(next.select(&index));
+        } else {
+            state = Some(next);
+        }
+    }
+}
+
+/// Loads the checkpoint and serves until SIGTERM or SIGINT, then drains: the server stops
+/// taking connections, in-flight episodes finish, and the model thread ends last.
+pub fn serve(settings: ServeSettings) -> Result<()> {
+    let store = FeatureStore::open(&crate::store_path(
+        settings.features.as_deref(),
+        &settings.data_dir,
+    )?)?;
+    let world = Arc::new(World::load(&settings.data_dir)?);
+    let agent = crate::load_agent(&settings.checkpoint, store.dim(), settings.device)
+        .with_context(|| format!("loading checkpoint {}", settings.checkpoint.display()))?;
+    let orientation = agent.manifest.follower.orientation as usize;
+    let featurizer = Featurizer::new(&store, &world, orientation, settings.device)?;
+    drop(store);
+    let default_max_steps = crate::checkpoint_max_steps(&agent.manifest);
+    anyhow::ensure!(
+        default_max_steps <= settings.max_steps_cap,
+        "the checkpoint's step limit {default_max_steps} is above --max-steps-cap {}",
+        settings.max_steps_cap
+    );
+    let version = serving::model_version(&settings.checkpoint, agent.manifest.iteration)?;
+    let vocab = Arc::new(agent.manifest.vocab.clone());
+    let metrics = ServiceMetrics::new("envdrop_navigator");
+    if let Some(addr) = settings.metrics_addr {
+        metrics.export(addr)?;
+    }
+    let (queue, jobs) = channel::sync_channel(settings.queue.max(1));
+    let queued = Arc::new(AtomicI64::new(0));
+    let service = NavigatorService {
+        world: world.clone(),
+        vocab,
+        default_max_steps,
+        max_steps_cap: settings.max_steps_cap,
+        queue,
+        queued: queued.clone(),
+        metrics: metrics.clone(),
+    };
+    tracing::info!(%version, scans = world.scans().len(), "navigator model loaded");
+    let model = Model {
+        agent,
+        featurizer,
+        version,
+    };
+    // The model is not Send (tch tensors): the thread takes it and the world by scope.
+    std::thread::scope(|scope| -> Result<()> {
+        let model_settings = settings.clone();
+        let model_world = world.clone();
+        let model_metrics = metrics.clone();
+        let model_thread = std::thread::Builder::new()
+            .name("navigator-model".into())
+            .spawn_scoped(scope, move || {
+                run_model(
+                    model,
+                    &model_world,
+                    jobs,
+                    &model_settings,
+                    &queued,
+                    &model_metrics,
+                )
+            })?;
+        let runtime = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .build()?;
+        let served = runtime.block_on(async move {
+            let listening = serving::bind(settings.listen, "navigator").await?;
+            let (reporter, health) = serving::health::<NavigatorServer<NavigatorService>>().await;
+            let navigator = NavigatorServer::new(service)
+                .max_decoding_message_size(serving::MAX_MESSAGE)
+                .max_encoding_message_size(serving::MAX_MESSAGE);
+            tonic::transport::Server::builder()
+                .add_service(health)
+                .add_service(navigator)
+                .serve_with_incoming_shutdown(listening.incoming, async move {
+                    serving::shutdown_signal().await;
+                    reporter
+                        .set_not_serving::<NavigatorServer<NavigatorService>>()
+                        .await;
+                })
+                .await
+                .context("serving vln.v1.Navigator")
+        });
+        // The service (and with it the queue's last sender) is gone: the model thread
+        // finishes what is running and ends.
+        drop(runtime);
+        model_thread
+            .join()
+            .map_err(|_| anyhow::anyhow!("the model thread panicked"))?;
+        tracing::info!("navigator stopped");
+        served
+    })
+}

@@ -1,0 +1,151 @@
+//! What both model services (`evaluator serve`'s `vln.v1.Navigator` and
+//! `speaker-service`'s `vln.v1.Speaker`) share: binding and serving a tonic server with
+//! `grpc.health.v1.Health`, raised message limits and a drain on SIGTERM/SIGINT; request
+//! metrics (by status, batch sizes, queue depth, latency) in Prometheus text on a scrape
+//! endpoint; and the model's version string.
+//!
+//! The model itself lives on one thread per service (tch tensors are not `Sync`); the
+//! services talk to it through channels. This crate knows nothing of models, the world or
+//! the wire's messages: it must not depend on `sim`, `model` or `proto`.
+
+pub mod exporter;
+
+use std::net::SocketAddr;
+use std::path::Path;
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::Context;
+use prometheus_client::encoding::EncodeLabelSet;
+use prometheus_client::encoding::text::encode;
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::Gauge;
+use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
+use prometheus_client::registry::Registry;
+
+/// Largest message a service takes or sends (tonic's default is 4 MB).
+pub const MAX_MESSAGE: usize = 16 << 20;
+
+#[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct CodeLabel {
+    pub code: String,
+}
+
+/// A service's request metrics, named `<prefix>_requests_total{code}`,
+/// `<prefix>_batch_size`, `<prefix>_queue_depth`, `<prefix>_request_seconds`.
+#[derive(Debug)]
+pub struct ServiceMetrics {
+    registry: Registry,
+    pub requests: Family<CodeLabel, Counter>,
+    pub batch_size: Histogram,
+    pub queue_depth: Gauge,
+    pub latency: Histogram,
+}
+
+impl ServiceMetrics {
+    pub fn new(prefix: &str) -> Arc<ServiceMetrics> {
+        let mut registry = Registry::with_prefix(prefix);
+        let requests = Family::<CodeLabel, Counter>::default();
+        let batch_size = Histogram::new(exponential_buckets(1.0, 2.0, 10));
+        let queue_depth = Gauge::default();
+        let latency = Histogram::new(exponential_buckets(0.0005, 2.0, 16));
+        registry.register(
+            "requests",
+            "Requests answered, by gRPC status code",
+            requests.clone(),
+        );
+        registry.register(
+            "batch_size",
+            "Rows (episodes or routes) in each batched model step",
+            batch_size.clone(),
+        );
+        registry.register(
+            "queue_depth",
+            "Requests admitted and waiting for the model",
+            queue_depth.clone(),
+        );
+        registry.register(
+            "request_seconds",
+            "Time from a request's arrival to its answer",
+            latency.clone(),
+        );
+        Arc::new(ServiceMetrics {
+            registry,
+            requests,
+            batch_size,
+            queue_depth,
+            latency,
+        })
+    }
+
+    /// Counts an answer and its latency since `start`.
+    pub fn answered(&self, start: Instant, code: tonic::Code) {
+        self.requests
+            .get_or_create(&CodeLabel {
+                code: format!("{code:?}"),
+            })
+            .inc();
+        self.latency.observe(start.elapsed().as_secs_f64());
+    }
+
+    pub fn render(&self) -> String {
+        let mut out = String::new();
+        encode(&mut out, &self.registry).expect("writing to a String");
+        out
+    }
+
+    /// Serves these metrics at `http://ADDR/metrics`.
+    pub fn export(self: &Arc<Self>, addr: SocketAddr) -> anyhow::Result<SocketAddr> {
+        let me = self.clone();
+        exporter::serve(addr, Arc::new(move || me.render()))
+    }
+}
+
+/// A checkpoint's version as services report it: `<iteration>-<xxh3 of its weights>`.
+pub fn model_version(dir: &Path, iteration: u64) -> anyhow::Result<String> {
+    let weights = dir.join("model.safetensors");
+    let bytes = std::fs::read(&weights).with_context(|| format!("reading {}", weights.display()))?;
+    Ok(format!("{iteration}-{:016x}", xxhash_rust::xxh3::xxh3_64(&bytes)))
+}
+
+/// Resolves when the process gets SIGTERM or SIGINT.
+pub async fn shutdown_signal() {
+    use tokio::signal::unix::{SignalKind, signal};
+    let mut term = signal(SignalKind::terminate()).expect("installing a SIGTERM handler");
+    tokio::select! {
+        _ = term.recv() => tracing::info!("SIGTERM: draining in-flight requests"),
+        _ = tokio::signal::ctrl_c() => tracing::info!("SIGINT: draining in-flight requests"),
+    }
+}
+
+/// A bound listener: the address it got (port 0 picks one) and the stream of connections.
+#[derive(Debug)]
+pub struct Listening {
+    pub addr: SocketAddr,
+    pub incoming: tokio_stream::wrappers::TcpListenerStream,
+}
+
+/// Binds `addr` and prints `listening on ADDR` (the line scripts and tests wait for).
+pub async fn bind(addr: SocketAddr, what: &str) -> anyhow::Result<Listening> {
+    let listener = tokio::net::TcpListener::bind(addr)
+        .await
+        .with_context(|| format!("--listen {addr}"))?;
+    let addr = listener.local_addr()?;
+    tracing::info!("{what} listening on {addr}");
+    println!("listening on {addr}");
+    Ok(Listening {
+        addr,
+        incoming: tokio_stream::wrappers::TcpListenerStream::new(listener),
+    })
+}
+
+/// The health service with `service` marked serving; the reporter flips it on shutdown.
+pub async fn health<S: tonic::server::NamedService>() -> (
+    tonic_health::server::HealthReporter,
+    tonic_health::pb::health_server::HealthServer<impl tonic_health::pb::health_server::Health>,
+) {
+    let (reporter, service) = tonic_health::server::health_reporter();
+    reporter.set_serving::<S>().await;
+    (reporter, service)
+}
