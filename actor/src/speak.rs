@@ -91,6 +91,12 @@ pub fn split_bleu(vocab: &Vocab, split: &Split, written: &[Written]) -> Bleu {
         .iter()
         .map(|w| w.tokens.iter().map(|&t| vocab.word(t).to_owned()).collect())
         .collect();
+    bleu_against(split, &candidates)
+}
+
+/// Corpus BLEU-4 of candidate word lists, one per route of `split`, against the route's
+/// human instructions.
+pub fn bleu_against(split: &Split, candidates: &[Vec<String>]) -> Bleu {
     let references: Vec<Vec<Vec<String>>> = split
         .routes
         .iter()
@@ -101,5 +107,5 @@ pub fn split_bleu(vocab: &Vocab, split: &Split, written: &[Written]) -> Bleu {
                 .collect()
         })
         .collect();
-    corpus_bleu(&candidates, &references, Convention::Released)
+    corpus_bleu(candidates, &references, Convention::Released)
 }

@@ -251,26 +251,13 @@ pub fn speak(settings: &SpeakSettings) -> Result<Vec<(String, Spoken)>> {
             settings.batch,
         )?;
         let bleu = actor::speak::split_bleu(vocab, &split, &written);
-        let source = sim::world::split_path(&settings.data_dir, name);
-        let mut items = sim::dataset::read_r2r(&source)?;
-        anyhow::ensure!(
-            items.len() == written.len(),
-            "{}: paths changed while speaking",
-            source.display()
-        );
-        for (item, w) in items.iter_mut().zip(&written) {
-            item.instructions = vec![actor::speak::text(vocab, &w.tokens)];
-        }
         let file = match &settings.out {
             Some(p) if settings.splits.len() == 1 && p.extension().is_some_and(|e| e == "json") => p.clone(),
             Some(dir) => dir.join(format!("R2R_{name}_speaker.json")),
             None => settings.checkpoint.join(format!("R2R_{name}_speaker.json")),
         };
-        if let Some(parent) = file.parent() {
-            std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
-        }
-        std::fs::write(&file, serde_json::to_string_pretty(&items)?)
-            .with_context(|| format!("writing {}", file.display()))?;
+        let texts = written.iter().map(|w| actor::speak::text(vocab, &w.tokens)).collect();
+        sim::dataset::write_with_instructions(&sim::world::split_path(&settings.data_dir, name), &file, texts)?;
         out.push((
             name.clone(),
             Spoken {

@@ -56,7 +56,8 @@ fn feedback_from_wire(value: i32, field: &'static str) -> Result<Feedback, WireE
     }
 }
 
-fn draw_to_wire(d: &EnvironmentDraw) -> v1::EnvironmentDraw {
+/// An environment draw as the wire carries it.
+pub fn draw_to_wire(d: &EnvironmentDraw) -> v1::EnvironmentDraw {
     let kind = match d.kind {
         EnvDropKind::Tied => v1::EnvDropKind::Tied,
         EnvDropKind::Untied => v1::EnvDropKind::Untied,
@@ -70,7 +71,8 @@ fn draw_to_wire(d: &EnvironmentDraw) -> v1::EnvironmentDraw {
     }
 }
 
-fn draw_from_wire(d: &v1::EnvironmentDraw) -> Result<EnvironmentDraw, WireError> {
+/// An environment draw from the wire; `field` names its kind in the error.
+pub fn draw_from_wire(d: &v1::EnvironmentDraw, field: &'static str) -> Result<EnvironmentDraw, WireError> {
     let kind = match v1::EnvDropKind::try_from(d.kind) {
         Ok(v1::EnvDropKind::Tied) => EnvDropKind::Tied,
         Ok(v1::EnvDropKind::Untied) => EnvDropKind::Untied,
@@ -78,7 +80,7 @@ fn draw_from_wire(d: &v1::EnvironmentDraw) -> Result<EnvironmentDraw, WireError>
         Ok(v1::EnvDropKind::None) => EnvDropKind::None,
         _ => {
             return Err(WireError::BadEnum {
-                field: "environment.kind",
+                field,
                 value: d.kind,
             });
         }
@@ -124,7 +126,7 @@ impl TryFrom<v1::WorkOrder> for WorkOrder {
             feedback: feedback_from_wire(o.feedback, "order.feedback")?,
             slot: o.slot,
             seed: o.seed,
-            environment: o.environment.as_ref().map(draw_from_wire).transpose()?,
+            environment: o.environment.as_ref().map(|d| draw_from_wire(d, "environment.kind")).transpose()?,
             episodes: o
                 .episodes
                 .into_iter()
@@ -220,7 +222,7 @@ impl TryFrom<v1::Trajectory> for Trajectory {
                 features: seeds.features,
                 sampling: seeds.sampling,
             },
-            environment: t.environment.as_ref().map(draw_from_wire).transpose()?,
+            environment: t.environment.as_ref().map(|d| draw_from_wire(d, "environment.kind")).transpose()?,
             episodes,
         })
     }

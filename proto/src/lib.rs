@@ -17,5 +17,5 @@ pub mod vln {
 
 mod convert;
 
-pub use convert::{OrderEpisode, WireError, WorkOrder};
+pub use convert::{OrderEpisode, WireError, WorkOrder, draw_from_wire, draw_to_wire};
 pub use vln::v1;

@@ -48,6 +48,12 @@ pub enum DatasetError {
         path_id: String,
         heading: f64,
     },
+    #[error("{path}: {paths} paths, but {instructions} instructions to write for them")]
+    InstructionCount {
+        path: PathBuf,
+        paths: usize,
+        instructions: usize,
+    },
 }
 
 /// `path_id` is an integer in R2R and a string in some derived sets; both are kept as text.
@@ -194,6 +200,33 @@ pub fn read_r2r(path: &Path) -> Result<Vec<R2rPath>, DatasetError> {
     })?;
     serde_json::from_str(&text).map_err(|source| DatasetError::Json {
         path: path.to_owned(),
+        source,
+    })
+}
+
+/// Writes `source`'s paths to `out` (R2R format, pretty JSON) with each path's
+/// instructions replaced by one of `instructions` (in order): what a speaker wrote.
+pub fn write_with_instructions(source: &Path, out: &Path, instructions: Vec<String>) -> Result<(), DatasetError> {
+    let mut items = read_r2r(source)?;
+    if items.len() != instructions.len() {
+        return Err(DatasetError::InstructionCount {
+            path: source.to_owned(),
+            paths: items.len(),
+            instructions: instructions.len(),
+        });
+    }
+    for (item, text) in items.iter_mut().zip(instructions) {
+        item.instructions = vec![text];
+    }
+    if let Some(parent) = out.parent() {
+        std::fs::create_dir_all(parent).map_err(|source| DatasetError::Io {
+            path: parent.to_owned(),
+            source,
+        })?;
+    }
+    let text = serde_json::to_string_pretty(&items).expect("serialisable");
+    std::fs::write(out, text).map_err(|source| DatasetError::Io {
+        path: out.to_owned(),
         source,
     })
 }
