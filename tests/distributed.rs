@@ -2,91 +2,15 @@
 //! with 1 or 2 actors, an actor killed mid-run, the learner killed and resumed, an actor
 //! with other data refused. Every process a test starts is killed when the test ends.
 
-use std::io::BufRead;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::sync::mpsc::Receiver;
 use std::time::{Duration, Instant};
 
-use e2e::binary;
+use e2e::{Guard, binary, finish, start, wait_for};
 
 fn s(p: &Path) -> String {
     p.display().to_string()
-}
-
-/// Stops its process when dropped, pass or fail: SIGTERM first, so that it exits cleanly
-/// and removes its shared-memory resources, then SIGKILL after a deadline.
-struct Guard(Child);
-
-impl Drop for Guard {
-    fn drop(&mut self) {
-        if matches!(self.0.try_wait(), Ok(None)) {
-            let _ = Command::new("kill")
-                .args(["-TERM", &self.0.id().to_string()])
-                .status();
-            let deadline = Instant::now() + Duration::from_secs(5);
-            while matches!(self.0.try_wait(), Ok(None)) && Instant::now() < deadline {
-                std::thread::sleep(Duration::from_millis(20));
-            }
-        }
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-/// Starts `name` with `args`; its stderr lines arrive on the receiver.
-fn start(name: &str, args: &[String]) -> (Guard, Receiver<String>) {
-    let mut child = Command::new(binary(name))
-        .args(args)
-        .stderr(Stdio::piped())
-        .stdout(Stdio::null())
-        .spawn()
-        .expect("binary starts");
-    let stderr = child.stderr.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
-            if tx.send(line).is_err() {
-                break;
-            }
-        }
-    });
-    (Guard(child), rx)
-}
-
-/// The first line containing `needle`, within a deadline.
-fn wait_for(lines: &Receiver<String>, needle: &str, seen: &mut Vec<String>) -> String {
-    let deadline = Instant::now() + Duration::from_secs(120);
-    while Instant::now() < deadline {
-        if let Ok(line) = lines.recv_timeout(Duration::from_millis(100)) {
-            seen.push(line.clone());
-            if line.contains(needle) {
-                return line;
-            }
-        }
-    }
-    panic!(
-        "no line with {needle:?} within the deadline; saw:\n{}",
-        seen.join("\n")
-    );
-}
-
-fn finish(mut g: Guard, lines: &Receiver<String>) -> Vec<String> {
-    let deadline = Instant::now() + Duration::from_secs(300);
-    let mut seen = Vec::new();
-    loop {
-        while let Ok(l) = lines.try_recv() {
-            seen.push(l);
-        }
-        if let Some(status) = g.0.try_wait().unwrap() {
-            std::thread::sleep(Duration::from_millis(50));
-            seen.extend(lines.try_iter());
-            assert!(status.success(), "exited with {status}:\n{}", seen.join("\n"));
-            return seen;
-        }
-        assert!(Instant::now() < deadline, "did not finish:\n{}", seen.join("\n"));
-        std::thread::sleep(Duration::from_millis(20));
-    }
 }
 
 fn world(dir: &Path, seed: &str) -> PathBuf {

@@ -1,7 +1,12 @@
-//! Helpers for the end-to-end tests: where the workspace's release binaries are.
+//! Helpers for the end-to-end tests: where the workspace's release binaries are, a tiny
+//! synthetic world, and processes that are stopped when a test ends, pass or fail.
 //! Must not depend on the workspace's crates: the tests drive the binaries as a user would.
 
+use std::io::BufRead;
 use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc::Receiver;
+use std::time::{Duration, Instant};
 
 /// `target/<profile>/<name>`, next to the running test binary (`target/<profile>/deps/`).
 /// The README's test command builds every binary before it runs the tests.
@@ -51,4 +56,152 @@ pub fn tiny_world(dir: &std::path::Path, seed: &str) -> PathBuf {
         String::from_utf8_lossy(&out.stderr)
     );
     w
+}
+
+/// Stops its process when dropped, pass or fail: SIGTERM first, so that it exits cleanly
+/// and removes its shared-memory resources, then SIGKILL after a deadline.
+#[derive(Debug)]
+pub struct Guard(pub Child);
+
+impl Drop for Guard {
+    fn drop(&mut self) {
+        if matches!(self.0.try_wait(), Ok(None)) {
+            let _ = Command::new("kill")
+                .args(["-TERM", &self.0.id().to_string()])
+                .status();
+            let deadline = Instant::now() + Duration::from_secs(5);
+            while matches!(self.0.try_wait(), Ok(None)) && Instant::now() < deadline {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        }
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Starts `name` with `args`; its stderr lines arrive on the receiver.
+pub fn start(name: &str, args: &[String]) -> (Guard, Receiver<String>) {
+    let mut child = Command::new(binary(name))
+        .args(args)
+        .stderr(Stdio::piped())
+        .stdout(Stdio::null())
+        .spawn()
+        .expect("binary starts");
+    let stderr = child.stderr.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    (Guard(child), rx)
+}
+
+/// The first line containing `needle`, within a deadline.
+pub fn wait_for(lines: &Receiver<String>, needle: &str, seen: &mut Vec<String>) -> String {
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while Instant::now() < deadline {
+        if let Ok(line) = lines.recv_timeout(Duration::from_millis(100)) {
+            seen.push(line.clone());
+            if line.contains(needle) {
+                return line;
+            }
+        }
+    }
+    panic!(
+        "no line with {needle:?} within the deadline; saw:\n{}",
+        seen.join("\n")
+    );
+}
+
+pub fn finish(mut g: Guard, lines: &Receiver<String>) -> Vec<String> {
+    let deadline = Instant::now() + Duration::from_secs(300);
+    let mut seen = Vec::new();
+    loop {
+        while let Ok(l) = lines.try_recv() {
+            seen.push(l);
+        }
+        if let Some(status) = g.0.try_wait().unwrap() {
+            std::thread::sleep(Duration::from_millis(50));
+            seen.extend(lines.try_iter());
+            assert!(status.success(), "exited with {status}:\n{}", seen.join("\n"));
+            return seen;
+        }
+        assert!(Instant::now() < deadline, "did not finish:\n{}", seen.join("\n"));
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Runs `name` with `args` to the end; panics with its stderr unless it succeeds.
+pub fn run_ok(name: &str, args: &[String]) -> std::process::Output {
+    let out = Command::new(binary(name))
+        .args(args)
+        .output()
+        .expect("binary runs");
+    assert!(
+        out.status.success(),
+        "{name} {}: {}",
+        args.join(" "),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+/// Trains a follower (`what` = "follower") or a speaker (`what` = "speaker") on `world`
+/// for `iters` iterations into `out`, one libtorch thread; returns `out/best`.
+pub fn train(what: &str, world: &std::path::Path, out: &std::path::Path, iters: u32) -> PathBuf {
+    let mut args: Vec<String> = Vec::new();
+    if what == "speaker" {
+        args.push("speaker".into());
+    }
+    for a in [
+        "--data-dir",
+        &world.display().to_string(),
+        "--iters",
+        &iters.to_string(),
+    ] {
+        args.push(a.into());
+    }
+    for a in [
+        "--eval-every",
+        &iters.to_string(),
+        "--batch",
+        "6",
+        "--threads",
+        "1",
+        "--min-count",
+        "1",
+        "--out",
+    ] {
+        args.push(a.into());
+    }
+    args.push(out.display().to_string());
+    run_ok("learner", &args);
+    out.join("best")
+}
+
+/// Starts a service binary on a free loopback port; returns it and `http://ADDR`.
+pub fn start_service(name: &'static str, args: &[String]) -> (Guard, Receiver<String>, String) {
+    let mut all = args.to_vec();
+    all.extend([
+        "--listen".to_owned(),
+        "127.0.0.1:0".to_owned(),
+        "--threads".to_owned(),
+        "1".to_owned(),
+    ]);
+    let (guard, lines) = start(name, &all);
+    let mut seen = Vec::new();
+    let line = wait_for(&lines, "listening on", &mut seen);
+    let addr = line.rsplit(' ').next().expect("an address").trim().to_owned();
+    // The service's log goes on into the test's output (shown when it fails).
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for l in lines {
+            eprintln!("[{name}] {l}");
+            let _ = tx.send(l);
+        }
+    });
+    (guard, rx, format!("http://{addr}"))
 }

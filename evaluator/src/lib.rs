@@ -256,8 +256,15 @@ pub fn speak(settings: &SpeakSettings) -> Result<Vec<(String, Spoken)>> {
             Some(dir) => dir.join(format!("R2R_{name}_speaker.json")),
             None => settings.checkpoint.join(format!("R2R_{name}_speaker.json")),
         };
-        let texts = written.iter().map(|w| actor::speak::text(vocab, &w.tokens)).collect();
-        sim::dataset::write_with_instructions(&sim::world::split_path(&settings.data_dir, name), &file, texts)?;
+        let texts = written
+            .iter()
+            .map(|w| actor::speak::text(vocab, &w.tokens))
+            .collect();
+        sim::dataset::write_with_instructions(
+            &sim::world::split_path(&settings.data_dir, name),
+            &file,
+            texts,
+        )?;
         out.push((
             name.clone(),
             Spoken {

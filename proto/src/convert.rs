@@ -79,10 +79,7 @@ pub fn draw_from_wire(d: &v1::EnvironmentDraw, field: &'static str) -> Result<En
         Ok(v1::EnvDropKind::Feat) => EnvDropKind::Feat,
         Ok(v1::EnvDropKind::None) => EnvDropKind::None,
         _ => {
-            return Err(WireError::BadEnum {
-                field,
-                value: d.kind,
-            });
+            return Err(WireError::BadEnum { field, value: d.kind });
         }
     };
     Ok(EnvironmentDraw {
@@ -126,7 +123,11 @@ impl TryFrom<v1::WorkOrder> for WorkOrder {
             feedback: feedback_from_wire(o.feedback, "order.feedback")?,
             slot: o.slot,
             seed: o.seed,
-            environment: o.environment.as_ref().map(|d| draw_from_wire(d, "environment.kind")).transpose()?,
+            environment: o
+                .environment
+                .as_ref()
+                .map(|d| draw_from_wire(d, "environment.kind"))
+                .transpose()?,
             episodes: o
                 .episodes
                 .into_iter()
@@ -222,7 +223,11 @@ impl TryFrom<v1::Trajectory> for Trajectory {
                 features: seeds.features,
                 sampling: seeds.sampling,
             },
-            environment: t.environment.as_ref().map(|d| draw_from_wire(d, "environment.kind")).transpose()?,
+            environment: t
+                .environment
+                .as_ref()
+                .map(|d| draw_from_wire(d, "environment.kind"))
+                .transpose()?,
             episodes,
         })
     }

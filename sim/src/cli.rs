@@ -230,10 +230,12 @@ fn emit(json: bool, value: &serde_json::Value, text: impl FnOnce() -> String) {
 }
 
 /// Logs to stderr (`RUST_LOG` filters, default info), coloured only on a terminal: the
-/// set-up every binary of the workspace shares.
+/// set-up every binary of the workspace shares. A closed stderr loses the log, never the
+/// process (tracing's own report of a failed write would panic in `eprintln!`).
 pub fn init_tracing() {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
+        .log_internal_errors(false)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),

@@ -206,7 +206,11 @@ pub fn read_r2r(path: &Path) -> Result<Vec<R2rPath>, DatasetError> {
 
 /// Writes `source`'s paths to `out` (R2R format, pretty JSON) with each path's
 /// instructions replaced by one of `instructions` (in order): what a speaker wrote.
-pub fn write_with_instructions(source: &Path, out: &Path, instructions: Vec<String>) -> Result<(), DatasetError> {
+pub fn write_with_instructions(
+    source: &Path,
+    out: &Path,
+    instructions: Vec<String>,
+) -> Result<(), DatasetError> {
     let mut items = read_r2r(source)?;
     if items.len() != instructions.len() {
         return Err(DatasetError::InstructionCount {

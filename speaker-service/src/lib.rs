@@ -144,7 +144,10 @@ fn check_route(world: &World, i: usize, r: &v1::Route) -> Result<RouteWalk, Stat
 }
 
 impl SpeakerService {
-    fn check(&self, r: &v1::SpeakRequest) -> Result<(Vec<RouteWalk>, Option<EnvironmentDraw>, Decoding), Status> {
+    fn check(
+        &self,
+        r: &v1::SpeakRequest,
+    ) -> Result<(Vec<RouteWalk>, Option<EnvironmentDraw>, Decoding), Status> {
         if r.routes.is_empty() {
             return Err(Status::invalid_argument("routes: empty request"));
         }
@@ -164,9 +167,13 @@ impl SpeakerService {
         let draw = match &r.draw {
             None => None,
             Some(d) => {
-                let draw = proto::draw_from_wire(d, "draw.kind").map_err(|e| Status::invalid_argument(e.to_string()))?;
+                let draw = proto::draw_from_wire(d, "draw.kind")
+                    .map_err(|e| Status::invalid_argument(e.to_string()))?;
                 if !(0.0..1.0).contains(&draw.p) {
-                    return Err(Status::invalid_argument(format!("draw.p {}: must be in [0, 1)", draw.p)));
+                    return Err(Status::invalid_argument(format!(
+                        "draw.p {}: must be in [0, 1)",
+                        draw.p
+                    )));
                 }
                 Some(draw)
             }
@@ -187,12 +194,18 @@ impl SpeakerService {
             }
             Ok(v1::SpeakDecoding::Beam) => {
                 if !(1..=MAX_BEAM).contains(&r.beam) {
-                    return Err(Status::invalid_argument(format!("beam {}: must be in 1..={MAX_BEAM}", r.beam)));
+                    return Err(Status::invalid_argument(format!(
+                        "beam {}: must be in 1..={MAX_BEAM}",
+                        r.beam
+                    )));
                 }
                 Decoding::Beam(r.beam as usize)
             }
             Err(_) => {
-                return Err(Status::invalid_argument(format!("decoding {}: unknown value", r.decoding)));
+                return Err(Status::invalid_argument(format!(
+                    "decoding {}: unknown value",
+                    r.decoding
+                )));
             }
         };
         Ok((routes, draw, decoding))
@@ -213,7 +226,9 @@ impl SpeakerService {
                 self.metrics.queue_depth.set(depth);
             }
             Err(channel::TrySendError::Full(_)) => {
-                return Err(Status::resource_exhausted("the speaker's queue is full: retry later"));
+                return Err(Status::resource_exhausted(
+                    "the speaker's queue is full: retry later",
+                ));
             }
             Err(channel::TrySendError::Disconnected(_)) => {
                 return Err(Status::unavailable("the speaker is shutting down"));
@@ -345,13 +360,17 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
     let store_path = match &settings.features {
         Some(f) => f.clone(),
         None => default_store_path(&settings.data_dir).with_context(|| {
-            format!("{}: no feature store in features/ and no --features", settings.data_dir.display())
+            format!(
+                "{}: no feature store in features/ and no --features",
+                settings.data_dir.display()
+            )
         })?,
     };
     let store = FeatureStore::open(&store_path)?;
     let world = Arc::new(World::load(&settings.data_dir)?);
-    let speaker = model::checkpoint::load_speaker(&settings.checkpoint, store.dim() as i64, settings.device, None)
-        .with_context(|| format!("loading speaker checkpoint {}", settings.checkpoint.display()))?;
+    let speaker =
+        model::checkpoint::load_speaker(&settings.checkpoint, store.dim() as i64, settings.device, None)
+            .with_context(|| format!("loading speaker checkpoint {}", settings.checkpoint.display()))?;
     let featurizer = Featurizer::new(
         &store,
         &world,
@@ -384,7 +403,14 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
         let model_thread = std::thread::Builder::new()
             .name("speaker-model".into())
             .spawn_scoped(scope, move || {
-                run_model(model, &model_world, jobs, &model_settings, &queued, &model_metrics)
+                run_model(
+                    model,
+                    &model_world,
+                    jobs,
+                    &model_settings,
+                    &queued,
+                    &model_metrics,
+                )
             })?;
         let runtime = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(2)
@@ -407,7 +433,9 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
                 .context("serving vln.v1.Speaker")
         });
         drop(runtime);
-        model_thread.join().map_err(|_| anyhow::anyhow!("the model thread panicked"))?;
+        model_thread
+            .join()
+            .map_err(|_| anyhow::anyhow!("the model thread panicked"))?;
         tracing::info!("speaker stopped");
         served
     })
