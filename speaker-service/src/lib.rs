@@ -7,10 +7,13 @@
 //! thread takes what has arrived within `--max-wait-ms` of the first (up to
 //! `--max-batch` routes), joins requests that can share a decode — same draw, greedy or
 //! the same beam width — and decodes them together, `--max-batch` routes at a time.
-//! Rows of a greedy or beam decode do not depend on each other, so a request's answer is
-//! the in-process speaker's for its routes. A sampled request, or one under a FEAT draw
-//! (dropout independent per value, so its draws depend on the batch's layout), is decoded
-//! on its own, chunked as `actor::speak::write_instructions` chunks at `--max-batch`.
+//! Rows of a greedy or beam decode do not depend on each other, so a joined request gets
+//! the words the in-process speaker writes for its routes; its log-probabilities may
+//! differ in their last bits, as libtorch's kernels sum in an order that depends on the
+//! batch's shape. An `isolated` request, a sampled one, or one under a FEAT draw (dropout
+//! independent per value, so its draws depend on the batch's layout) is decoded on its
+//! own, chunked as `actor::speak::write_instructions` chunks at `--max-batch`: its
+//! answer is bit for bit the in-process speaker's.
 //!
 //! Depends on `sim`, `model`, `actor` (the speaker's batching and draws), `proto` and
 //! `serving`; never on the learner.
@@ -62,6 +65,7 @@ pub struct ServeSettings {
 /// A checked request.
 #[derive(Debug)]
 struct Job {
+    isolated: bool,
     routes: Vec<RouteWalk>,
     draw: Option<EnvironmentDraw>,
     decoding: Decoding,
@@ -71,6 +75,9 @@ struct Job {
 /// Which jobs may share a decode: same speaker-side features and decoding. `None` for a
 /// job decoded alone.
 fn batch_key(job: &Job) -> Option<(u8, u64, u64, usize)> {
+    if job.isolated {
+        return None;
+    }
     let width = match job.decoding {
         Decoding::Greedy => 0,
         Decoding::Beam(w) => w,
@@ -215,6 +222,7 @@ impl SpeakerService {
         let (routes, draw, decoding) = self.check(&r)?;
         let (reply, written) = oneshot::channel();
         let job = Job {
+            isolated: r.isolated,
             routes,
             draw,
             decoding,

@@ -94,6 +94,9 @@ struct SpeakArgs {
     /// Routes per request.
     #[arg(long, default_value_t = 16)]
     per_request: usize,
+    /// Ask for isolated decodes (bit for bit the in-process speaker's log-probabilities).
+    #[arg(long)]
+    isolated: bool,
     /// R2R-format output file [default: ./R2R_<split>_speaker.json].
     #[arg(long, value_name = "FILE")]
     out: Option<PathBuf>,
@@ -146,6 +149,7 @@ fn speak(a: SpeakArgs) -> Result<()> {
         temperature: a.temperature,
         seed: a.seed,
         beam: a.beam,
+        isolated: a.isolated,
     };
     let job = speaker_service::client::SpeakSplit {
         out: a
