@@ -373,7 +373,7 @@ fn bad_requests_get_precise_statuses_and_the_service_lives_on() {
                     }
                     2 => {
                         r.heading =
-                            [f64::NAN, f64::NEG_INFINITY, 1e300, -7.5, 0.0, 6.28][rng.random_range(0..6)]
+                            [f64::NAN, f64::NEG_INFINITY, 1e300, -7.5, 0.0, 6.5][rng.random_range(0..6)]
                     }
                     3 => r.instruction = String::new(),
                     4 => {
@@ -435,9 +435,9 @@ fn bad_requests_get_precise_statuses_and_the_service_lives_on() {
 }
 
 /// Runs futures concurrently on the current task, results in order.
-async fn futures_join<F: std::future::Future>(futures: impl Iterator<Item = F>) -> Vec<F::Output>
+async fn futures_join<F>(futures: impl Iterator<Item = F>) -> Vec<F::Output>
 where
-    F: Send + 'static,
+    F: std::future::Future + Send + 'static,
     F::Output: Send + 'static,
 {
     let handles: Vec<_> = futures.map(tokio::spawn).collect();

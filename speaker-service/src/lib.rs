@@ -72,9 +72,12 @@ struct Job {
     reply: oneshot::Sender<Vec<Written>>,
 }
 
+/// The speaker's features (kind, seed, p) and beam width (0: greedy) of a decode.
+type BatchKey = (u8, u64, u64, usize);
+
 /// Which jobs may share a decode: same speaker-side features and decoding. `None` for a
 /// job decoded alone.
-fn batch_key(job: &Job) -> Option<(u8, u64, u64, usize)> {
+fn batch_key(job: &Job) -> Option<BatchKey> {
     if job.isolated {
         return None;
     }
@@ -349,7 +352,7 @@ fn run_model(
         // Callers gone while queued are not decoded.
         arrived.retain(|j| !j.reply.is_closed());
         // Groups in order of their first arrival.
-        let mut groups: Vec<(Option<(u8, u64, u64, usize)>, Vec<Job>)> = Vec::new();
+        let mut groups: Vec<(Option<BatchKey>, Vec<Job>)> = Vec::new();
         for job in arrived {
             let key = batch_key(&job);
             match groups.iter_mut().find(|(k, _)| key.is_some() && *k == key) {

@@ -370,11 +370,9 @@ fn instructions_equal_the_in_process_speakers_and_bad_input_is_refused_precisely
                             0 => {
                                 r.scan = ["", "synth001", "synth002", "x\u{0}"][rng.random_range(0..4)].into()
                             }
-                            1 => {
-                                if !r.path.is_empty() {
-                                    let k = rng.random_range(0..r.path.len());
-                                    r.path[k] = format!("{:x}", rng.random::<u64>());
-                                }
+                            1 if !r.path.is_empty() => {
+                                let k = rng.random_range(0..r.path.len());
+                                r.path[k] = format!("{:x}", rng.random::<u64>());
                             }
                             2 => r.path.reverse(),
                             3 => {
