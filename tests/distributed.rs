@@ -3,11 +3,11 @@
 //! with other data refused. Every process a test starts is killed when the test ends.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::process::{Command, Stdio};
 use std::sync::mpsc::Receiver;
 use std::time::{Duration, Instant};
 
-use e2e::{Guard, binary, finish, start, wait_for};
+use e2e::{binary, finish, start, wait_for};
 
 fn s(p: &Path) -> String {
     p.display().to_string()
