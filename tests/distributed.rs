@@ -122,6 +122,58 @@ fn one_or_two_actor_processes_give_the_in_process_run() {
     }
 }
 
+/// Back translation across processes: the actors ask a speaker service (started by the
+/// learner, or one named with --speaker-endpoint) for the instructions of their
+/// augmentation routes under their draws; the learner replays the records. With a fixed
+/// seed the run is the in-process one: the same metrics.jsonl and weights.
+#[test]
+fn back_translation_over_actors_and_the_speaker_service_gives_the_in_process_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = world(dir.path(), "2");
+    let init = dir.path().join("init");
+    train(&w, &init, 2, &[]);
+    let spk = e2e::train("speaker", &w, &dir.path().join("spk"), 4);
+    let (i, sp) = (s(&init.join("best")), s(&spk));
+    let bt = ["--mode", "bt", "--init", i.as_str(), "--speaker", sp.as_str()];
+    let base = dir.path().join("bt-inproc");
+    train(&w, &base, 4, &bt);
+    let (_service, _log, url) = e2e::start_service(
+        "speaker-service",
+        &["--checkpoint".to_owned(), sp.clone(), "--data-dir".into(), s(&w)],
+    );
+    for (transport, n, endpoint) in [
+        ("iox", "1", None),
+        ("grpc", "2", None),
+        ("iox", "2", Some(url.as_str())),
+    ] {
+        let run = dir
+            .path()
+            .join(format!("bt-{transport}{n}-{}", endpoint.is_some()));
+        let mut flags = bt.to_vec();
+        flags.extend(["--actors", n, "--transport", transport]);
+        if let Some(url) = endpoint {
+            flags.extend(["--speaker-endpoint", url]);
+        }
+        let lines = train(&w, &run, 4, &flags);
+        assert_eq!(
+            metrics(&run),
+            metrics(&base),
+            "{transport} --actors {n} (service named: {}): metrics.jsonl equals in-process BT's",
+            endpoint.is_some()
+        );
+        assert_eq!(
+            counter(&lines, "applied"),
+            16,
+            "4 iterations × (2 annotated + 2 back-translated) rollouts, each once"
+        );
+        assert_eq!(counter(&lines, "rejected"), 0);
+        assert_eq!(
+            std::fs::read(run.join("last/model.safetensors")).unwrap(),
+            std::fs::read(base.join("last/model.safetensors")).unwrap(),
+        );
+    }
+}
+
 #[test]
 fn asynchronous_actors_train_within_their_lag_bound() {
     let dir = tempfile::tempdir().unwrap();

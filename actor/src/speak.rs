@@ -58,11 +58,9 @@ pub fn back_translate(
         .into_iter()
         .zip(routes)
         .map(|(w, r)| {
-            let mut tokens = w.tokens;
-            tokens.truncate(model::vocab::MAX_INSTRUCTION_LEN - 1);
-            tokens.push(model::vocab::EOS);
+            let tokens = instruction_tokens(w.tokens);
             EpisodeInput {
-                instr_id: format!("{}_bt", r.path_id),
+                instr_id: bt_instr_id(r),
                 start: EpisodeStart {
                     scan: r.scan,
                     start: r.start(),
@@ -73,6 +71,19 @@ pub fn back_translate(
             }
         })
         .collect())
+}
+
+/// A written instruction as the follower reads it: at most
+/// [`model::vocab::MAX_INSTRUCTION_LEN`] tokens with the final `<EOS>`.
+pub fn instruction_tokens(mut written: Vec<i64>) -> Vec<i64> {
+    written.truncate(model::vocab::MAX_INSTRUCTION_LEN - 1);
+    written.push(model::vocab::EOS);
+    written
+}
+
+/// The episode id of a back-translated route.
+pub fn bt_instr_id(route: &sim::dataset::Route) -> String {
+    format!("{}_bt", route.path_id)
 }
 
 /// The text of written tokens.

@@ -1,11 +1,12 @@
 //! `evaluator serve`: `vln.v1.Navigator` over one follower, with continuous batching.
 //!
-//! The follower lives on one model thread. Requests are checked on the network threads
-//! (scan, viewpoint, heading, instruction, step limit) and queued; the model thread runs
-//! one batched decoder step after another over every running episode. A request joins the
-//! running batch at the next step (its instruction encoded with the others that arrived
-//! meanwhile) and leaves it when it stops, reaches its step limit, or its caller goes
-//! away (deadline, cancellation): a late request never waits for a whole batch. When no
+//! The follower lives on two model threads (each with its own copy of the weights: tch
+//! tensors are not `Sync`). Requests are checked on the network threads (scan, viewpoint,
+//! heading, instruction, step limit) and queued; the encoding thread encodes whatever has
+//! arrived, together, while the stepping thread runs one batched decoder step after
+//! another over every running episode. An encoded request joins the running batch at the
+//! next step and leaves it when it stops, reaches its step limit, or its caller goes away
+//! (deadline, cancellation): a late request never waits for a whole batch. When no
 //! episode runs, the first arrival waits up to `--max-wait-ms` for others to start with.
 //!
 //! Decoding is greedy, as `evaluator run` decodes, so the service's trajectories are the
@@ -247,7 +248,7 @@ impl Navigator for NavigatorService {
     }
 }
 
-/// The follower on its thread, and what it needs to step episodes.
+/// The follower on the stepping thread, and what it needs to step episodes.
 struct Model {
     agent: crate::Agent,
     featurizer: Featurizer,
@@ -261,6 +262,32 @@ struct Running {
     started: bool,
 }
 
+/// Arrivals encoded together, waiting to join the running batch.
+struct Encoded {
+    jobs: Vec<Job>,
+    context: Context,
+    state: DecoderState,
+}
+
+impl Encoded {
+    /// Splits off the first `n` rows (as a batch of their own).
+    fn split_first(&mut self, n: usize) -> Encoded {
+        let device = self.context.words.device();
+        let rows = |r: std::ops::Range<usize>| {
+            Tensor::from_slice(&r.map(|i| i as i64).collect::<Vec<_>>()).to_device(device)
+        };
+        let (head, tail) = (rows(0..n), rows(n..self.jobs.len()));
+        let first = Encoded {
+            jobs: self.jobs.drain(..n).collect(),
+            context: self.context.select(&head),
+            state: self.state.select(&head),
+        };
+        self.context = self.context.select(&tail);
+        self.state = self.state.select(&tail);
+        first
+    }
+}
+
 fn point(scan: &sim::graph::Scan, p: &sim::env::TrajectoryPoint) -> v1::TrajectoryPoint {
     v1::TrajectoryPoint {
         viewpoint: scan.viewpoint_id(p.viewpoint).to_owned(),
@@ -269,14 +296,60 @@ fn point(scan: &sim::graph::Scan, p: &sim::env::TrajectoryPoint) -> v1::Trajecto
     }
 }
 
-/// The model thread's loop: admit, join, step, answer, until the queue closes and the
-/// last episode has ended.
-fn run_model(
+/// The encoding thread: takes what has been queued (at most `--max-batch`; at an idle
+/// server, waiting up to `--max-wait-ms` for company), encodes the instructions together
+/// and hands them to the stepping thread. The Bi-LSTM's cost is its sequential length
+/// more than its batch, so it runs beside the steps, and its batches grow by themselves
+/// while one is being encoded.
+fn run_encoder(
+    agent: crate::Agent,
+    jobs: channel::Receiver<Job>,
+    encoded: channel::SyncSender<Encoded>,
+    settings: &ServeSettings,
+    running: &AtomicI64,
+    queued: &AtomicI64,
+    metrics: &ServiceMetrics,
+) {
+    let device = settings.device;
+    while let Ok(first) = jobs.recv() {
+        let mut arrivals = vec![first];
+        let idle = running.load(Ordering::SeqCst) == 0;
+        let deadline = Instant::now() + if idle { settings.max_wait } else { Duration::ZERO };
+        while arrivals.len() < settings.max_batch {
+            match jobs.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
+                Ok(j) => arrivals.push(j),
+                Err(_) => break,
+            }
+        }
+        let depth = queued.fetch_sub(arrivals.len() as i64, Ordering::SeqCst) - arrivals.len() as i64;
+        metrics.queue_depth.set(depth);
+        // Callers gone while queued (deadline, cancellation) are not encoded.
+        arrivals.retain(|j| !j.events.is_closed());
+        if arrivals.is_empty() {
+            continue;
+        }
+        let tokens: Vec<&[i64]> = arrivals.iter().map(|j| j.tokens.as_slice()).collect();
+        let (tokens, lengths) = pad_tokens(&tokens, device);
+        let (context, state) = tch::no_grad(|| agent.follower.encode(&tokens, &lengths, None));
+        let batch = Encoded {
+            jobs: arrivals,
+            context,
+            state,
+        };
+        if encoded.send(batch).is_err() {
+            return;
+        }
+    }
+}
+
+/// The stepping thread: joins encoded arrivals to the running batch, steps every running
+/// episode, answers, until the encoder is gone and the last episode has ended.
+fn run_steps(
     model: Model,
     world: &World,
-    jobs: channel::Receiver<Job>,
+    encoded: channel::Receiver<Encoded>,
     settings: &ServeSettings,
-    queued: &AtomicI64,
+    running_count: &AtomicI64,
     metrics: &ServiceMetrics,
 ) {
     let Model {
@@ -295,55 +368,66 @@ fn run_model(
     let mut running: Vec<Running> = Vec::new();
     let mut context: Option<Context> = None;
     let mut state: Option<DecoderState> = None;
+    let mut waiting: Option<Encoded> = None;
     let mut open = true;
     loop {
-        // Admission: block when idle (then wait a little for company), else take what is there.
-        let mut arrivals = Vec::new();
-        if running.is_empty() {
+        // Admission: block when idle, else take what the encoder has ready, up to the
+        // batch's room.
+        if running.is_empty() && waiting.is_none() {
             if !open {
                 return;
             }
-            match jobs.recv() {
-                Ok(j) => arrivals.push(j),
+            match encoded.recv() {
+                Ok(e) => waiting = Some(e),
                 Err(_) => return,
             }
-            let deadline = Instant::now() + settings.max_wait;
-            while arrivals.len() < settings.max_batch {
-                let left = deadline.saturating_duration_since(Instant::now());
-                match jobs.recv_timeout(left) {
-                    Ok(j) => arrivals.push(j),
-                    Err(channel::RecvTimeoutError::Timeout) => break,
-                    Err(channel::RecvTimeoutError::Disconnected) => {
-                        open = false;
-                        break;
-                    }
-                }
-            }
-        } else {
-            while running.len() + arrivals.len() < settings.max_batch {
-                match jobs.try_recv() {
-                    Ok(j) => arrivals.push(j),
+        }
+        let mut joining: Vec<Encoded> = Vec::new();
+        let mut room = settings.max_batch - running.len();
+        while room > 0 {
+            let mut next = match waiting.take() {
+                Some(e) => e,
+                None => match encoded.try_recv() {
+                    Ok(e) => e,
                     Err(channel::TryRecvError::Empty) => break,
                     Err(channel::TryRecvError::Disconnected) => {
                         open = false;
                         break;
                     }
-                }
+                },
+            };
+            if next.jobs.len() > room {
+                let first = next.split_first(room);
+                waiting = Some(next);
+                next = first;
             }
+            room -= next.jobs.len();
+            joining.push(next);
         }
-        if !arrivals.is_empty() {
-            let depth = queued.fetch_sub(arrivals.len() as i64, Ordering::SeqCst) - arrivals.len() as i64;
-            metrics.queue_depth.set(depth);
-        }
-        // Callers gone while queued (deadline, cancellation) never start.
-        arrivals.retain(|j| !j.events.is_closed());
-        if !arrivals.is_empty() {
-            for j in &arrivals {
+        for batch in joining {
+            // Callers gone while being encoded never start.
+            let live: Vec<i64> = (0..batch.jobs.len() as i64)
+                .filter(|&i| !batch.jobs[i as usize].events.is_closed())
+                .collect();
+            let (c, s, jobs) = if live.len() == batch.jobs.len() {
+                (batch.context, batch.state, batch.jobs)
+            } else {
+                let index = Tensor::from_slice(&live).to_device(device);
+                let jobs = batch
+                    .jobs
+                    .into_iter()
+                    .enumerate()
+                    .filter(|(i, _)| live.contains(&(*i as i64)))
+                    .map(|(_, j)| j)
+                    .collect();
+                (batch.context.select(&index), batch.state.select(&index), jobs)
+            };
+            if jobs.is_empty() {
+                continue;
+            }
+            for j in &jobs {
                 env.join(j.start).expect("checked on admission");
             }
-            let tokens: Vec<&[i64]> = arrivals.iter().map(|j| j.tokens.as_slice()).collect();
-            let (tokens, lengths) = pad_tokens(&tokens, device);
-            let (c, s) = tch::no_grad(|| agent.follower.encode(&tokens, &lengths, None));
             context = Some(match context.take() {
                 Some(old) => Context::cat(&[&old, &c]),
                 None => c,
@@ -352,12 +436,13 @@ fn run_model(
                 Some(old) => DecoderState::cat(&[&old, &s]),
                 None => s,
             });
-            running.extend(arrivals.into_iter().map(|job| Running {
+            running.extend(jobs.into_iter().map(|job| Running {
                 job,
                 steps: 0,
                 started: false,
             }));
         }
+        running_count.store(running.len() as i64, Ordering::SeqCst);
         let (Some(c), Some(s)) = (&context, &state) else {
             continue;
         };
@@ -365,6 +450,7 @@ fn run_model(
         let b = running.len();
         metrics.batch_size.observe(b as f64);
         let alive: Vec<usize> = (0..b).collect();
+        let clock = Instant::now();
         let (input, _) = featurizer.step_input(&env, &alive);
         let (next, logits) = tch::no_grad(|| agent.follower.step(c, s, &input, None));
         let k = logits.size()[1] as usize;
@@ -392,6 +478,7 @@ fn run_model(
         }
         env.step(&actions)
             .expect("actions are the model's own candidates");
+        metrics.step.observe(clock.elapsed().as_secs_f64());
         let mut keep = Vec::with_capacity(b);
         for (i, (r, decision)) in running.iter_mut().zip(decisions).enumerate() {
             let o = env.observations()[i];
@@ -435,6 +522,7 @@ fn run_model(
                 .map(|(_, r)| r)
                 .collect();
             running = survivors;
+            running_count.store(running.len() as i64, Ordering::SeqCst);
             if keep.is_empty() {
                 context = None;
                 state = None;
@@ -462,6 +550,7 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
         .with_context(|| format!("loading checkpoint {}", settings.checkpoint.display()))?;
     let orientation = agent.manifest.follower.orientation as usize;
     let featurizer = Featurizer::new(&store, &world, orientation, settings.device)?;
+    let featurizer_dim = store.dim();
     drop(store);
     let default_max_steps = crate::checkpoint_max_steps(&agent.manifest);
     anyhow::ensure!(
@@ -492,21 +581,38 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
         featurizer,
         version,
     };
-    // The model is not Send (tch tensors): the thread takes it and the world by scope.
+    // Two copies of the follower: one encodes arrivals while the other steps.
+    let encoder_agent = crate::load_agent(&settings.checkpoint, featurizer_dim, settings.device)?;
+    let running = AtomicI64::new(0);
     std::thread::scope(|scope| -> Result<()> {
-        let model_settings = settings.clone();
-        let model_world = world.clone();
-        let model_metrics = metrics.clone();
-        let model_thread = std::thread::Builder::new()
-            .name("navigator-model".into())
+        let (encoded_tx, encoded_rx) = channel::sync_channel(2);
+        let (encoder_settings, step_settings) = (settings.clone(), settings.clone());
+        let step_world = world.clone();
+        let (encoder_metrics, step_metrics) = (metrics.clone(), metrics.clone());
+        let running = &running;
+        let encoder_thread = std::thread::Builder::new()
+            .name("navigator-encode".into())
             .spawn_scoped(scope, move || {
-                run_model(
-                    model,
-                    &model_world,
+                run_encoder(
+                    encoder_agent,
                     jobs,
-                    &model_settings,
+                    encoded_tx,
+                    &encoder_settings,
+                    running,
                     &queued,
-                    &model_metrics,
+                    &encoder_metrics,
+                )
+            })?;
+        let model_thread = std::thread::Builder::new()
+            .name("navigator-step".into())
+            .spawn_scoped(scope, move || {
+                run_steps(
+                    model,
+                    &step_world,
+                    encoded_rx,
+                    &step_settings,
+                    running,
+                    &step_metrics,
                 )
             })?;
         let runtime = tokio::runtime::Builder::new_multi_thread()
@@ -531,12 +637,15 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
                 .await
                 .context("serving vln.v1.Navigator")
         });
-        // The service (and with it the queue's last sender) is gone: the model thread
-        // finishes what is running and ends.
+        // The service (and with it the queue's last sender) is gone: the encoder ends,
+        // then the stepping thread finishes what is running and ends.
         drop(runtime);
+        encoder_thread
+            .join()
+            .map_err(|_| anyhow::anyhow!("the encoding thread panicked"))?;
         model_thread
             .join()
-            .map_err(|_| anyhow::anyhow!("the model thread panicked"))?;
+            .map_err(|_| anyhow::anyhow!("the stepping thread panicked"))?;
         tracing::info!("navigator stopped");
         served
     })

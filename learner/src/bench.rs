@@ -291,6 +291,7 @@ fn follower_iterations(
             max_steps: env.max_steps,
             reward: env.reward,
             success_radius: env.success_radius,
+            speaker: None,
         };
         let info = transport::RunInfo {
             run: format!("bench-{}", std::process::id()),
@@ -311,6 +312,7 @@ fn follower_iterations(
             actor_timeout: std::time::Duration::from_secs(30),
             max_lag: actors.max_lag,
             iox_name: None,
+            speaker_endpoint: None,
         };
         trainer.remote = Some(crate::remote::Remote::start(
             &d, info, variables, data_dir, features,

@@ -109,6 +109,10 @@ struct Job {
     feedback: Feedback,
     inputs: Vec<EpisodeInput>,
     seed: u64,
+    /// A back-translation rollout: its draw and the augmentation routes whose
+    /// instructions the actor asks the speaker service for (`inputs` is then empty).
+    environment: Option<actor::EnvironmentDraw>,
+    routes: Vec<sim::dataset::Route>,
 }
 
 /// Back translation's part of an iteration (released `bt.bash`): an IL and an RL rollout
@@ -127,6 +131,15 @@ pub struct BackTranslation<'a> {
     pub actors: Vec<Actor<'a>>,
     pub kind: actor::EnvDropKind,
     pub p: f64,
+}
+
+/// The environment of a back-translation rollout seeded `actor_seed`.
+fn bt_draw(kind: actor::EnvDropKind, p: f64, actor_seed: u64) -> actor::EnvironmentDraw {
+    actor::EnvironmentDraw {
+        kind,
+        seed: derive_seed(actor_seed, 0xe4d),
+        p,
+    }
 }
 
 /// λ of the IL loss: on annotated episodes and on augmented ones.
@@ -248,7 +261,8 @@ impl<'a> Trainer<'a> {
     fn plan(&mut self, split: &Split, batch: usize, it: u64, run_seed: u64) -> Vec<Job> {
         let seed = iteration_seed(run_seed, it);
         let vocab = self.vocab;
-        self.actors
+        let mut jobs: Vec<Job> = self
+            .actors
             .iter_mut()
             .map(|a| Job {
                 slot: a.id,
@@ -259,8 +273,32 @@ impl<'a> Trainer<'a> {
                     .map(|i| EpisodeInput::new(&split.episodes[i], vocab))
                     .collect(),
                 seed: derive_seed(seed, u64::from(a.id)),
+                environment: None,
+                routes: Vec::new(),
             })
-            .collect()
+            .collect();
+        // Back translation in actor processes: planned like the others, with the routes
+        // and draws the in-process iteration would use.
+        if self.remote.as_ref().is_some_and(|r| r.speaks)
+            && let Some(bt) = &mut self.back_translation
+        {
+            for a in &mut bt.actors {
+                let actor_seed = derive_seed(seed, u64::from(a.id));
+                jobs.push(Job {
+                    slot: a.id,
+                    feedback: a.feedback,
+                    inputs: Vec::new(),
+                    seed: actor_seed,
+                    environment: Some(bt_draw(bt.kind, bt.p, actor_seed)),
+                    routes: a
+                        .next_batch(batch)
+                        .into_iter()
+                        .map(|i| bt.routes[i].clone())
+                        .collect(),
+                });
+            }
+        }
+        jobs
     }
 
     /// A sender into the learner's queue.
@@ -299,6 +337,17 @@ impl<'a> Trainer<'a> {
         let rollout = match delivery {
             Delivery::Live(r) => r,
             Delivery::Record(t) => {
+                // Tokens from elsewhere (a speaker service's) must be words of this vocabulary.
+                let words = self.vocab.len() as i64;
+                for e in &t.episodes {
+                    if e.tokens.is_empty() || e.tokens.iter().any(|&w| !(0..words).contains(&w)) {
+                        bail!(
+                            "record of actor {}: episode {}: tokens outside the vocabulary of {words} words",
+                            t.actor,
+                            e.instr_id
+                        );
+                    }
+                }
                 let policy = Policy {
                     follower: &self.follower,
                     featurizer: &self.featurizer,
@@ -427,8 +476,13 @@ impl<'a> Trainer<'a> {
                         feedback: j.feedback,
                         slot: j.slot,
                         seed: j.seed,
-                        environment: None,
-                        episodes: j.inputs.iter().map(|e| order_episode(world, e)).collect(),
+                        environment: j.environment,
+                        episodes: if j.routes.is_empty() {
+                            j.inputs.iter().map(|e| order_episode(world, e)).collect()
+                        } else {
+                            j.routes.iter().map(|r| bt_order_episode(world, r)).collect()
+                        },
+                        speak: !j.routes.is_empty(),
                     })
                     .collect();
                 remote.dispatch(orders);
@@ -458,7 +512,8 @@ impl<'a> Trainer<'a> {
                 parts.push(self.loss(Delivery::Live(r), weights)?);
             }
         }
-        if let Some(bt) = &mut self.back_translation {
+        let bt_here = self.remote.as_ref().is_none_or(|r| !r.speaks);
+        if let Some(bt) = self.back_translation.as_mut().filter(|_| bt_here) {
             let policy = Policy {
                 follower: &self.follower,
                 featurizer: &self.featurizer,
@@ -466,11 +521,7 @@ impl<'a> Trainer<'a> {
             };
             for a in &mut bt.actors {
                 let actor_seed = derive_seed(seed, u64::from(a.id));
-                let draw = actor::EnvironmentDraw {
-                    kind: bt.kind,
-                    seed: derive_seed(actor_seed, 0xe4d),
-                    p: bt.p,
-                };
+                let draw = bt_draw(bt.kind, bt.p, actor_seed);
                 let routes: Vec<&sim::dataset::Route> = a
                     .next_batch(mix.batch)
                     .into_iter()
@@ -536,6 +587,20 @@ fn started_nanos() -> u128 {
         .map_or(0, |d| d.as_nanos())
 }
 
+/// A back-translation episode of a work order: its route, by ids, and no tokens yet.
+fn bt_order_episode(world: &World, r: &sim::dataset::Route) -> OrderEpisode {
+    let scan = world.scan(r.scan);
+    OrderEpisode {
+        instr_id: actor::speak::bt_instr_id(r),
+        scan: scan.name().to_owned(),
+        start: scan.viewpoint_id(r.start()).to_owned(),
+        goal: scan.viewpoint_id(r.goal()).to_owned(),
+        heading: r.heading,
+        tokens: Vec::new(),
+        path: r.path.iter().map(|&v| scan.viewpoint_id(v).to_owned()).collect(),
+    }
+}
+
 /// An episode of a work order, by ids.
 fn order_episode(world: &World, e: &EpisodeInput) -> OrderEpisode {
     let scan = world.scan(e.start.scan);
@@ -546,6 +611,7 @@ fn order_episode(world: &World, e: &EpisodeInput) -> OrderEpisode {
         goal: scan.viewpoint_id(e.start.goal).to_owned(),
         heading: e.start.heading,
         tokens: e.tokens.clone(),
+        path: Vec::new(),
     }
 }
 
@@ -895,12 +961,40 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
     if let Some(d) = &settings.distributed {
         let mut variables: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
         variables.sort_by(|a, b| a.0.cmp(&b.0));
+        // Back translation with actor processes: they ask a speaker service for the
+        // instructions (the one named, else one this learner starts).
+        let mut speaker_process = None;
+        let speaker = match &record.back_translation {
+            Some(bt) if d.actors > 0 || d.listen_given => {
+                let endpoint = match &d.speaker_endpoint {
+                    Some(url) => url.clone(),
+                    None => {
+                        let (process, url) = remote::start_speaker(
+                            &bt.speaker,
+                            &record.data_dir,
+                            &record.features,
+                            settings.threads.max(1) as usize,
+                            record.batch.max(64),
+                        )?;
+                        speaker_process = Some(process);
+                        url
+                    }
+                };
+                let iteration = checkpoint::read_speaker_manifest(&bt.speaker)?.iteration;
+                Some(transport::speaker::SpeakerUse {
+                    endpoint,
+                    version: serving::model_version(&bt.speaker, iteration)?,
+                })
+            }
+            _ => None,
+        };
         let actor_config = transport::worker::ActorConfig {
             follower: config.clone(),
             orientation: ORIENTATION,
             max_steps: env_config.max_steps,
             reward: env_config.reward,
             success_radius: env_config.success_radius,
+            speaker: speaker.clone(),
         };
         let info = transport::RunInfo {
             run: format!("{:x}-{:x}", std::process::id(), started_nanos()),
@@ -908,13 +1002,11 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
             feature_hash: transport::fingerprint::store_hash(&store),
             config_json: serde_json::to_string(&actor_config)?,
         };
-        trainer.remote = Some(remote::Remote::start(
-            d,
-            info,
-            variables,
-            &record.data_dir,
-            &record.features,
-        )?);
+        let mut remote = remote::Remote::start(d, info, variables, &record.data_dir, &record.features)?;
+        if speaker.is_some() {
+            remote.speak_through(speaker_process.unwrap_or_default());
+        }
+        trainer.remote = Some(remote);
     }
     let manifest_for = |iteration: u64| Manifest {
         format: 1,

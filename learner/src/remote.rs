@@ -21,6 +21,86 @@ use crate::settings::{Distributed, Transport};
 #[derive(Debug, Default)]
 pub struct Children(Vec<Child>);
 
+impl Children {
+    pub fn push(&mut self, child: Child) {
+        self.0.push(child);
+    }
+}
+
+/// The program of a sibling binary: `$var` if set, else `name` beside this program.
+fn sibling_program(var: &str, name: &str) -> Result<PathBuf> {
+    if let Some(p) = std::env::var_os(var) {
+        return Ok(PathBuf::from(p));
+    }
+    let exe = std::env::current_exe().context("locating the learner binary")?;
+    let sibling = exe.with_file_name(name);
+    if sibling.is_file() {
+        return Ok(sibling);
+    }
+    bail!(
+        "no {name} program: set {var} or build `{name}` beside {}",
+        exe.display()
+    )
+}
+
+/// Starts a `speaker-service` for the actors of a back-translation run, on a free
+/// loopback port, in its own process group (a Ctrl-C reaches the learner, which finishes
+/// its iteration with the service still there); it stops when the learner is gone.
+/// Returns the process, guarded, and its `http://ADDR`.
+pub fn start_speaker(
+    checkpoint: &Path,
+    data_dir: &Path,
+    features: &Path,
+    threads: usize,
+    max_batch: usize,
+) -> Result<(Children, String)> {
+    use std::io::BufRead;
+    let program = sibling_program("ENVDROP_SPEAKER_SERVICE", "speaker-service")?;
+    let mut cmd = Command::new(&program);
+    cmd.arg("--checkpoint")
+        .arg(checkpoint)
+        .arg("--data-dir")
+        .arg(data_dir)
+        .arg("--features")
+        .arg(features)
+        .args(["--listen", "127.0.0.1:0", "--exit-with-parent"])
+        .arg("--threads")
+        .arg(threads.to_string())
+        .arg("--max-batch")
+        .arg(max_batch.to_string())
+        .stdout(std::process::Stdio::piped());
+    std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
+    let mut child = cmd
+        .spawn()
+        .with_context(|| format!("starting {}", program.display()))?;
+    let stdout = child.stdout.take().expect("piped");
+    let mut guard = Children::default();
+    guard.push(child);
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stdout).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        match rx.recv_timeout(left) {
+            Ok(line) => {
+                if let Some(addr) = line.strip_prefix("listening on ") {
+                    let url = format!("http://{}", addr.trim());
+                    tracing::info!("started the speaker service on {url}");
+                    return Ok((guard, url));
+                }
+            }
+            Err(_) => bail!(
+                "{} did not start (see its log above) within 120 s",
+                program.display()
+            ),
+        }
+    }
+}
+
 impl Drop for Children {
     fn drop(&mut self) {
         for c in &mut self.0 {
@@ -87,6 +167,10 @@ pub struct Remote {
     /// Records of later iterations' orders, kept until then.
     early: std::collections::HashMap<u64, Arrival>,
     exported: Exported,
+    /// Back translation runs on the actors, which ask a speaker service.
+    pub speaks: bool,
+    /// A speaker service this learner started.
+    speaker: Children,
 }
 
 /// The program that runs a local actor: `$ENVDROP_ACTOR` if set, else the `actor` binary
@@ -185,7 +269,16 @@ impl Remote {
             max_lag: d.max_lag,
             dispatched_through: 0,
             early: std::collections::HashMap::new(),
+            speaks: false,
+            speaker: Children::default(),
         })
+    }
+
+    /// Back translation on the actors, with the speaker service this learner started
+    /// (stopped with the remote, after the actors).
+    pub fn speak_through(&mut self, speaker: Children) {
+        self.speaks = true;
+        self.speaker = speaker;
     }
 
     /// Local actor processes still running.
@@ -378,7 +471,18 @@ pub fn check_answer(
         if e.heading.to_bits() != o.heading.to_bits() {
             return field(&format!("episodes[{k}].heading"), &e.heading, &o.heading);
         }
-        if e.tokens != o.tokens {
+        if order.speak {
+            // The speaker service's words: an instruction ending in <EOS>, of at most
+            // the follower's length (the vocabulary is checked by the loss).
+            let well_formed = e.tokens.last() == Some(&model::vocab::EOS)
+                && e.tokens.len() <= model::vocab::MAX_INSTRUCTION_LEN;
+            if !well_formed {
+                return Err(format!(
+                    "record for order {}: episodes[{k}].tokens {:?} are no spoken instruction",
+                    order.id, e.tokens
+                ));
+            }
+        } else if e.tokens != o.tokens {
             return field(&format!("episodes[{k}].tokens"), &e.tokens, &o.tokens);
         }
     }

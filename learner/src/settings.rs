@@ -188,6 +188,11 @@ pub struct Options {
     /// started by hand find a restarted learner [default: one per learner process].
     #[arg(long, value_name = "NAME")]
     pub iox_name: Option<String>,
+    /// --mode bt with actors: the speaker service (`speaker-service`, serving the
+    /// --speaker checkpoint) the actors ask for instructions [default: the learner starts
+    /// one on loopback].
+    #[arg(long, value_name = "URL")]
+    pub speaker_endpoint: Option<String>,
     /// Serve Prometheus metrics at http://ADDR/metrics (HOST:PORT).
     #[arg(long, value_name = "ADDR")]
     pub metrics_addr: Option<String>,
@@ -220,6 +225,8 @@ pub struct Distributed {
     pub max_lag: Option<u64>,
     /// The iceoryx2 services' name (default: one per learner process).
     pub iox_name: Option<String>,
+    /// Back translation: the speaker service actors ask (none: the learner starts one).
+    pub speaker_endpoint: Option<String>,
 }
 
 impl Options {
@@ -267,6 +274,7 @@ impl Options {
             metrics_addr: self.metrics_addr.or(base.metrics_addr),
             max_lag: self.max_lag.or(base.max_lag),
             iox_name: self.iox_name.or(base.iox_name),
+            speaker_endpoint: self.speaker_endpoint.or(base.speaker_endpoint),
         }
     }
 
@@ -333,12 +341,14 @@ impl Options {
                 actor_timeout: std::time::Duration::from_secs_f64(timeout),
                 max_lag: explicit.max_lag,
                 iox_name: explicit.iox_name.clone(),
+                speaker_endpoint: explicit.speaker_endpoint.clone(),
             });
         } else if let Some(flag) = [
             ("--iox-name", explicit.iox_name.is_some()),
             ("--actor-threads", explicit.actor_threads.is_some()),
             ("--actor-timeout", explicit.actor_timeout.is_some()),
             ("--max-lag", explicit.max_lag.is_some()),
+            ("--speaker-endpoint", explicit.speaker_endpoint.is_some()),
         ]
         .iter()
         .find(|(_, given)| *given)

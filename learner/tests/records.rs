@@ -114,6 +114,7 @@ fn bad_records_are_dropped_counted_and_their_orders_redone() {
         actor_timeout: Duration::from_secs(30),
         max_lag: None,
         iox_name: None,
+        speaker_endpoint: None,
     };
     let info = transport::RunInfo {
         run: "test".into(),

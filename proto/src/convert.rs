@@ -24,6 +24,9 @@ pub struct OrderEpisode {
     pub goal: String,
     pub heading: f64,
     pub tokens: Vec<i64>,
+    /// A back-translation episode's route (viewpoint ids), whose instruction the actor
+    /// asks the speaker for; empty otherwise.
+    pub path: Vec<String>,
 }
 
 /// What the learner asks an actor to run: one batched rollout.
@@ -37,6 +40,8 @@ pub struct WorkOrder {
     pub seed: u64,
     pub environment: Option<EnvironmentDraw>,
     pub episodes: Vec<OrderEpisode>,
+    /// Back translation: the episodes' instructions come from the speaker service.
+    pub speak: bool,
 }
 
 pub fn feedback_to_wire(f: Feedback) -> v1::Feedback {
@@ -108,8 +113,10 @@ impl From<&WorkOrder> for v1::WorkOrder {
                     goal: e.goal.clone(),
                     heading: e.heading,
                     tokens: e.tokens.clone(),
+                    path: e.path.clone(),
                 })
                 .collect(),
+            speak: o.speak,
         }
     }
 }
@@ -138,8 +145,10 @@ impl TryFrom<v1::WorkOrder> for WorkOrder {
                     goal: e.goal,
                     heading: e.heading,
                     tokens: e.tokens,
+                    path: e.path,
                 })
                 .collect(),
+            speak: o.speak,
         })
     }
 }

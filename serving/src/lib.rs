@@ -33,7 +33,8 @@ pub struct CodeLabel {
 }
 
 /// A service's request metrics, named `<prefix>_requests_total{code}`,
-/// `<prefix>_batch_size`, `<prefix>_queue_depth`, `<prefix>_request_seconds`.
+/// `<prefix>_batch_size`, `<prefix>_queue_depth`, `<prefix>_request_seconds`,
+/// `<prefix>_model_step_seconds`.
 #[derive(Debug)]
 pub struct ServiceMetrics {
     registry: Registry,
@@ -41,6 +42,9 @@ pub struct ServiceMetrics {
     pub batch_size: Histogram,
     pub queue_depth: Gauge,
     pub latency: Histogram,
+    /// Seconds of each batched model step (a decoder step of every running episode, or
+    /// one decode of a batch of routes).
+    pub step: Histogram,
 }
 
 impl ServiceMetrics {
@@ -50,6 +54,7 @@ impl ServiceMetrics {
         let batch_size = Histogram::new(exponential_buckets(1.0, 2.0, 10));
         let queue_depth = Gauge::default();
         let latency = Histogram::new(exponential_buckets(0.0005, 2.0, 16));
+        let step = Histogram::new(exponential_buckets(0.0001, 2.0, 16));
         registry.register(
             "requests",
             "Requests answered, by gRPC status code",
@@ -70,12 +75,18 @@ impl ServiceMetrics {
             "Time from a request's arrival to its answer",
             latency.clone(),
         );
+        registry.register(
+            "model_step_seconds",
+            "Time of each batched model step (navigator: one decoder step; speaker: one decode)",
+            step.clone(),
+        );
         Arc::new(ServiceMetrics {
             registry,
             requests,
             batch_size,
             queue_depth,
             latency,
+            step,
         })
     }
 
@@ -119,11 +130,56 @@ pub async fn shutdown_signal() {
     }
 }
 
+/// Resolves when the process that started this one is gone (a service started by a
+/// learner, which may be killed without a chance to stop it).
+pub async fn parent_gone() {
+    let parent = std::os::unix::process::parent_id();
+    while std::os::unix::process::parent_id() == parent {
+        tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+    }
+    tracing::info!("the parent process is gone: draining in-flight requests");
+}
+
+/// Resolves on SIGTERM or SIGINT, or (with `with_parent`) when the parent process is gone.
+pub async fn shutdown(with_parent: bool) {
+    if with_parent {
+        tokio::select! {
+            _ = shutdown_signal() => {}
+            _ = parent_gone() => {}
+        }
+    } else {
+        shutdown_signal().await;
+    }
+}
+
+/// Accepted connections, with Nagle's algorithm off: a server given its own incoming
+/// stream does not apply tonic's `tcp_nodelay`, and small replies would wait for the
+/// peer's delayed ACK (about 40 ms a round trip on Linux).
+pub type Incoming =
+    std::pin::Pin<Box<dyn tokio_stream::Stream<Item = std::io::Result<tokio::net::TcpStream>> + Send>>;
+
+/// `listener`'s connections, each with `TCP_NODELAY` set.
+pub fn incoming(listener: tokio::net::TcpListener) -> Incoming {
+    Box::pin(tokio_stream::StreamExt::map(
+        tokio_stream::wrappers::TcpListenerStream::new(listener),
+        |stream| {
+            let stream = stream?;
+            stream.set_nodelay(true)?;
+            Ok(stream)
+        },
+    ))
+}
+
 /// A bound listener: the address it got (port 0 picks one) and the stream of connections.
-#[derive(Debug)]
 pub struct Listening {
     pub addr: SocketAddr,
-    pub incoming: tokio_stream::wrappers::TcpListenerStream,
+    pub incoming: Incoming,
+}
+
+impl std::fmt::Debug for Listening {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Listening").field("addr", &self.addr).finish()
+    }
 }
 
 /// Binds `addr` and prints `listening on ADDR` (the line scripts and tests wait for).
@@ -136,7 +192,7 @@ pub async fn bind(addr: SocketAddr, what: &str) -> anyhow::Result<Listening> {
     println!("listening on {addr}");
     Ok(Listening {
         addr,
-        incoming: tokio_stream::wrappers::TcpListenerStream::new(listener),
+        incoming: incoming(listener),
     })
 }
 

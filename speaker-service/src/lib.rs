@@ -60,6 +60,8 @@ pub struct ServeSettings {
     pub queue: usize,
     pub device: Device,
     pub metrics_addr: Option<SocketAddr>,
+    /// Stop (draining) when the process that started this one is gone.
+    pub exit_with_parent: bool,
 }
 
 /// A checked request.
@@ -303,6 +305,7 @@ fn decode_group(model: &Model, world: &World, group: Vec<Job>, max_batch: usize,
         metrics.batch_size.observe(chunk.len() as f64);
     }
     model.featurizer.set_noise(&noise);
+    let clock = Instant::now();
     let written = actor::speak::write_instructions(
         &model.speaker.speaker,
         &model.featurizer,
@@ -312,6 +315,7 @@ fn decode_group(model: &Model, world: &World, group: Vec<Job>, max_batch: usize,
         max_batch,
     );
     model.featurizer.set_noise(&FeatureNoise::Clean);
+    metrics.step.observe(clock.elapsed().as_secs_f64());
     let mut written = match written {
         Ok(w) => w.into_iter(),
         Err(e) => {
@@ -437,7 +441,7 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
                 .add_service(health)
                 .add_service(speaker)
                 .serve_with_incoming_shutdown(listening.incoming, async move {
-                    serving::shutdown_signal().await;
+                    serving::shutdown(settings.exit_with_parent).await;
                     reporter.set_not_serving::<SpeakerServer<SpeakerService>>().await;
                 })
                 .await

@@ -167,12 +167,9 @@ pub fn serve(intake: Arc<Intake>, listen: SocketAddr) -> anyhow::Result<Server> 
                 let served = tonic::transport::Server::builder()
                     .add_service(health)
                     .add_service(service)
-                    .serve_with_incoming_shutdown(
-                        tokio_stream::wrappers::TcpListenerStream::new(listener),
-                        async move {
-                            let _ = stopping.changed().await;
-                        },
-                    );
+                    .serve_with_incoming_shutdown(serving::incoming(listener), async move {
+                        let _ = stopping.changed().await;
+                    });
                 // Graceful shutdown waits for clients to hang up; a second is enough.
                 let mut deadline = rx;
                 tokio::select! {

@@ -22,6 +22,7 @@ pub mod intake;
 pub mod iox;
 pub mod link;
 pub mod snapshot;
+pub mod speaker;
 pub mod worker;
 
 pub use intake::{Arrival, Intake, IntakeStats, RunInfo};

@@ -27,6 +27,9 @@ pub struct ActorConfig {
     pub max_steps: u16,
     pub reward: RewardKind,
     pub success_radius: f64,
+    /// Back translation across processes: the speaker service to ask.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub speaker: Option<crate::speaker::SpeakerUse>,
 }
 
 impl ActorConfig {
@@ -125,7 +128,7 @@ pub fn run(
     let hello = Hello {
         name: options.name.clone(),
         threads: options.threads,
-        capabilities: vec!["il".into(), "rl".into()],
+        capabilities: vec!["il".into(), "rl".into(), "bt".into()],
         dataset_hash: crate::fingerprint::world_hash(world),
         feature_hash: crate::fingerprint::store_hash(store),
     };
@@ -154,6 +157,7 @@ pub fn run(
         let featurizer = Featurizer::new(store, world, config.orientation, Device::Cpu)?;
         let mut env = BatchEnv::new(world, config.env());
         let mut version: Option<u64> = None;
+        let mut speaker: Option<crate::speaker::SpeakerLink> = None;
         loop {
             if stop.load(Ordering::Relaxed) || options.max_orders.is_some_and(|m| report.submitted >= m) {
                 break 'session;
@@ -186,6 +190,35 @@ pub fn run(
                         tracing::warn!("snapshot: {e}");
                         backoff_sleep(&mut backoff, stop);
                         continue 'session;
+                    }
+                }
+            }
+            let mut order = order;
+            if order.speak {
+                // Back translation: the instructions come from the speaker service.
+                let spoken = match (&mut speaker, &config.speaker) {
+                    (Some(link), _) => link.speak(&order),
+                    (None, Some(to)) => crate::speaker::SpeakerLink::connect(to).and_then(|mut link| {
+                        let spoken = link.speak(&order);
+                        speaker = Some(link);
+                        spoken
+                    }),
+                    (None, None) => Err(anyhow::anyhow!(
+                        "order {}: back translation, but the learner named no speaker service",
+                        order.id
+                    )),
+                };
+                match spoken {
+                    Ok(tokens) => {
+                        for (e, t) in order.episodes.iter_mut().zip(tokens) {
+                            e.tokens = t;
+                        }
+                    }
+                    Err(e) => {
+                        // The order is reassigned after --actor-timeout; the service may be back by then.
+                        tracing::error!("{e:#}");
+                        speaker = None;
+                        continue;
                     }
                 }
             }

@@ -44,7 +44,14 @@ fn order(id: u64) -> WorkOrder {
             goal: "b".into(),
             heading: 0.5,
             tokens: vec![1, 2, 3],
+            // Odd orders are back translation's: a route, instructions from the speaker.
+            path: if id % 2 == 1 {
+                vec!["a".into(), "b".into()]
+            } else {
+                Vec::new()
+            },
         }],
+        speak: id % 2 == 1,
     }
 }
 

@@ -53,6 +53,9 @@ struct ServeArgs {
     /// Prometheus metrics at http://ADDR/metrics.
     #[arg(long, value_name = "ADDR")]
     metrics_addr: Option<SocketAddr>,
+    /// Stop when the process that started this one is gone (a learner's own service).
+    #[arg(long, hide = true)]
+    exit_with_parent: bool,
 }
 
 #[derive(Debug, Subcommand)]
@@ -129,6 +132,7 @@ fn serve(a: ServeArgs) -> Result<()> {
         queue: a.queue.unwrap_or(4 * a.max_batch),
         device: model::parse_device(&a.device).map_err(anyhow::Error::msg)?,
         metrics_addr: a.metrics_addr,
+        exit_with_parent: a.exit_with_parent,
     })
 }
 
