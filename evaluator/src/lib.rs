@@ -22,6 +22,7 @@ use sim::features::{FeatureStore, default_store_path};
 use sim::metrics::Summary;
 use tch::{Device, nn};
 
+pub mod beam;
 pub mod client;
 mod navigator;
 
@@ -81,6 +82,11 @@ pub struct RunSettings {
     pub endpoint: Option<String>,
     /// Requests in flight at once through the endpoint.
     pub concurrency: usize,
+    /// Beam search with this many finished routes per instruction (see [`beam`]).
+    pub beam: Option<usize>,
+    /// The speaker that rescores the beam's routes, and its weight.
+    pub speaker: Option<PathBuf>,
+    pub speaker_weight: f64,
 }
 
 /// Where a split's result file goes.
@@ -111,6 +117,10 @@ fn write_and_score(
 /// `evaluator run --endpoint`: every split through the service, written and scored as
 /// the local run writes and scores them.
 fn run_remote(settings: &RunSettings, endpoint: &str) -> Result<Vec<(String, Summary, PathBuf)>> {
+    anyhow::ensure!(
+        settings.beam.is_none() && settings.speaker.is_none(),
+        "--beam and --speaker run locally: the Navigator serves greedy decoding"
+    );
     let world = world_of(&settings.data_dir, &settings.splits)?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -146,6 +156,34 @@ pub fn run(settings: &RunSettings) -> Result<Vec<(String, Summary, PathBuf)>> {
         .unwrap_or_else(|| checkpoint_max_steps(&agent.manifest));
     anyhow::ensure!(max_steps >= 1, "--max-steps must be at least 1");
     let featurizer = Featurizer::new(&store, &world, orientation, settings.device)?;
+    anyhow::ensure!(
+        (0.0..=1.0).contains(&settings.speaker_weight),
+        "--speaker-weight {}: must be in [0, 1]",
+        settings.speaker_weight
+    );
+    anyhow::ensure!(
+        settings.speaker.is_none() || settings.beam.is_some(),
+        "--speaker rescores a beam: give --beam K too"
+    );
+    let rescorer = match &settings.speaker {
+        Some(dir) => {
+            let loaded = model::checkpoint::load_speaker(
+                dir,
+                store.dim() as i64,
+                settings.device,
+                Some(agent.vocab()),
+            )
+            .with_context(|| format!("--speaker {}", dir.display()))?;
+            let featurizer = Featurizer::new(
+                &store,
+                &world,
+                loaded.manifest.speaker.orientation as usize,
+                settings.device,
+            )?;
+            Some((loaded, featurizer))
+        }
+        None => None,
+    };
     let mut out = Vec::new();
     for name in &settings.splits {
         let split = Split::load(&settings.data_dir, name, &world)?;
@@ -158,7 +196,17 @@ pub fn run(settings: &RunSettings) -> Result<Vec<(String, Summary, PathBuf)>> {
             max_steps,
             ..Default::default()
         };
-        let (results, _) = actor::eval::evaluate(policy, &world, &split, settings.batch, env_config)?;
+        let results = match (settings.beam, &rescorer) {
+            (Some(k), rescorer) => {
+                let r = rescorer.as_ref().map(|(loaded, featurizer)| beam::Rescorer {
+                    speaker: &loaded.speaker,
+                    featurizer,
+                    weight: settings.speaker_weight,
+                });
+                beam::evaluate(policy, &world, &split, settings.batch, k, r.as_ref())
+            }
+            (None, _) => actor::eval::evaluate(policy, &world, &split, settings.batch, env_config)?.0,
+        };
         let (summary, file) = write_and_score(settings, &world, &split, &results)?;
         out.push((name.clone(), summary, file));
     }

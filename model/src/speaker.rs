@@ -254,6 +254,24 @@ impl Speaker {
         self.word_logits(&outputs, context, noise)
     }
 
+    /// Each instruction's mean log-probability per token under teacher forcing (tokens
+    /// `[B, L]` ending in `<EOS>`, right-padded with `<PAD>`), without dropout: the
+    /// speaker's score of a route for an instruction (the released beam search's
+    /// averaged `speaker_scores`).
+    pub fn mean_log_probs(&self, context: &RouteContext, tokens: &Tensor) -> Vec<f64> {
+        tch::no_grad(|| {
+            let log_probs = self
+                .teacher_forced(context, tokens, None)
+                .log_softmax(2, Kind::Float)
+                .gather(2, &tokens.unsqueeze(2), false)
+                .squeeze_dim(2);
+            let real = tokens.ne(PAD).to_kind(Kind::Float);
+            let mean = (log_probs * &real).sum_dim_intlist(1, false, Kind::Float)
+                / real.sum_dim_intlist(1, false, Kind::Float);
+            Vec::<f64>::try_from(mean.to_kind(Kind::Double).to_device(Device::Cpu)).expect("scores")
+        })
+    }
+
     /// The teacher-forced loss (mean cross-entropy over real target tokens, as the
     /// released code's `CrossEntropyLoss(ignore_index=<PAD>)`) and the number of target
     /// tokens predicted exactly (argmax).

@@ -202,6 +202,12 @@ impl<'w> BatchEnv<'w> {
     /// Adds one episode to the running batch (continuous batching: an episode joins at
     /// the next step); returns its slot, the last one.
     pub fn join(&mut self, e: EpisodeStart) -> Result<usize, EnvError> {
+        self.join_view(e, ViewIndex::start(e.heading))
+    }
+
+    /// [`BatchEnv::join`] with the agent looking at `view` (a search that resumes a
+    /// hypothesis where its last move left it; `e.heading` is not used).
+    pub fn join_view(&mut self, e: EpisodeStart, view: ViewIndex) -> Result<usize, EnvError> {
         let slot_index = self.observations.len();
         let scan = self.world.scan(e.scan);
         for v in [e.start, e.goal] {
@@ -220,7 +226,6 @@ impl<'w> BatchEnv<'w> {
                 trajectory: Vec::with_capacity(self.config.max_steps as usize + 1),
             });
         }
-        let view = ViewIndex::start(e.heading);
         let slot = &mut self.slots[slot_index];
         slot.goal = e.goal;
         slot.stopped = false;

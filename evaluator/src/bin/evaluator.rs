@@ -106,6 +106,18 @@ struct RunArgs {
     /// Requests in flight at once with --endpoint.
     #[arg(long, default_value_t = 64)]
     concurrency: usize,
+    /// Beam search (state-factored, as Speaker-Follower): K finished routes per
+    /// instruction, the best by --speaker-weight; the result file holds every viewpoint
+    /// the search visited.
+    #[arg(long, value_name = "K")]
+    beam: Option<usize>,
+    /// Speaker checkpoint that rescores the beam's routes.
+    #[arg(long, value_name = "DIR")]
+    speaker: Option<PathBuf>,
+    /// w in w · log P_S(instruction | route) + (1 − w) · log P_F(route | instruction),
+    /// both averaged per word and per step [default: 0.5 with --speaker, else 0].
+    #[arg(long)]
+    speaker_weight: Option<f64>,
 }
 
 #[derive(Debug, Args)]
@@ -247,6 +259,11 @@ fn navigate(a: RunArgs) -> Result<()> {
         max_steps: a.max_steps,
         endpoint: a.endpoint,
         concurrency: a.concurrency,
+        speaker_weight: a
+            .speaker_weight
+            .unwrap_or(if a.speaker.is_some() { 0.5 } else { 0.0 }),
+        beam: a.beam,
+        speaker: a.speaker,
     };
     let scored = evaluator::run(&settings)?;
     if c.json {
