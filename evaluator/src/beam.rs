@@ -30,6 +30,10 @@ use tch::{Device, Kind, Tensor};
 
 /// Rounds of the search at most (the released code's bound).
 pub const MAX_ROUNDS: usize = 300;
+/// The Navigator's beam width when a request asks for beam search without one.
+pub const DEFAULT_WIDTH: usize = 5;
+/// The widest beam the Navigator searches.
+pub const MAX_WIDTH: u32 = 32;
 /// The action of the start hypothesis.
 const START: i32 = -95;
 /// The action of a stop hypothesis.
@@ -170,11 +174,22 @@ pub fn evaluate(
             .iter()
             .map(|e| actor::EpisodeInput::new(e, policy.vocab))
             .collect();
-        out.extend(tch::no_grad(|| {
-            search_chunk(policy, world, &mut env, &inputs, k.max(1), rescorer)
-        }));
+        out.extend(search(policy, world, &mut env, &inputs, k, rescorer));
     }
     out
+}
+
+/// The search for `episodes` at once (one batched decoder step per round); one result
+/// entry per episode (its id the episode's), in order.
+pub fn search(
+    policy: actor::Policy<'_>,
+    world: &World,
+    env: &mut BatchEnv,
+    episodes: &[actor::EpisodeInput],
+    k: usize,
+    rescorer: Option<&Rescorer<'_>>,
+) -> Vec<ResultEntry> {
+    tch::no_grad(|| search_chunk(policy, world, env, episodes, k.max(1), rescorer))
 }
 
 fn rows(index: &[usize], device: Device) -> Tensor {

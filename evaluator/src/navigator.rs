@@ -52,6 +52,9 @@ pub struct ServeSettings {
     pub max_steps_cap: u16,
     pub device: Device,
     pub metrics_addr: Option<SocketAddr>,
+    /// The speaker that rescores beam-search requests, and its weight.
+    pub speaker: Option<PathBuf>,
+    pub speaker_weight: f64,
 }
 
 /// One admitted episode, checked: indices into the world and the vocabulary.
@@ -60,6 +63,9 @@ struct Job {
     start: EpisodeStart,
     tokens: Vec<i64>,
     max_steps: u16,
+    /// Beam search with this many finished routes instead of greedy steps.
+    beam: Option<usize>,
+    request_id: String,
     events: mpsc::Sender<Result<v1::NavigateStep, Status>>,
 }
 
@@ -78,7 +84,8 @@ pub struct NavigatorService {
 
 impl NavigatorService {
     /// Checks a request; every refusal names the field.
-    fn check(&self, r: &v1::NavigateRequest) -> Result<(EpisodeStart, Vec<i64>, u16), Status> {
+    #[allow(clippy::type_complexity)]
+    fn check(&self, r: &v1::NavigateRequest) -> Result<(EpisodeStart, Vec<i64>, u16, Option<usize>), Status> {
         let scan_index = self
             .world
             .scan_index(&r.scan)
@@ -116,27 +123,33 @@ impl NavigatorService {
                 )));
             }
         };
-        match v1::NavigateDecoding::try_from(r.decoding) {
-            Ok(v1::NavigateDecoding::Unspecified | v1::NavigateDecoding::Greedy) => {}
-            Ok(v1::NavigateDecoding::Beam) => {
-                return Err(Status::unimplemented(
-                    "decoding: beam search is not served yet; use greedy",
-                ));
-            }
+        let beam = match v1::NavigateDecoding::try_from(r.decoding) {
+            Ok(v1::NavigateDecoding::Unspecified | v1::NavigateDecoding::Greedy) => None,
+            Ok(v1::NavigateDecoding::Beam) => match r.beam {
+                0 => Some(crate::beam::DEFAULT_WIDTH),
+                k if k <= crate::beam::MAX_WIDTH => Some(k as usize),
+                k => {
+                    return Err(Status::invalid_argument(format!(
+                        "beam {k}: must be in 1..={} (0: {})",
+                        crate::beam::MAX_WIDTH,
+                        crate::beam::DEFAULT_WIDTH
+                    )));
+                }
+            },
             Err(_) => {
                 return Err(Status::invalid_argument(format!(
                     "decoding {}: unknown value",
                     r.decoding
                 )));
             }
-        }
+        };
         let start = EpisodeStart {
             scan: scan_index,
             start,
             goal: start,
             heading: r.heading,
         };
-        Ok((start, encoded.tokens, max_steps))
+        Ok((start, encoded.tokens, max_steps, beam))
     }
 
     /// Checks and queues a request; the receiver gets one message per step.
@@ -144,13 +157,15 @@ impl NavigatorService {
         &self,
         r: &v1::NavigateRequest,
     ) -> Result<mpsc::Receiver<Result<v1::NavigateStep, Status>>, Status> {
-        let (start, tokens, max_steps) = self.check(r)?;
+        let (start, tokens, max_steps, beam) = self.check(r)?;
         // Room for every step an episode can take: the model thread never waits on a reader.
         let (events, receiver) = mpsc::channel(max_steps as usize + 1);
         let job = Job {
             start,
             tokens,
             max_steps,
+            beam,
+            request_id: r.request_id.clone(),
             events,
         };
         match self.queue.try_send(job) {
@@ -253,6 +268,62 @@ struct Model {
     agent: crate::Agent,
     featurizer: Featurizer,
     version: String,
+    /// The speaker that rescores beam searches, its features and weight.
+    speaker: Option<(model::checkpoint::LoadedSpeaker, Featurizer, f64)>,
+}
+
+/// Beam-search requests, searched together; each answered with one message: the whole
+/// walk as its points, no step decisions (a search has no single sequence of them).
+fn search(
+    agent: &crate::Agent,
+    featurizer: &Featurizer,
+    rescorer: Option<&crate::beam::Rescorer<'_>>,
+    world: &World,
+    jobs: &[Job],
+    version: &str,
+) {
+    let policy = actor::Policy {
+        follower: &agent.follower,
+        featurizer,
+        vocab: agent.vocab(),
+    };
+    let mut widths: Vec<usize> = jobs.iter().filter_map(|j| j.beam).collect();
+    widths.sort_unstable();
+    widths.dedup();
+    let mut env = BatchEnv::new(world, EnvConfig::default());
+    for k in widths {
+        let mine: Vec<&Job> = jobs
+            .iter()
+            .filter(|j| j.beam == Some(k) && !j.events.is_closed())
+            .collect();
+        let episodes: Vec<actor::EpisodeInput> = mine
+            .iter()
+            .map(|j| actor::EpisodeInput {
+                instr_id: j.request_id.clone(),
+                start: j.start,
+                tokens: j.tokens.clone(),
+            })
+            .collect();
+        let results = crate::beam::search(policy, world, &mut env, &episodes, k, rescorer);
+        for (job, result) in mine.into_iter().zip(results) {
+            let message = v1::NavigateStep {
+                step: 0,
+                decision: None,
+                points: result
+                    .trajectory
+                    .into_iter()
+                    .map(|(viewpoint, heading, elevation)| v1::TrajectoryPoint {
+                        viewpoint,
+                        heading,
+                        elevation,
+                    })
+                    .collect(),
+                stop_reason: v1::StopReason::Stop as i32,
+                model_version: version.to_owned(),
+            };
+            let _ = job.events.try_send(Ok(message));
+        }
+    }
 }
 
 /// An episode in the running batch.
@@ -267,6 +338,13 @@ struct Encoded {
     jobs: Vec<Job>,
     context: Context,
     state: DecoderState,
+}
+
+/// What the encoder hands on: greedy arrivals encoded, and beam-search requests (the
+/// search encodes its own).
+enum Handed {
+    Greedy(Encoded),
+    Beam(Vec<Job>),
 }
 
 impl Encoded {
@@ -304,7 +382,7 @@ fn point(scan: &sim::graph::Scan, p: &sim::env::TrajectoryPoint) -> v1::Trajecto
 fn run_encoder(
     agent: crate::Agent,
     jobs: channel::Receiver<Job>,
-    encoded: channel::SyncSender<Encoded>,
+    encoded: channel::SyncSender<Handed>,
     settings: &ServeSettings,
     running: &AtomicI64,
     queued: &AtomicI64,
@@ -325,6 +403,10 @@ fn run_encoder(
         metrics.queue_depth.set(depth);
         // Callers gone while queued (deadline, cancellation) are not encoded.
         arrivals.retain(|j| !j.events.is_closed());
+        let (beams, arrivals): (Vec<Job>, Vec<Job>) = arrivals.into_iter().partition(|j| j.beam.is_some());
+        if !beams.is_empty() && encoded.send(Handed::Beam(beams)).is_err() {
+            return;
+        }
         if arrivals.is_empty() {
             continue;
         }
@@ -336,7 +418,7 @@ fn run_encoder(
             context,
             state,
         };
-        if encoded.send(batch).is_err() {
+        if encoded.send(Handed::Greedy(batch)).is_err() {
             return;
         }
     }
@@ -347,7 +429,7 @@ fn run_encoder(
 fn run_steps(
     model: Model,
     world: &World,
-    encoded: channel::Receiver<Encoded>,
+    encoded: channel::Receiver<Handed>,
     settings: &ServeSettings,
     running_count: &AtomicI64,
     metrics: &ServiceMetrics,
@@ -356,7 +438,13 @@ fn run_steps(
         agent,
         featurizer,
         version,
+        speaker,
     } = model;
+    let rescorer = speaker.as_ref().map(|(loaded, f, weight)| crate::beam::Rescorer {
+        speaker: &loaded.speaker,
+        featurizer: f,
+        weight: *weight,
+    });
     let device = featurizer.device();
     let mut env = BatchEnv::new(
         world,
@@ -378,7 +466,11 @@ fn run_steps(
                 return;
             }
             match encoded.recv() {
-                Ok(e) => waiting = Some(e),
+                Ok(Handed::Greedy(e)) => waiting = Some(e),
+                Ok(Handed::Beam(jobs)) => {
+                    search(&agent, &featurizer, rescorer.as_ref(), world, &jobs, &version);
+                    continue;
+                }
                 Err(_) => return,
             }
         }
@@ -388,7 +480,12 @@ fn run_steps(
             let mut next = match waiting.take() {
                 Some(e) => e,
                 None => match encoded.try_recv() {
-                    Ok(e) => e,
+                    Ok(Handed::Greedy(e)) => e,
+                    Ok(Handed::Beam(jobs)) => {
+                        // A search runs to its end here; the running episodes wait for it.
+                        search(&agent, &featurizer, rescorer.as_ref(), world, &jobs, &version);
+                        continue;
+                    }
                     Err(channel::TryRecvError::Empty) => break,
                     Err(channel::TryRecvError::Disconnected) => {
                         open = false;
@@ -576,10 +673,34 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
         metrics: metrics.clone(),
     };
     tracing::info!(%version, scans = world.scans().len(), "navigator model loaded");
+    let speaker = match &settings.speaker {
+        Some(dir) => {
+            let store = FeatureStore::open(&crate::store_path(
+                settings.features.as_deref(),
+                &settings.data_dir,
+            )?)?;
+            let loaded = model::checkpoint::load_speaker(
+                dir,
+                store.dim() as i64,
+                settings.device,
+                Some(agent.vocab()),
+            )
+            .with_context(|| format!("--speaker {}", dir.display()))?;
+            let f = Featurizer::new(
+                &store,
+                &world,
+                loaded.manifest.speaker.orientation as usize,
+                settings.device,
+            )?;
+            Some((loaded, f, settings.speaker_weight))
+        }
+        None => None,
+    };
     let model = Model {
         agent,
         featurizer,
         version,
+        speaker,
     };
     // Two copies of the follower: one encodes arrivals while the other steps.
     let encoder_agent = crate::load_agent(&settings.checkpoint, featurizer_dim, settings.device)?;

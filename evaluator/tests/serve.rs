@@ -153,6 +153,78 @@ fn evaluation_through_the_service_equals_the_local_run() {
             .all(|e| e["trajectory"].as_array().unwrap().len() <= 2)
     );
     drop(short);
+
+    // Beam search through Navigate walks what `evaluator run --beam` walks.
+    run_ok(
+        "evaluator",
+        &common(&[
+            "--checkpoint".into(),
+            s(&sv.checkpoint),
+            "--beam".into(),
+            "3".into(),
+            "--results".into(),
+            s(&out.join("beam")),
+        ]),
+    );
+    let local: Vec<serde_json::Value> =
+        serde_json::from_slice(&std::fs::read(out.join("beam/results_val_unseen.json")).unwrap()).unwrap();
+    let rt = runtime();
+    rt.block_on(async {
+        let c = client(&sv.url).await;
+        let ids = instr_ids(&sv.world, "val_unseen");
+        let calls = requests(&sv.world, "val_unseen")
+            .into_iter()
+            .zip(ids)
+            .map(|(r, id)| {
+                let mut c = c.clone();
+                let r = v1::NavigateRequest {
+                    decoding: v1::NavigateDecoding::Beam as i32,
+                    beam: 3,
+                    request_id: id,
+                    ..r
+                };
+                async move { c.navigate(r).await.unwrap().into_inner() }
+            });
+        let replies = futures_join(calls).await;
+        assert_eq!(replies.len(), local.len());
+        for (reply, entry) in replies.iter().zip(&local) {
+            assert_eq!(reply.request_id, entry["instr_id"].as_str().unwrap());
+            assert!(reply.steps.is_empty());
+            assert_eq!(reply.stop_reason, v1::StopReason::Stop as i32);
+            let want: Vec<(String, f64, f64)> = entry["trajectory"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|p| {
+                    (
+                        p[0].as_str().unwrap().to_owned(),
+                        p[1].as_f64().unwrap(),
+                        p[2].as_f64().unwrap(),
+                    )
+                })
+                .collect();
+            let got: Vec<(String, f64, f64)> = reply
+                .trajectory
+                .iter()
+                .map(|p| (p.viewpoint.clone(), p.heading, p.elevation))
+                .collect();
+            assert_eq!(got, want, "{}", reply.request_id);
+        }
+    });
+}
+
+/// The episode ids of a split, in the order of [`requests`].
+fn instr_ids(world: &Path, split: &str) -> Vec<String> {
+    let items: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(world.join(format!("R2R_{split}.json"))).unwrap())
+            .unwrap();
+    let mut out = Vec::new();
+    for item in items {
+        for k in 0..item["instructions"].as_array().unwrap().len() {
+            out.push(format!("{}_{k}", item["path_id"]));
+        }
+    }
+    out
 }
 
 /// Checks a reply against its request; panics with what is wrong.
@@ -161,6 +233,12 @@ fn check_reply(r: &v1::NavigateRequest, reply: &v1::NavigateReply, cap: u32) {
     assert_eq!(reply.trajectory[0].viewpoint, r.start_viewpoint);
     assert_eq!(reply.request_id, r.request_id);
     assert!(!reply.model_version.is_empty());
+    if r.decoding == v1::NavigateDecoding::Beam as i32 {
+        // A search's walk, no decisions; it ends where it stopped.
+        assert!(reply.steps.is_empty());
+        assert_eq!(reply.stop_reason, v1::StopReason::Stop as i32);
+        return;
+    }
     let limit = r.max_steps.unwrap_or(cap);
     assert!(!reply.steps.is_empty() && reply.steps.len() as u32 <= limit);
     let mut moves = 0;
@@ -412,10 +490,7 @@ fn bad_requests_get_precise_statuses_and_the_service_lives_on() {
                         assert!(
                             matches!(
                                 e.code(),
-                                Code::NotFound
-                                    | Code::InvalidArgument
-                                    | Code::Unimplemented
-                                    | Code::ResourceExhausted
+                                Code::NotFound | Code::InvalidArgument | Code::ResourceExhausted
                             ),
                             "{r:?}: {e:?}"
                         );

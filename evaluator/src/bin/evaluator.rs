@@ -62,6 +62,12 @@ struct ServeArgs {
     /// Prometheus metrics at http://ADDR/metrics.
     #[arg(long, value_name = "ADDR")]
     metrics_addr: Option<std::net::SocketAddr>,
+    /// Speaker checkpoint that rescores beam-search requests.
+    #[arg(long, value_name = "DIR")]
+    speaker: Option<PathBuf>,
+    /// Weight of the speaker's score in beam-search requests [default: 0.5 with --speaker].
+    #[arg(long)]
+    speaker_weight: Option<f64>,
 }
 
 /// What both subcommands read and how they run.
@@ -227,6 +233,12 @@ fn load(a: LoadArgs) -> Result<()> {
 fn serve(a: ServeArgs) -> Result<()> {
     tch::set_num_threads(a.threads);
     anyhow::ensure!(a.max_batch >= 1, "--max-batch must be at least 1");
+    if let Some(w) = a.speaker_weight {
+        anyhow::ensure!(
+            (0.0..=1.0).contains(&w),
+            "--speaker-weight {w}: must be in [0, 1]"
+        );
+    }
     evaluator::serve(evaluator::ServeSettings {
         checkpoint: a.checkpoint,
         data_dir: a.data_dir,
@@ -238,6 +250,10 @@ fn serve(a: ServeArgs) -> Result<()> {
         max_steps_cap: a.max_steps_cap,
         device: model::parse_device(&a.device).map_err(anyhow::Error::msg)?,
         metrics_addr: a.metrics_addr,
+        speaker_weight: a
+            .speaker_weight
+            .unwrap_or(if a.speaker.is_some() { 0.5 } else { 0.0 }),
+        speaker: a.speaker,
     })
 }
 
