@@ -416,3 +416,30 @@ fn choose(
         .expect("finished routes");
     routes.into_iter().nth(best).expect("in range")
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The walk between popped hypotheses follows the seen edges by length, not by hops.
+    #[test]
+    fn walks_go_the_shortest_way_over_seen_edges() {
+        let mut g: HashMap<u32, Vec<(u32, f64)>> = HashMap::new();
+        for (a, b, w) in [(0, 1, 1.0), (1, 2, 1.0), (0, 2, 3.0), (2, 3, 0.5)] {
+            g.entry(a).or_default().push((b, w));
+            g.entry(b).or_default().push((a, w));
+        }
+        assert_eq!(
+            shortest_path(&g, 0, 3),
+            Some(vec![0, 1, 2, 3]),
+            "2 m beats the 3 m edge"
+        );
+        assert_eq!(shortest_path(&g, 3, 0), Some(vec![3, 2, 1, 0]));
+        assert_eq!(shortest_path(&g, 2, 2), Some(vec![2]));
+        assert_eq!(
+            shortest_path(&g, 0, 9),
+            None,
+            "an unseen viewpoint has no way there"
+        );
+    }
+}
