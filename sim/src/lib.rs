@@ -10,10 +10,10 @@
 
 pub mod bench;
 pub mod candidates;
-pub mod cli;
 pub mod dataset;
 pub mod env;
 pub mod features;
+pub mod fixture;
 pub mod geometry;
 pub mod graph;
 pub mod metrics;

@@ -326,3 +326,22 @@ pub fn score_results(
         per_episode: per_episode.then_some(episodes),
     })
 }
+
+/// One row of the metrics table under [`SUMMARY_HEADER`].
+pub fn summary_text(name: &str, s: &Summary) -> String {
+    format!(
+        "{name:<22} {:>6} {:>7.2} {:>7.2} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>6.1}",
+        s.episodes,
+        s.nl,
+        s.ne,
+        100.0 * s.sr,
+        100.0 * s.osr,
+        100.0 * s.spl,
+        100.0 * s.ndtw,
+        100.0 * s.sdtw
+    )
+}
+
+/// Header of the metrics table every binary prints.
+pub const SUMMARY_HEADER: &str =
+    "split                  episodes     NL      NE     SR    OSR    SPL   nDTW   SDTW";

@@ -291,7 +291,7 @@ pub struct ActorOptions {
 
 /// Runs an actor process until SIGTERM/SIGINT.
 pub fn main(options: &ActorOptions) -> Result<()> {
-    sim::cli::init_tracing();
+    cli::init_tracing();
     let stop = std::sync::Arc::new(AtomicBool::new(false));
     for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register(signal, std::sync::Arc::clone(&stop))

@@ -188,11 +188,11 @@ fn print_json<T: serde::Serialize>(rows: impl Iterator<Item = (String, T)>) {
 }
 
 fn main() -> std::process::ExitCode {
-    sim::cli::exit(run(Cli::parse()))
+    cli::exit(run(Cli::parse()))
 }
 
 fn run(cli: Cli) -> Result<()> {
-    sim::cli::init_tracing();
+    cli::init_tracing();
     match cli.command {
         Command::Run(args) => navigate(args),
         Command::Speak(args) => speak(args),
@@ -285,9 +285,13 @@ fn navigate(a: RunArgs) -> Result<()> {
     if c.json {
         print_json(scored.iter().map(|(name, s, _)| (name.clone(), s)));
     } else {
-        println!("{}", sim::cli::SUMMARY_HEADER);
+        println!("{}", sim::metrics::SUMMARY_HEADER);
         for (name, summary, file) in &scored {
-            println!("{}   {}", sim::cli::summary_text(name, summary), file.display());
+            println!(
+                "{}   {}",
+                sim::metrics::summary_text(name, summary),
+                file.display()
+            );
         }
     }
     Ok(())

@@ -66,13 +66,13 @@ enum Command {
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     if let Some(Command::Actor(options)) = &cli.command {
-        return sim::cli::exit(transport::worker::main(options));
+        return cli::exit(transport::worker::main(options));
     }
-    sim::cli::exit(run(cli))
+    cli::exit(run(cli))
 }
 
 fn run(cli: Cli) -> Result<()> {
-    sim::cli::init_tracing();
+    cli::init_tracing();
     if let Some(Command::Ablation { dir }) = &cli.command {
         print!("{}", learner::ablation::write(dir)?);
         return Ok(());

@@ -2,7 +2,7 @@
 //! them needs `../shared` except `real_data`, which says so and passes when it is absent.
 
 mod candidates;
-mod cli;
+
 mod env;
 mod features;
 mod fixture;

@@ -108,11 +108,11 @@ struct SpeakArgs {
 }
 
 fn main() -> std::process::ExitCode {
-    sim::cli::exit(run(Cli::parse()))
+    cli::exit(run(Cli::parse()))
 }
 
 fn run(cli: Cli) -> Result<()> {
-    sim::cli::init_tracing();
+    cli::init_tracing();
     match cli.client {
         Some(Client::Speak(a)) => speak(a),
         None => serve(cli.serve),

@@ -5,5 +5,5 @@ use clap::Parser;
 
 fn main() -> std::process::ExitCode {
     let options = transport::worker::ActorOptions::parse();
-    sim::cli::exit(transport::worker::main(&options))
+    cli::exit(transport::worker::main(&options))
 }

@@ -4,7 +4,7 @@
 use std::path::Path;
 use std::process::{Command, Output};
 
-use crate::fixture::{self, A, B, C, E};
+use sim::fixture::{self, A, B, C, E};
 
 fn r2r(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_r2r"))
@@ -34,7 +34,7 @@ fn dir_arg(p: &Path) -> String {
 #[test]
 fn candidates_command_prints_the_list_in_order() {
     let dir = tempfile::tempdir().unwrap();
-    fixture::write_dataset(dir.path());
+    fixture::write_dataset(dir.path()).unwrap();
     let d = dir_arg(dir.path());
     let v = json_of(&r2r(&[
         "candidates",
@@ -86,7 +86,7 @@ fn candidates_command_prints_the_list_in_order() {
 #[test]
 fn score_command_reports_metrics_and_names_missing_ids() {
     let dir = tempfile::tempdir().unwrap();
-    fixture::write_dataset(dir.path());
+    fixture::write_dataset(dir.path()).unwrap();
     let d = dir_arg(dir.path());
     let results = dir.path().join("results.json");
     let traj = |ids: &[&str]| {
@@ -139,7 +139,7 @@ fn score_command_reports_metrics_and_names_missing_ids() {
 #[test]
 fn stats_features_and_routes_commands() {
     let dir = tempfile::tempdir().unwrap();
-    fixture::write_dataset(dir.path());
+    fixture::write_dataset(dir.path()).unwrap();
     let d = dir_arg(dir.path());
     let stats = json_of(&r2r(&["stats", "--data-dir", &d, "--json"]));
     assert_eq!(stats["graph"]["viewpoints"], 5);

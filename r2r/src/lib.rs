@@ -1,5 +1,6 @@
-//! The `r2r` command: subcommands over a dataset folder. With `--json`, stdout carries
-//! exactly one JSON document; logs and tables go to stderr.
+//! The `r2r` command: subcommands over a dataset folder (`sim`'s world on the command
+//! line). With `--json`, stdout carries exactly one JSON document; logs and tables go to
+//! stderr. Argument parsing and wiring; the world itself is `sim`'s.
 
 use std::path::{Path, PathBuf};
 
@@ -7,12 +8,12 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
 use serde_json::json;
 
-use crate::dataset::{R2rPath, Split};
-use crate::env::{Action, BatchEnv, EnvConfig};
-use crate::features::{Dtype, FeatureStore};
-use crate::metrics::Summary;
-use crate::panorama::ViewIndex;
-use crate::world::{World, split_path};
+use sim::dataset::{R2rPath, Split};
+use sim::env::{Action, BatchEnv, EnvConfig};
+use sim::features::{Dtype, FeatureStore};
+use sim::metrics::{SUMMARY_HEADER, summary_text};
+use sim::panorama::ViewIndex;
+use sim::world::{World, split_path};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -204,7 +205,7 @@ pub enum FeaturesCommand {
         #[arg(long, value_name = "FILE")]
         output: Option<PathBuf>,
         /// Values per view; above 16 the base features are lifted.
-        #[arg(long, default_value_t = crate::geometry::BASE_DIM)]
+        #[arg(long, default_value_t = sim::geometry::BASE_DIM)]
         dim: usize,
         #[arg(long, default_value = "f32")]
         dtype: Dtype,
@@ -229,35 +230,10 @@ fn emit(json: bool, value: &serde_json::Value, text: impl FnOnce() -> String) {
     }
 }
 
-/// Logs to stderr (`RUST_LOG` filters, default info), coloured only on a terminal: the
-/// set-up every binary of the workspace shares. A closed stderr loses the log, never the
-/// process (tracing's own report of a failed write would panic in `eprintln!`).
-pub fn init_tracing() {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .log_internal_errors(false)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .init();
-}
-
-/// A binary's exit: the error and its causes on stderr, status 1.
-pub fn exit(result: Result<()>) -> std::process::ExitCode {
-    match result {
-        Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            std::process::ExitCode::FAILURE
-        }
-    }
-}
-
 pub fn main(allocations: &dyn Fn() -> u64) -> std::process::ExitCode {
     let cli = Cli::parse();
-    init_tracing();
-    exit(run(cli, allocations))
+    cli::init_tracing();
+    cli::exit(run(cli, allocations))
 }
 
 /// Splits present in a folder: every `R2R_<split>.json`, sorted.
@@ -276,25 +252,6 @@ pub fn splits_in(data_dir: &Path) -> Result<Vec<String>> {
     Ok(splits)
 }
 
-/// One row of the metrics table under [`SUMMARY_HEADER`].
-pub fn summary_text(name: &str, s: &Summary) -> String {
-    format!(
-        "{name:<22} {:>6} {:>7.2} {:>7.2} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>6.1}",
-        s.episodes,
-        s.nl,
-        s.ne,
-        100.0 * s.sr,
-        100.0 * s.osr,
-        100.0 * s.spl,
-        100.0 * s.ndtw,
-        100.0 * s.sdtw
-    )
-}
-
-/// Header of the metrics table every binary prints.
-pub const SUMMARY_HEADER: &str =
-    "split                  episodes     NL      NE     SR    OSR    SPL   nDTW   SDTW";
-
 pub fn run(cli: Cli, allocations: &dyn Fn() -> u64) -> Result<()> {
     match cli.command {
         Command::Stats { data, splits, json } => {
@@ -304,11 +261,11 @@ pub fn run(cli: Cli, allocations: &dyn Fn() -> u64) -> Result<()> {
             } else {
                 splits
             };
-            let graph = crate::stats::graph_stats(&world);
+            let graph = sim::stats::graph_stats(&world);
             let mut split_stats = Vec::new();
             for name in &splits {
                 let split = Split::load(&data.data_dir, name, &world)?;
-                split_stats.push(crate::stats::split_stats(&world, &split));
+                split_stats.push(sim::stats::split_stats(&world, &split));
             }
             let value = json!({ "data_dir": data.data_dir.display().to_string(), "graph": graph, "splits": split_stats });
             emit(json, &value, || {
@@ -378,12 +335,12 @@ pub fn run(cli: Cli, allocations: &dyn Fn() -> u64) -> Result<()> {
         } => {
             let names = match split {
                 Some(s) => Split::scans_in(&split_path(&data.data_dir, &s))?,
-                None if scans.is_empty() => crate::world::scan_names(&data.data_dir)?,
+                None if scans.is_empty() => sim::world::scan_names(&data.data_dir)?,
                 None => scans,
             };
             let world = World::load_scans(&data.data_dir, &names)?;
             let indices: Vec<u32> = (0..world.scans().len() as u32).collect();
-            let filter = crate::routes::RouteFilter {
+            let filter = sim::routes::RouteFilter {
                 min_edges,
                 max_edges,
                 min_length,
@@ -392,7 +349,7 @@ pub fn run(cli: Cli, allocations: &dyn Fn() -> u64) -> Result<()> {
                 seed,
                 first_path_id,
             };
-            let routes = crate::routes::sample_routes(&world, &indices, &filter);
+            let routes = sim::routes::sample_routes(&world, &indices, &filter);
             write_r2r(&out, &routes)?;
             let value =
                 json!({ "out": out.display().to_string(), "routes": routes.len(), "scans": names.len() });
@@ -416,9 +373,9 @@ pub fn run(cli: Cli, allocations: &dyn Fn() -> u64) -> Result<()> {
             let names = Split::scans_in(&split_path(&data.data_dir, &split))?;
             let world = World::load_scans(&data.data_dir, &names)?;
             let split_data = Split::load(&data.data_dir, &split, &world)?;
-            let entries = crate::metrics::read_results(&results)?;
+            let entries = sim::metrics::read_results(&results)?;
             let report =
-                crate::metrics::score_results(&world, &split_data, &entries, allow_partial, per_episode)
+                sim::metrics::score_results(&world, &split_data, &entries, allow_partial, per_episode)
                     .with_context(|| format!("scoring {}", results.display()))?;
             let value = serde_json::to_value(&report)?;
             emit(json, &value, || {
@@ -436,7 +393,7 @@ pub fn run(cli: Cli, allocations: &dyn Fn() -> u64) -> Result<()> {
             if batch == 0 {
                 bail!("--batch must be at least 1");
             }
-            let config = crate::bench::BenchConfig {
+            let config = sim::bench::BenchConfig {
                 data_dir: data.data_dir,
                 batch,
                 seconds,
@@ -444,7 +401,7 @@ pub fn run(cli: Cli, allocations: &dyn Fn() -> u64) -> Result<()> {
                 random_dim,
                 orientation_size: 128,
             };
-            let report = crate::bench::run(&config, allocations)?;
+            let report = sim::bench::run(&config, allocations)?;
             let value = serde_json::to_value(&report)?;
             emit(json, &value, || {
                 serde_json::to_string_pretty(&value).expect("serialisable")
@@ -466,8 +423,8 @@ pub fn run(cli: Cli, allocations: &dyn Fn() -> u64) -> Result<()> {
             bench,
             json,
         } => {
-            let d = crate::synth::SynthConfig::default();
-            let config = crate::synth::SynthConfig {
+            let d = sim::synth::SynthConfig::default();
+            let config = sim::synth::SynthConfig {
                 seed,
                 buildings: buildings.unwrap_or(d.buildings),
                 unseen_buildings: unseen_buildings.unwrap_or(d.unseen_buildings),
@@ -482,7 +439,7 @@ pub fn run(cli: Cli, allocations: &dyn Fn() -> u64) -> Result<()> {
             if bench {
                 let mut report = serde_json::Map::new();
                 for (label, scale) in [("default", 1), ("x10", 10)] {
-                    let scaled = crate::synth::SynthConfig {
+                    let scaled = sim::synth::SynthConfig {
                         buildings: config.buildings * scale,
                         unseen_buildings: config.unseen_buildings * scale,
                         ..config.clone()
@@ -510,10 +467,9 @@ pub fn run(cli: Cli, allocations: &dyn Fn() -> u64) -> Result<()> {
 }
 
 /// Generates `config` into `dir` and describes what was written.
-fn synth_summary(config: &crate::synth::SynthConfig, dir: &Path) -> Result<serde_json::Value> {
+fn synth_summary(config: &sim::synth::SynthConfig, dir: &Path) -> Result<serde_json::Value> {
     let t = std::time::Instant::now();
-    let synth =
-        crate::synth::write_world(config, dir).with_context(|| format!("writing {}", dir.display()))?;
+    let synth = sim::synth::write_world(config, dir).with_context(|| format!("writing {}", dir.display()))?;
     let seconds = t.elapsed().as_secs_f64();
     let bytes = dir_size(dir)?;
     let splits: serde_json::Map<String, serde_json::Value> = synth
@@ -604,15 +560,15 @@ fn features(cmd: FeaturesCommand) -> Result<()> {
             dtype,
             json,
         } => {
-            if dim < crate::geometry::BASE_DIM {
+            if dim < sim::geometry::BASE_DIM {
                 bail!(
                     "--dim {dim}: geometry features need at least {}",
-                    crate::geometry::BASE_DIM
+                    sim::geometry::BASE_DIM
                 );
             }
             let world = World::load(&data.data_dir)?;
             let output = output.unwrap_or_else(|| data.data_dir.join("features").join("geometry.r2rf"));
-            crate::geometry::write_geometry_store(&world, &output, dim, dtype)?;
+            sim::geometry::write_geometry_store(&world, &output, dim, dtype)?;
             let summary = FeatureStore::open(&output)?.summary();
             let value = serde_json::to_value(&summary)?;
             emit(json, &value, || {
@@ -640,11 +596,11 @@ fn features(cmd: FeaturesCommand) -> Result<()> {
 /// splits, result files written and scored by the scorer.
 fn demo(out: &Path, seed: u64, json: bool) -> Result<()> {
     if !out.join("R2R_val_unseen.json").is_file() {
-        let config = crate::synth::SynthConfig {
+        let config = sim::synth::SynthConfig {
             seed,
             ..Default::default()
         };
-        crate::synth::write_world(&config, out)
+        sim::synth::write_world(&config, out)
             .with_context(|| format!("writing the synthetic world to {}", out.display()))?;
         tracing::info!("wrote the synthetic world (seed {seed}) to {}", out.display());
     }
@@ -678,11 +634,11 @@ fn demo(out: &Path, seed: u64, json: bool) -> Result<()> {
                 }
             }
             let file = out.join(format!("results_{split_name}_{agent}.json"));
-            crate::metrics::write_results(&file, &results)?;
-            let report = crate::metrics::score_results(
+            sim::metrics::write_results(&file, &results)?;
+            let report = sim::metrics::score_results(
                 &world,
                 &split,
-                &crate::metrics::read_results(&file)?,
+                &sim::metrics::read_results(&file)?,
                 false,
                 false,
             )?;

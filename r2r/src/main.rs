@@ -1,5 +1,5 @@
 //! `r2r`: the R2R world on the command line. Argument parsing and wiring only; the
-//! commands live in `sim::cli`.
+//! commands live in the `r2r` library.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -32,5 +32,5 @@ unsafe impl GlobalAlloc for CountingAllocator {
 static GLOBAL: CountingAllocator = CountingAllocator;
 
 fn main() -> std::process::ExitCode {
-    sim::cli::main(&|| ALLOCATIONS.load(Ordering::Relaxed))
+    r2r::main(&|| ALLOCATIONS.load(Ordering::Relaxed))
 }
