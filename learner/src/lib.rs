@@ -804,43 +804,7 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
         None
     };
 
-    // The run's settings: from the flags, or from the checkpoint being continued.
-    let record: RunRecord = match &resumed {
-        Some(m) => {
-            let record: RunRecord = serde_json::from_value(m.training.clone())
-                .context("--resume: the checkpoint lacks its run settings")?;
-            record
-                .check_resume(&settings.explicit)
-                .with_context(|| format!("continuing {}", out.display()))?;
-            record
-        }
-        None => {
-            let (data_dir, features, eval_splits, select_split) = resolve_data(
-                out,
-                settings.data_dir.as_deref(),
-                settings.features.as_deref(),
-                &settings.eval_splits,
-                settings.select_split.as_deref(),
-            )?;
-            RunRecord {
-                data_dir,
-                features,
-                train_split: settings.train_split.clone(),
-                mode: settings.mode,
-                batch: settings.batch,
-                lambda: settings.lambda,
-                lr: settings.lr,
-                eval_every: settings.eval_every,
-                eval_splits,
-                select_split,
-                seed: settings.seed,
-                min_count: settings.min_count,
-                max_steps: settings.max_steps,
-                reward: settings.reward,
-                back_translation: settings.back_translation.clone(),
-            }
-        }
-    };
+    let record = run_record(settings, resumed.as_ref())?;
     // Back translation fine-tunes a follower: its weights, vocabulary and optimizer state.
     let init: Option<Manifest> = match (&record.back_translation, &resumed) {
         (Some(bt), None) => Some(
@@ -886,40 +850,15 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
     tch::manual_seed(record.seed as i64);
     let follower = Follower::new(&vs.root(), config.clone());
     let mut optimizer = RmsProp::new(vs.variables(), record.lr);
-    let mut metrics: Vec<EvalRecord> = Vec::new();
-    let mut start_iter = 1;
-    if let (Some(m), Some(bt)) = (&init, &record.back_translation) {
-        checkpoint::load_weights(&bt.init, &mut vs, m, store.dim() as i64)?;
-        // The released code continues the optimizer it loads with the weights.
-        match checkpoint::load_optimizer(&bt.init)
-            .map_err(anyhow::Error::from)
-            .and_then(|state| {
-                optimizer
-                    .load_state(&state)
-                    .map_err(|reason| anyhow::anyhow!("{}: {reason}", bt.init.display()))
-            }) {
-            Ok(()) => {}
-            Err(e) => tracing::warn!("--init: starting RMSprop afresh: {e:#}"),
-        }
-        tracing::info!(
-            "fine-tuning {} (iteration {}) with back translation",
-            bt.init.display(),
-            m.iteration
-        );
-    }
-    if let Some(m) = &resumed {
-        let last = out.join("last");
-        checkpoint::load_weights(&last, &mut vs, m, store.dim() as i64)?;
-        optimizer
-            .load_state(&checkpoint::load_optimizer(&last)?)
-            .map_err(|reason| anyhow::anyhow!("{}: {reason}", last.display()))?;
-        start_iter = m.iteration + 1;
-        metrics = read_metrics::<EvalRecord>(&out.join("metrics.jsonl"))?
-            .into_iter()
-            .filter(|r| r.iter <= m.iteration)
-            .collect();
-        tracing::info!("resuming {} at iteration {start_iter}", out.display());
-    }
+    let (start_iter, mut metrics) = restore(
+        out,
+        init.as_ref(),
+        resumed.as_ref(),
+        &record,
+        &mut vs,
+        &mut optimizer,
+        store.dim() as i64,
+    )?;
     let featurizer = Featurizer::new(&store, &world, ORIENTATION, settings.device)?;
     let env_config = record.env_config();
     let mut trainer = Trainer::new(
@@ -933,80 +872,19 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
         record.seed,
     );
     if let Some(bt) = &record.back_translation {
-        let speaker =
-            checkpoint::load_speaker(&bt.speaker, store.dim() as i64, settings.device, Some(&vocab))
-                .with_context(|| format!("--speaker {}", bt.speaker.display()))?;
-        // A split of the dataset folder by name, or any R2R-format file by path.
-        let aug_file = if bt.aug_split.ends_with(".json") {
-            std::path::PathBuf::from(&bt.aug_split)
-        } else {
-            sim::world::split_path(&record.data_dir, &bt.aug_split)
-        };
-        let aug = Split::load_file(&aug_file, &bt.aug_split, &world)?;
-        if aug.routes.is_empty() {
-            bail!("{}: no augmentation routes", aug_file.display());
-        }
-        tracing::info!(routes = aug.routes.len(), envdrop = ?bt.envdrop, p = bt.envdrop_p, "back translation on {}", bt.aug_split);
-        trainer = trainer.with_back_translation(
-            &world,
-            (speaker.speaker, speaker.vs),
-            aug.routes,
-            bt.envdrop.kind(),
-            bt.envdrop_p,
-            env_config,
-            record.seed,
-        );
+        trainer = with_back_translation(trainer, bt, &record, &world, &store, &vocab, settings.device)?;
     }
     trainer.skip(start_iter - 1, record.batch);
     if let Some(d) = &settings.distributed {
-        let mut variables: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
-        variables.sort_by(|a, b| a.0.cmp(&b.0));
-        // Back translation with actor processes: they ask a speaker service for the
-        // instructions (the one named, else one this learner starts).
-        let mut speaker_process = None;
-        let speaker = match &record.back_translation {
-            Some(bt) if d.actors > 0 || d.listen_given => {
-                let endpoint = match &d.speaker_endpoint {
-                    Some(url) => url.clone(),
-                    None => {
-                        let (process, url) = remote::start_speaker(
-                            &bt.speaker,
-                            &record.data_dir,
-                            &record.features,
-                            settings.threads.max(1) as usize,
-                            record.batch.max(64),
-                        )?;
-                        speaker_process = Some(process);
-                        url
-                    }
-                };
-                let iteration = checkpoint::read_speaker_manifest(&bt.speaker)?.iteration;
-                Some(transport::speaker::SpeakerUse {
-                    endpoint,
-                    version: serving::model_version(&bt.speaker, iteration)?,
-                })
-            }
-            _ => None,
+        let run = RunParts {
+            settings,
+            record: &record,
+            config: &config,
+            env_config,
+            world: &world,
+            store: &store,
         };
-        let actor_config = transport::worker::ActorConfig {
-            follower: config.clone(),
-            orientation: ORIENTATION,
-            max_steps: env_config.max_steps,
-            reward: env_config.reward,
-            success_radius: env_config.success_radius,
-            speaker: speaker.clone(),
-        };
-        let info = transport::RunInfo {
-            run: format!("{:x}-{:x}", std::process::id(), started_nanos()),
-            dataset_hash: transport::fingerprint::world_hash(&world),
-            feature_hash: transport::fingerprint::store_hash(&store),
-            config_json: serde_json::to_string(&actor_config)?,
-        };
-        let mut remote = remote::Remote::start(d, info, variables, &record.data_dir, &record.features)?;
-        if speaker.is_some() {
-            remote.speak_through(speaker_process.unwrap_or_default());
-        }
-        trainer.remote = Some(remote);
+        trainer.remote = Some(start_remote(d, &run, &vs)?);
     }
     let manifest_for = |iteration: u64| Manifest {
         format: 1,
@@ -1092,16 +970,7 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
             eprintln!("iter {iter}/{}  {message}", settings.iters);
         }
         if iter % record.eval_every == 0 || iter == settings.iters {
-            let mut evaluation = EvalRecord {
-                iter,
-                splits: BTreeMap::new(),
-            };
-            for split in &evals {
-                let (_, r) = actor::eval::evaluate(trainer.policy(), &world, split, 64, env_config)?;
-                let s = r.summary;
-                evaluation.splits.insert(split.name.clone(), s);
-                bar.suspend(|| tracing::info!(iter, split = %split.name, sr = s.sr, spl = s.spl, ne = s.ne, "evaluation"));
-            }
+            let evaluation = evaluate(&trainer, &world, &evals, env_config, iter, &bar)?;
             writeln!(metrics_file, "{}", serde_json::to_string(&evaluation)?)?;
             metrics_file.flush()?;
             metrics.push(evaluation.clone());
@@ -1123,22 +992,233 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
     }
     bar.finish_and_clear();
     if let Some(r) = &trainer.remote {
-        let s = r.intake.stats();
-        tracing::info!(
-            applied = r.stats.applied,
-            rejected = r.stats.rejected,
-            duplicates = s.duplicates,
-            reassigned = s.reassigned,
-            registered = s.registered,
-            snapshot_bytes = r.stats.snapshot_bytes,
-            lag_max = r.stats.lag_max,
-            lag_mean = r.stats.lag_sum as f64 / r.stats.applied.max(1) as f64,
-            "distributed rollouts"
-        );
+        r.log_summary();
     }
     checkpoints.finished(|dir| checkpoint::save(dir, &vs, &optimizer.state(), &manifest_for(completed)))?;
     // Evaluations after the checkpointed iteration are dropped from metrics on resume.
     Ok(last_eval)
+}
+
+/// The run's settings: from the flags, or from the checkpoint being continued (whose
+/// settings a contradicting flag may not change).
+fn run_record(settings: &Settings, resumed: Option<&Manifest>) -> Result<RunRecord> {
+    let out = &settings.out;
+    Ok(match resumed {
+        Some(m) => {
+            let record: RunRecord = serde_json::from_value(m.training.clone())
+                .context("--resume: the checkpoint lacks its run settings")?;
+            record
+                .check_resume(&settings.explicit)
+                .with_context(|| format!("continuing {}", out.display()))?;
+            record
+        }
+        None => {
+            let (data_dir, features, eval_splits, select_split) = resolve_data(
+                out,
+                settings.data_dir.as_deref(),
+                settings.features.as_deref(),
+                &settings.eval_splits,
+                settings.select_split.as_deref(),
+            )?;
+            RunRecord {
+                data_dir,
+                features,
+                train_split: settings.train_split.clone(),
+                mode: settings.mode,
+                batch: settings.batch,
+                lambda: settings.lambda,
+                lr: settings.lr,
+                eval_every: settings.eval_every,
+                eval_splits,
+                select_split,
+                seed: settings.seed,
+                min_count: settings.min_count,
+                max_steps: settings.max_steps,
+                reward: settings.reward,
+                back_translation: settings.back_translation.clone(),
+            }
+        }
+    })
+}
+
+/// The weights and optimizer state a run starts from — those of `--init` for back
+/// translation, of `last/` on resume — and, on resume, the next iteration and the
+/// evaluations the checkpoint covers. A fresh run starts at iteration 1 with none.
+fn restore(
+    out: &Path,
+    init: Option<&Manifest>,
+    resumed: Option<&Manifest>,
+    record: &RunRecord,
+    vs: &mut nn::VarStore,
+    optimizer: &mut RmsProp,
+    feature_dim: i64,
+) -> Result<(u64, Vec<EvalRecord>)> {
+    let mut metrics: Vec<EvalRecord> = Vec::new();
+    let mut start_iter = 1;
+    if let (Some(m), Some(bt)) = (init, &record.back_translation) {
+        checkpoint::load_weights(&bt.init, vs, m, feature_dim)?;
+        // The released code continues the optimizer it loads with the weights.
+        match checkpoint::load_optimizer(&bt.init)
+            .map_err(anyhow::Error::from)
+            .and_then(|state| {
+                optimizer
+                    .load_state(&state)
+                    .map_err(|reason| anyhow::anyhow!("{}: {reason}", bt.init.display()))
+            }) {
+            Ok(()) => {}
+            Err(e) => tracing::warn!("--init: starting RMSprop afresh: {e:#}"),
+        }
+        tracing::info!(
+            "fine-tuning {} (iteration {}) with back translation",
+            bt.init.display(),
+            m.iteration
+        );
+    }
+    if let Some(m) = resumed {
+        let last = out.join("last");
+        checkpoint::load_weights(&last, vs, m, feature_dim)?;
+        optimizer
+            .load_state(&checkpoint::load_optimizer(&last)?)
+            .map_err(|reason| anyhow::anyhow!("{}: {reason}", last.display()))?;
+        start_iter = m.iteration + 1;
+        metrics = read_metrics::<EvalRecord>(&out.join("metrics.jsonl"))?
+            .into_iter()
+            .filter(|r| r.iter <= m.iteration)
+            .collect();
+        tracing::info!("resuming {} at iteration {start_iter}", out.display());
+    }
+    Ok((start_iter, metrics))
+}
+
+/// Adds back translation to `trainer`: the speaker of `bt` (sharing the follower's
+/// vocabulary) and the augmentation routes (a split of the folder by name, or any
+/// R2R-format file by path).
+fn with_back_translation<'a>(
+    trainer: Trainer<'a>,
+    bt: &settings::BackTranslationRecord,
+    record: &RunRecord,
+    world: &'a World,
+    store: &FeatureStore,
+    vocab: &Vocab,
+    device: tch::Device,
+) -> Result<Trainer<'a>> {
+    let speaker = checkpoint::load_speaker(&bt.speaker, store.dim() as i64, device, Some(vocab))
+        .with_context(|| format!("--speaker {}", bt.speaker.display()))?;
+    // A split of the dataset folder by name, or any R2R-format file by path.
+    let aug_file = if bt.aug_split.ends_with(".json") {
+        std::path::PathBuf::from(&bt.aug_split)
+    } else {
+        sim::world::split_path(&record.data_dir, &bt.aug_split)
+    };
+    let aug = Split::load_file(&aug_file, &bt.aug_split, world)?;
+    if aug.routes.is_empty() {
+        bail!("{}: no augmentation routes", aug_file.display());
+    }
+    tracing::info!(routes = aug.routes.len(), envdrop = ?bt.envdrop, p = bt.envdrop_p, "back translation on {}", bt.aug_split);
+    Ok(trainer.with_back_translation(
+        world,
+        (speaker.speaker, speaker.vs),
+        aug.routes,
+        bt.envdrop.kind(),
+        bt.envdrop_p,
+        record.env_config(),
+        record.seed,
+    ))
+}
+
+/// What the learner's helpers read of a run being set up.
+struct RunParts<'r> {
+    settings: &'r Settings,
+    record: &'r RunRecord,
+    config: &'r FollowerConfig,
+    env_config: EnvConfig,
+    world: &'r World,
+    store: &'r FeatureStore,
+}
+
+/// Actor processes for the run: the intake served, local actors started, and for back
+/// translation the speaker service they ask (the one named, else one started here).
+fn start_remote(d: &settings::Distributed, run: &RunParts<'_>, vs: &nn::VarStore) -> Result<remote::Remote> {
+    let RunParts {
+        settings,
+        record,
+        config,
+        env_config,
+        world,
+        store,
+    } = run;
+    let mut variables: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+    variables.sort_by(|a, b| a.0.cmp(&b.0));
+    // Back translation with actor processes: they ask a speaker service for the
+    // instructions (the one named, else one this learner starts).
+    let mut speaker_process = None;
+    let speaker = match &record.back_translation {
+        Some(bt) if d.actors > 0 || d.listen_given => {
+            let endpoint = match &d.speaker_endpoint {
+                Some(url) => url.clone(),
+                None => {
+                    let (process, url) = remote::start_speaker(
+                        &bt.speaker,
+                        &record.data_dir,
+                        &record.features,
+                        settings.threads.max(1) as usize,
+                        record.batch.max(64),
+                    )?;
+                    speaker_process = Some(process);
+                    url
+                }
+            };
+            let iteration = checkpoint::read_speaker_manifest(&bt.speaker)?.iteration;
+            Some(transport::speaker::SpeakerUse {
+                endpoint,
+                version: serving::model_version(&bt.speaker, iteration)?,
+            })
+        }
+        _ => None,
+    };
+    let actor_config = transport::worker::ActorConfig {
+        follower: (*config).clone(),
+        orientation: ORIENTATION,
+        max_steps: env_config.max_steps,
+        reward: env_config.reward,
+        success_radius: env_config.success_radius,
+        speaker: speaker.clone(),
+    };
+    let info = transport::RunInfo {
+        run: format!("{:x}-{:x}", std::process::id(), started_nanos()),
+        dataset_hash: transport::fingerprint::world_hash(world),
+        feature_hash: transport::fingerprint::store_hash(store),
+        config_json: serde_json::to_string(&actor_config)?,
+    };
+    let mut remote = remote::Remote::start(d, info, variables, &record.data_dir, &record.features)?;
+    if speaker.is_some() {
+        remote.speak_through(speaker_process.unwrap_or_default());
+    }
+    Ok(remote)
+}
+
+/// Evaluates the current policy on every split (greedy), logging each.
+fn evaluate(
+    trainer: &Trainer<'_>,
+    world: &World,
+    evals: &[Split],
+    env_config: EnvConfig,
+    iter: u64,
+    bar: &indicatif::ProgressBar,
+) -> Result<EvalRecord> {
+    let mut evaluation = EvalRecord {
+        iter,
+        splits: BTreeMap::new(),
+    };
+    for split in evals {
+        let (_, r) = actor::eval::evaluate(trainer.policy(), world, split, 64, env_config)?;
+        let s = r.summary;
+        evaluation.splits.insert(split.name.clone(), s);
+        bar.suspend(
+            || tracing::info!(iter, split = %split.name, sr = s.sr, spl = s.spl, ne = s.ne, "evaluation"),
+        );
+    }
+    Ok(evaluation)
 }
 
 #[cfg(test)]

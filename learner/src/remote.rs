@@ -291,6 +291,22 @@ impl Remote {
             .count()
     }
 
+    /// The closing `distributed rollouts` line: what was applied, dropped, reassigned.
+    pub fn log_summary(&self) {
+        let s = self.intake.stats();
+        tracing::info!(
+            applied = self.stats.applied,
+            rejected = self.stats.rejected,
+            duplicates = s.duplicates,
+            reassigned = s.reassigned,
+            registered = s.registered,
+            snapshot_bytes = self.stats.snapshot_bytes,
+            lag_max = self.stats.lag_max,
+            lag_mean = self.stats.lag_sum as f64 / self.stats.applied.max(1) as f64,
+            "distributed rollouts"
+        );
+    }
+
     /// Brings the Prometheus metrics up to date.
     pub fn export(&mut self, m: &crate::metrics::LearnerMetrics) {
         let (i, r) = (self.intake.stats(), self.stats);
