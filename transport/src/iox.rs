@@ -185,12 +185,9 @@ fn send(publisher: &BytesPublisher, bytes: &[u8]) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Puts `s` into shared memory once: its version (u64) then the blob.
+/// Puts `s`'s blob into shared memory once (its header carries the version).
 fn publish(publisher: &BytesPublisher, s: &Snapshot) -> anyhow::Result<()> {
-    let mut bytes = Vec::with_capacity(8 + s.len());
-    bytes.extend_from_slice(&s.version.to_le_bytes());
-    bytes.extend_from_slice(&s.blob);
-    send(publisher, &bytes)
+    send(publisher, &s.blob)
 }
 
 /// The learner's side: a pump thread between the iceoryx2 services and an [`Intake`].
@@ -498,13 +495,7 @@ impl ActorLink for IoxLink {
                 .map_err(|e| LinkError::Unavailable(format!("iceoryx2 receive: {e:?}")))?
             {
                 Some(sample) => {
-                    let payload = sample.payload();
-                    if payload.len() < 8 {
-                        return Err(LinkError::Invalid(
-                            "snapshot sample shorter than its version".into(),
-                        ));
-                    }
-                    let s = Snapshot::from_blob(payload[8..].to_vec())
+                    let s = Snapshot::from_blob(sample.payload().to_vec())
                         .map_err(|e| LinkError::Invalid(e.to_string()))?;
                     self.latest = Some(s);
                 }

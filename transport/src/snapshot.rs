@@ -37,7 +37,8 @@ impl Snapshot {
         Snapshot::of_variables(&vars, version)
     }
 
-    /// Named tensors at `version`.
+    /// Named tensors at `version`. Each tensor's values are copied once, straight into
+    /// the blob.
     pub fn of_variables(vars: &[(String, Tensor)], version: u64) -> Snapshot {
         let mut header = v1::SnapshotHeader {
             version,
@@ -45,7 +46,7 @@ impl Snapshot {
             tensors: Vec::with_capacity(vars.len()),
         };
         let mut offset = 0u64;
-        let mut values: Vec<Vec<f32>> = Vec::with_capacity(vars.len());
+        let mut flats: Vec<Tensor> = Vec::with_capacity(vars.len());
         for (name, t) in vars {
             let flat = t
                 .detach()
@@ -53,21 +54,23 @@ impl Snapshot {
                 .to_kind(Kind::Float)
                 .contiguous()
                 .view([-1]);
-            let v = Vec::<f32>::try_from(&flat).expect("f32 tensor");
             header.tensors.push(v1::TensorInfo {
                 name: name.clone(),
                 shape: t.size(),
                 offset,
             });
-            offset += 4 * v.len() as u64;
-            values.push(v);
+            offset += 4 * flat.numel() as u64;
+            flats.push(flat);
         }
         let head = header.encode_to_vec();
-        let mut blob = Vec::with_capacity(4 + head.len() + offset as usize);
-        blob.extend_from_slice(&(head.len() as u32).to_le_bytes());
-        blob.extend_from_slice(&head);
-        for v in &values {
-            blob.extend_from_slice(bytemuck::cast_slice(v));
+        let start = 4 + head.len();
+        let mut blob = vec![0u8; start + offset as usize];
+        blob[..4].copy_from_slice(&(head.len() as u32).to_le_bytes());
+        blob[4..start].copy_from_slice(&head);
+        for (flat, info) in flats.iter().zip(&header.tensors) {
+            let at = start + info.offset as usize;
+            let n = flat.numel();
+            flat.copy_data_u8(&mut blob[at..at + 4 * n], n);
         }
         Snapshot {
             version,
