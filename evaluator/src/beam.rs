@@ -179,6 +179,10 @@ pub fn evaluate(
     out
 }
 
+fn rows(index: &[usize], device: Device) -> Tensor {
+    Tensor::from_slice(&index.iter().map(|&i| i as i64).collect::<Vec<_>>()).to_device(device)
+}
+
 /// The search for `episodes` at once (one batched decoder step per round); one result
 /// entry per episode (its id the episode's), in order.
 pub fn search(
@@ -189,21 +193,8 @@ pub fn search(
     k: usize,
     rescorer: Option<&Rescorer<'_>>,
 ) -> Vec<ResultEntry> {
-    tch::no_grad(|| search_chunk(policy, world, env, episodes, k.max(1), rescorer))
-}
-
-fn rows(index: &[usize], device: Device) -> Tensor {
-    Tensor::from_slice(&index.iter().map(|&i| i as i64).collect::<Vec<_>>()).to_device(device)
-}
-
-fn search_chunk(
-    policy: actor::Policy<'_>,
-    world: &World,
-    env: &mut BatchEnv,
-    episodes: &[actor::EpisodeInput],
-    k: usize,
-    rescorer: Option<&Rescorer<'_>>,
-) -> Vec<ResultEntry> {
+    let _no_grad = tch::no_grad_guard();
+    let k = k.max(1);
     let device = policy.device();
     let tokens: Vec<&[i64]> = episodes.iter().map(|e| e.tokens.as_slice()).collect();
     let (tokens, lengths) = pad_tokens(&tokens, device);

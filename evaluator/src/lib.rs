@@ -18,7 +18,7 @@ use model::checkpoint::{Manifest, load_weights, read_manifest};
 use model::{Follower, Vocab};
 use sim::World;
 use sim::dataset::Split;
-use sim::features::{FeatureStore, default_store_path};
+use sim::features::{FeatureStore, store_path};
 use sim::metrics::Summary;
 use tch::{Device, nn};
 
@@ -39,6 +39,18 @@ pub struct Agent {
 impl Agent {
     pub fn vocab(&self) -> &Vocab {
         &self.manifest.vocab
+    }
+
+    /// A second copy of the weights, for another thread (tch tensors are not `Sync`).
+    pub fn duplicate(&self) -> Result<Agent> {
+        let mut vs = nn::VarStore::new(self._vs.device());
+        let follower = Follower::new(&vs.root(), self.manifest.follower.clone());
+        vs.copy(&self._vs)?;
+        Ok(Agent {
+            manifest: self.manifest.clone(),
+            follower,
+            _vs: vs,
+        })
     }
 }
 
@@ -98,20 +110,24 @@ fn result_file(settings: &RunSettings, name: &str) -> PathBuf {
     }
 }
 
-/// Writes a split's results and scores them.
+/// Writes a split's results and scores them (unless the score is known already).
 fn write_and_score(
     settings: &RunSettings,
     world: &World,
     split: &Split,
     results: &[sim::metrics::ResultEntry],
+    scored: Option<Summary>,
 ) -> Result<(Summary, PathBuf)> {
     let file = result_file(settings, &split.name);
     if let Some(parent) = file.parent() {
         std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
     }
     sim::metrics::write_results(&file, results)?;
-    let report = sim::metrics::score_results(world, split, results, false, false)?;
-    Ok((report.summary, file))
+    let summary = match scored {
+        Some(s) => s,
+        None => sim::metrics::score_results(world, split, results, false, false)?.summary,
+    };
+    Ok((summary, file))
 }
 
 /// `evaluator run --endpoint`: every split through the service, written and scored as
@@ -134,7 +150,7 @@ fn run_remote(settings: &RunSettings, endpoint: &str) -> Result<Vec<(String, Sum
             let results =
                 client::navigate_split(&client, &world, &split, settings.max_steps, settings.concurrency)
                     .await?;
-            let (summary, file) = write_and_score(settings, &world, &split, &results)?;
+            let (summary, file) = write_and_score(settings, &world, &split, &results, None)?;
             out.push((name.clone(), summary, file));
         }
         Ok(out)
@@ -174,12 +190,7 @@ pub fn run(settings: &RunSettings) -> Result<Vec<(String, Summary, PathBuf)>> {
                 Some(agent.vocab()),
             )
             .with_context(|| format!("--speaker {}", dir.display()))?;
-            let featurizer = Featurizer::new(
-                &store,
-                &world,
-                loaded.manifest.speaker.orientation as usize,
-                settings.device,
-            )?;
+            let featurizer = loaded.featurizer(&store, &world, settings.device)?;
             Some((loaded, featurizer))
         }
         None => None,
@@ -196,18 +207,23 @@ pub fn run(settings: &RunSettings) -> Result<Vec<(String, Summary, PathBuf)>> {
             max_steps,
             ..Default::default()
         };
-        let results = match (settings.beam, &rescorer) {
+        let (results, scored) = match (settings.beam, &rescorer) {
             (Some(k), rescorer) => {
                 let r = rescorer.as_ref().map(|(loaded, featurizer)| beam::Rescorer {
                     speaker: &loaded.speaker,
                     featurizer,
                     weight: settings.speaker_weight,
                 });
-                beam::evaluate(policy, &world, &split, settings.batch, k, r.as_ref())
+                let results = beam::evaluate(policy, &world, &split, settings.batch, k, r.as_ref());
+                (results, None)
             }
-            (None, _) => actor::eval::evaluate(policy, &world, &split, settings.batch, env_config)?.0,
+            (None, _) => {
+                let (results, report) =
+                    actor::eval::evaluate(policy, &world, &split, settings.batch, env_config)?;
+                (results, Some(report.summary))
+            }
         };
-        let (summary, file) = write_and_score(settings, &world, &split, &results)?;
+        let (summary, file) = write_and_score(settings, &world, &split, &results, scored)?;
         out.push((name.clone(), summary, file));
     }
     Ok(out)
@@ -249,19 +265,6 @@ pub(crate) fn world_of(data_dir: &Path, splits: &[String]) -> Result<World> {
     Ok(World::load_scans(data_dir, &scans)?)
 }
 
-/// The feature store a run reads: the one named, else the dataset folder's own.
-pub(crate) fn store_path(features: Option<&Path>, data_dir: &Path) -> Result<PathBuf> {
-    match features {
-        Some(f) => Ok(f.to_owned()),
-        None => default_store_path(data_dir).with_context(|| {
-            format!(
-                "{}: no feature store in features/ and no --features",
-                data_dir.display()
-            )
-        }),
-    }
-}
-
 /// Writes one instruction per path of every split with the speaker of
 /// `settings.checkpoint`, into R2R-format files, and scores them with BLEU-4 against the
 /// split's human instructions.
@@ -271,12 +274,7 @@ pub fn speak(settings: &SpeakSettings) -> Result<Vec<(String, Spoken)>> {
         model::checkpoint::load_speaker(&settings.checkpoint, store.dim() as i64, settings.device, None)
             .with_context(|| format!("loading speaker checkpoint {}", settings.checkpoint.display()))?;
     let world = world_of(&settings.data_dir, &settings.splits)?;
-    let featurizer = Featurizer::new(
-        &store,
-        &world,
-        loaded.manifest.speaker.orientation as usize,
-        settings.device,
-    )?;
+    let featurizer = loaded.featurizer(&store, &world, settings.device)?;
     if let Some((seed, p)) = settings.envdrop {
         anyhow::ensure!((0.0..1.0).contains(&p), "--envdrop-p {p}: must be in [0, 1)");
         featurizer.set_noise(&model::batch::FeatureNoise::Mask(model::batch::EnvDropMask::new(

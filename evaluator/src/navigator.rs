@@ -78,7 +78,6 @@ pub struct NavigatorService {
     default_max_steps: u16,
     max_steps_cap: u16,
     queue: channel::SyncSender<Job>,
-    queued: Arc<AtomicI64>,
     metrics: Arc<ServiceMetrics>,
 }
 
@@ -168,12 +167,14 @@ impl NavigatorService {
             request_id: r.request_id.clone(),
             events,
         };
-        match self.queue.try_send(job) {
-            Ok(()) => {
-                let depth = self.queued.fetch_add(1, Ordering::SeqCst) + 1;
-                self.metrics.queue_depth.set(depth);
-                Ok(receiver)
-            }
+        // Counted before it can be taken, so the gauge never goes below zero.
+        self.metrics.queue_depth.inc();
+        let sent = self.queue.try_send(job);
+        if sent.is_err() {
+            self.metrics.queue_depth.dec();
+        }
+        match sent {
+            Ok(()) => Ok(receiver),
             Err(channel::TrySendError::Full(_)) => Err(Status::resource_exhausted(
                 "the navigator's queue is full: retry later",
             )),
@@ -385,7 +386,6 @@ fn run_encoder(
     encoded: channel::SyncSender<Handed>,
     settings: &ServeSettings,
     running: &AtomicI64,
-    queued: &AtomicI64,
     metrics: &ServiceMetrics,
 ) {
     let device = settings.device;
@@ -399,8 +399,7 @@ fn run_encoder(
                 Err(_) => break,
             }
         }
-        let depth = queued.fetch_sub(arrivals.len() as i64, Ordering::SeqCst) - arrivals.len() as i64;
-        metrics.queue_depth.set(depth);
+        metrics.queue_depth.dec_by(arrivals.len() as i64);
         // Callers gone while queued (deadline, cancellation) are not encoded.
         arrivals.retain(|j| !j.events.is_closed());
         let (beams, arrivals): (Vec<Job>, Vec<Job>) = arrivals.into_iter().partition(|j| j.beam.is_some());
@@ -638,7 +637,7 @@ fn run_steps(
 /// Loads the checkpoint and serves until SIGTERM or SIGINT, then drains: the server stops
 /// taking connections, in-flight episodes finish, and the model thread ends last.
 pub fn serve(settings: ServeSettings) -> Result<()> {
-    let store = FeatureStore::open(&crate::store_path(
+    let store = FeatureStore::open(&sim::features::store_path(
         settings.features.as_deref(),
         &settings.data_dir,
     )?)?;
@@ -647,7 +646,20 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
         .with_context(|| format!("loading checkpoint {}", settings.checkpoint.display()))?;
     let orientation = agent.manifest.follower.orientation as usize;
     let featurizer = Featurizer::new(&store, &world, orientation, settings.device)?;
-    let featurizer_dim = store.dim();
+    let speaker = match &settings.speaker {
+        Some(dir) => {
+            let loaded = model::checkpoint::load_speaker(
+                dir,
+                store.dim() as i64,
+                settings.device,
+                Some(agent.vocab()),
+            )
+            .with_context(|| format!("--speaker {}", dir.display()))?;
+            let featurizer = loaded.featurizer(&store, &world, settings.device)?;
+            Some((loaded, featurizer, settings.speaker_weight))
+        }
+        None => None,
+    };
     drop(store);
     let default_max_steps = crate::checkpoint_max_steps(&agent.manifest);
     anyhow::ensure!(
@@ -662,40 +674,15 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
         metrics.export(addr)?;
     }
     let (queue, jobs) = channel::sync_channel(settings.queue.max(1));
-    let queued = Arc::new(AtomicI64::new(0));
     let service = NavigatorService {
         world: world.clone(),
         vocab,
         default_max_steps,
         max_steps_cap: settings.max_steps_cap,
         queue,
-        queued: queued.clone(),
         metrics: metrics.clone(),
     };
     tracing::info!(%version, scans = world.scans().len(), "navigator model loaded");
-    let speaker = match &settings.speaker {
-        Some(dir) => {
-            let store = FeatureStore::open(&crate::store_path(
-                settings.features.as_deref(),
-                &settings.data_dir,
-            )?)?;
-            let loaded = model::checkpoint::load_speaker(
-                dir,
-                store.dim() as i64,
-                settings.device,
-                Some(agent.vocab()),
-            )
-            .with_context(|| format!("--speaker {}", dir.display()))?;
-            let f = Featurizer::new(
-                &store,
-                &world,
-                loaded.manifest.speaker.orientation as usize,
-                settings.device,
-            )?;
-            Some((loaded, f, settings.speaker_weight))
-        }
-        None => None,
-    };
     let model = Model {
         agent,
         featurizer,
@@ -703,7 +690,7 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
         speaker,
     };
     // Two copies of the follower: one encodes arrivals while the other steps.
-    let encoder_agent = crate::load_agent(&settings.checkpoint, featurizer_dim, settings.device)?;
+    let encoder_agent = model.agent.duplicate()?;
     let running = AtomicI64::new(0);
     std::thread::scope(|scope| -> Result<()> {
         let (encoded_tx, encoded_rx) = channel::sync_channel(2);
@@ -720,7 +707,6 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
                     encoded_tx,
                     &encoder_settings,
                     running,
-                    &queued,
                     &encoder_metrics,
                 )
             })?;
@@ -736,31 +722,18 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
                     &step_metrics,
                 )
             })?;
-        let runtime = tokio::runtime::Builder::new_multi_thread()
-            .worker_threads(2)
-            .enable_all()
-            .build()?;
-        let served = runtime.block_on(async move {
-            let listening = serving::bind(settings.listen, "navigator").await?;
-            let (reporter, health) = serving::health::<NavigatorServer<NavigatorService>>().await;
-            let navigator = NavigatorServer::new(service)
-                .max_decoding_message_size(serving::MAX_MESSAGE)
-                .max_encoding_message_size(serving::MAX_MESSAGE);
-            tonic::transport::Server::builder()
-                .add_service(health)
-                .add_service(navigator)
-                .serve_with_incoming_shutdown(listening.incoming, async move {
-                    serving::shutdown_signal().await;
-                    reporter
-                        .set_not_serving::<NavigatorServer<NavigatorService>>()
-                        .await;
-                })
-                .await
-                .context("serving vln.v1.Navigator")
-        });
+        let navigator = NavigatorServer::new(service)
+            .max_decoding_message_size(serving::MAX_MESSAGE)
+            .max_encoding_message_size(serving::MAX_MESSAGE);
+        let served = serving::serve(
+            settings.listen,
+            "navigator",
+            "vln.v1.Navigator",
+            tonic::service::Routes::new(navigator),
+            false,
+        );
         // The service (and with it the queue's last sender) is gone: the encoder ends,
         // then the stepping thread finishes what is running and ends.
-        drop(runtime);
         encoder_thread
             .join()
             .map_err(|_| anyhow::anyhow!("the encoding thread panicked"))?;

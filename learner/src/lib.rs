@@ -37,7 +37,7 @@ use model::{Follower, FollowerConfig, Vocab};
 use serde::{Deserialize, Serialize};
 use sim::dataset::Split;
 use sim::env::EnvConfig;
-use sim::features::{FeatureStore, default_store_path};
+use sim::features::FeatureStore;
 use sim::{BatchEnv, World};
 use tch::{Tensor, nn};
 use transport::{OrderEpisode, WorkOrder};
@@ -752,15 +752,7 @@ pub fn resolve_data(
             d
         }
     };
-    let features = match features {
-        Some(f) => f.to_owned(),
-        None => default_store_path(&data_dir).with_context(|| {
-            format!(
-                "{}: no feature store in features/ (make one with `r2r features geometry`) and no --features",
-                data_dir.display()
-            )
-        })?,
-    };
+    let features = sim::features::store_path(features, &data_dir)?;
     let eval_splits: Vec<String> = if eval_splits.is_empty() {
         ["val_seen", "val_unseen"]
             .iter()

@@ -232,6 +232,18 @@ pub struct LoadedSpeaker {
     pub vs: nn::VarStore,
 }
 
+impl LoadedSpeaker {
+    /// The features of `world` as this speaker reads them (its orientation size).
+    pub fn featurizer(
+        &self,
+        store: &sim::features::FeatureStore,
+        world: &sim::World,
+        device: tch::Device,
+    ) -> Result<crate::batch::Featurizer, sim::features::StoreError> {
+        crate::batch::Featurizer::new(store, world, self.manifest.speaker.orientation as usize, device)
+    }
+}
+
 /// Loads the speaker checkpoint `dir` for a store of `feature_dim`-d features; with
 /// `vocab`, the speaker must share that (the follower's) vocabulary.
 pub fn load_speaker(

@@ -196,12 +196,34 @@ pub async fn bind(addr: SocketAddr, what: &str) -> anyhow::Result<Listening> {
     })
 }
 
-/// The health service with `service` marked serving; the reporter flips it on shutdown.
-pub async fn health<S: tonic::server::NamedService>() -> (
-    tonic_health::server::HealthReporter,
-    tonic_health::pb::health_server::HealthServer<impl tonic_health::pb::health_server::Health>,
-) {
-    let (reporter, service) = tonic_health::server::health_reporter();
-    reporter.set_serving::<S>().await;
-    (reporter, service)
+/// Serves `routes` (one model service, its message limits set) on `listen`, with
+/// `grpc.health.v1.Health` reporting `name` as serving, on a runtime of its own, until
+/// SIGTERM/SIGINT (or, with `with_parent`, the parent process gone): then health turns
+/// NOT_SERVING, no connection is taken and in-flight requests finish. `what` names the
+/// service in the log line `<what> listening on ADDR`.
+pub fn serve(
+    listen: SocketAddr,
+    what: &str,
+    name: &'static str,
+    routes: tonic::service::Routes,
+    with_parent: bool,
+) -> anyhow::Result<()> {
+    use tonic_health::ServingStatus;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    runtime.block_on(async move {
+        let listening = bind(listen, what).await?;
+        let (reporter, health) = tonic_health::server::health_reporter();
+        reporter.set_service_status(name, ServingStatus::Serving).await;
+        tonic::transport::Server::builder()
+            .add_routes(routes.add_service(health))
+            .serve_with_incoming_shutdown(listening.incoming, async move {
+                shutdown(with_parent).await;
+                reporter.set_service_status(name, ServingStatus::NotServing).await;
+            })
+            .await
+            .with_context(|| format!("serving {name}"))
+    })
 }

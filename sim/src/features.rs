@@ -78,6 +78,8 @@ impl std::str::FromStr for Dtype {
 pub enum StoreError {
     #[error("{path}: {source}")]
     Io { path: PathBuf, source: std::io::Error },
+    #[error("{dir}: no feature store in features/ (make one with `r2r features geometry`) and no --features")]
+    NoStore { dir: PathBuf },
     #[error("{path}: not a feature store (bad magic bytes)")]
     BadMagic { path: PathBuf },
     #[error("{path}: unsupported store version {version}")]
@@ -709,6 +711,17 @@ pub fn default_store_path(data_dir: &Path) -> Option<PathBuf> {
         .collect();
     found.sort();
     (found.len() == 1).then(|| found.remove(0))
+}
+
+/// The feature store a process reads: the one named (`--features`), else the dataset
+/// folder's own.
+pub fn store_path(features: Option<&Path>, data_dir: &Path) -> Result<PathBuf, StoreError> {
+    match features {
+        Some(f) => Ok(f.to_owned()),
+        None => default_store_path(data_dir).ok_or_else(|| StoreError::NoStore {
+            dir: data_dir.to_owned(),
+        }),
+    }
 }
 
 /// Assembles full panoramas `[batch, 36, D + O]` into one contiguous buffer: each view's

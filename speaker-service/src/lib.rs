@@ -21,7 +21,6 @@
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicI64, Ordering};
 use std::sync::mpsc as channel;
 use std::time::{Duration, Instant};
 
@@ -34,7 +33,7 @@ use proto::v1;
 use proto::v1::speaker_server::{Speaker, SpeakerServer};
 use serving::ServiceMetrics;
 use sim::World;
-use sim::features::{FeatureStore, default_store_path};
+use sim::features::FeatureStore;
 use tch::Device;
 use tokio::sync::oneshot;
 use tonic::{Request, Response, Status};
@@ -107,7 +106,6 @@ pub struct SpeakerService {
     max_batch: usize,
     version: String,
     queue: channel::SyncSender<Job>,
-    queued: Arc<AtomicI64>,
     metrics: Arc<ServiceMetrics>,
 }
 
@@ -233,11 +231,14 @@ impl SpeakerService {
             decoding,
             reply,
         };
-        match self.queue.try_send(job) {
-            Ok(()) => {
-                let depth = self.queued.fetch_add(1, Ordering::SeqCst) + 1;
-                self.metrics.queue_depth.set(depth);
-            }
+        // Counted before it can be taken, so the gauge never goes below zero.
+        self.metrics.queue_depth.inc();
+        let sent = self.queue.try_send(job);
+        if sent.is_err() {
+            self.metrics.queue_depth.dec();
+        }
+        match sent {
+            Ok(()) => {}
             Err(channel::TrySendError::Full(_)) => {
                 return Err(Status::resource_exhausted(
                     "the speaker's queue is full: retry later",
@@ -335,7 +336,6 @@ fn run_model(
     world: &World,
     jobs: channel::Receiver<Job>,
     settings: &ServeSettings,
-    queued: &AtomicI64,
     metrics: &ServiceMetrics,
 ) {
     while let Ok(first) = jobs.recv() {
@@ -351,8 +351,7 @@ fn run_model(
                 Err(_) => break,
             }
         }
-        let depth = queued.fetch_sub(arrived.len() as i64, Ordering::SeqCst) - arrived.len() as i64;
-        metrics.queue_depth.set(depth);
+        metrics.queue_depth.dec_by(arrived.len() as i64);
         // Callers gone while queued are not decoded.
         arrived.retain(|j| !j.reply.is_closed());
         // Groups in order of their first arrival.
@@ -372,26 +371,15 @@ fn run_model(
 
 /// Loads the speaker checkpoint and serves until SIGTERM or SIGINT, then drains.
 pub fn serve(settings: ServeSettings) -> Result<()> {
-    let store_path = match &settings.features {
-        Some(f) => f.clone(),
-        None => default_store_path(&settings.data_dir).with_context(|| {
-            format!(
-                "{}: no feature store in features/ and no --features",
-                settings.data_dir.display()
-            )
-        })?,
-    };
-    let store = FeatureStore::open(&store_path)?;
+    let store = FeatureStore::open(&sim::features::store_path(
+        settings.features.as_deref(),
+        &settings.data_dir,
+    )?)?;
     let world = Arc::new(World::load(&settings.data_dir)?);
     let speaker =
         model::checkpoint::load_speaker(&settings.checkpoint, store.dim() as i64, settings.device, None)
             .with_context(|| format!("loading speaker checkpoint {}", settings.checkpoint.display()))?;
-    let featurizer = Featurizer::new(
-        &store,
-        &world,
-        speaker.manifest.speaker.orientation as usize,
-        settings.device,
-    )?;
+    let featurizer = speaker.featurizer(&store, &world, settings.device)?;
     drop(store);
     let version = serving::model_version(&settings.checkpoint, speaker.manifest.iteration)?;
     let metrics = ServiceMetrics::new("envdrop_speaker");
@@ -399,14 +387,12 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
         metrics.export(addr)?;
     }
     let (queue, jobs) = channel::sync_channel(settings.queue.max(1));
-    let queued = Arc::new(AtomicI64::new(0));
     let service = SpeakerService {
         world: world.clone(),
         vocab: Arc::new(speaker.manifest.vocab.clone()),
         max_batch: settings.max_batch,
         version: version.clone(),
         queue,
-        queued: queued.clone(),
         metrics: metrics.clone(),
     };
     tracing::info!(%version, scans = world.scans().len(), "speaker model loaded");
@@ -418,36 +404,18 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
         let model_thread = std::thread::Builder::new()
             .name("speaker-model".into())
             .spawn_scoped(scope, move || {
-                run_model(
-                    model,
-                    &model_world,
-                    jobs,
-                    &model_settings,
-                    &queued,
-                    &model_metrics,
-                )
+                run_model(model, &model_world, jobs, &model_settings, &model_metrics)
             })?;
-        let runtime = tokio::runtime::Builder::new_multi_thread()
-            .worker_threads(2)
-            .enable_all()
-            .build()?;
-        let served = runtime.block_on(async move {
-            let listening = serving::bind(settings.listen, "speaker").await?;
-            let (reporter, health) = serving::health::<SpeakerServer<SpeakerService>>().await;
-            let speaker = SpeakerServer::new(service)
-                .max_decoding_message_size(serving::MAX_MESSAGE)
-                .max_encoding_message_size(serving::MAX_MESSAGE);
-            tonic::transport::Server::builder()
-                .add_service(health)
-                .add_service(speaker)
-                .serve_with_incoming_shutdown(listening.incoming, async move {
-                    serving::shutdown(settings.exit_with_parent).await;
-                    reporter.set_not_serving::<SpeakerServer<SpeakerService>>().await;
-                })
-                .await
-                .context("serving vln.v1.Speaker")
-        });
-        drop(runtime);
+        let speaker = SpeakerServer::new(service)
+            .max_decoding_message_size(serving::MAX_MESSAGE)
+            .max_encoding_message_size(serving::MAX_MESSAGE);
+        let served = serving::serve(
+            settings.listen,
+            "speaker",
+            "vln.v1.Speaker",
+            tonic::service::Routes::new(speaker),
+            settings.exit_with_parent,
+        );
         model_thread
             .join()
             .map_err(|_| anyhow::anyhow!("the model thread panicked"))?;

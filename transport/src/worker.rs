@@ -308,15 +308,7 @@ pub fn main(options: &ActorOptions) -> Result<()> {
         });
     }
     let world = World::load(&options.data_dir)?;
-    let features = match &options.features {
-        Some(f) => f.clone(),
-        None => sim::features::default_store_path(&options.data_dir).with_context(|| {
-            format!(
-                "{}: no feature store in features/ and no --features",
-                options.data_dir.display()
-            )
-        })?,
-    };
+    let features = sim::features::store_path(options.features.as_deref(), &options.data_dir)?;
     let store = FeatureStore::open(&features)?;
     let name = options
         .name
