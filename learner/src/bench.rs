@@ -81,6 +81,8 @@ pub struct BenchReport {
     /// One snapshot fetched by every actor at once over the transport (N clients in
     /// threads of this process), milliseconds; 0 in-process.
     pub snapshot_ms: f64,
+    /// Of `snapshot_ms`, the learner building the blob from its weights.
+    pub snapshot_build_ms: f64,
     pub snapshot_mb: f64,
     /// Share of the iteration in the speaker writing back-translation instructions.
     pub speaker_share: f64,
@@ -182,6 +184,7 @@ pub fn run(
         episode_steps,
         transport,
         snapshot_ms,
+        snapshot_build_ms,
         snapshot_bytes,
     } = measured;
     per_iter.sort_by(f64::total_cmp);
@@ -195,6 +198,7 @@ pub fn run(
         episode_steps_per_s: episode_steps as f64 / total,
         transport_share: share(transport),
         snapshot_ms,
+        snapshot_build_ms,
         snapshot_mb: snapshot_bytes as f64 / 1e6,
         speaker_share: share(speak),
         s_per_iter: per_iter[per_iter.len() / 2],
@@ -228,6 +232,7 @@ struct Measured {
     /// The learner's own transport work over the timed iterations, seconds.
     transport: f64,
     snapshot_ms: f64,
+    snapshot_build_ms: f64,
     snapshot_bytes: usize,
 }
 
@@ -351,9 +356,9 @@ fn follower_iterations(
         }
     }
     let transport = transport_seconds(&trainer) - transport_at_start;
-    let (snapshot_ms, snapshot_bytes) = match &mut trainer.remote {
+    let (snapshot_ms, snapshot_build_ms, snapshot_bytes) = match &mut trainer.remote {
         Some(r) => snapshot_to_all(r, actors.actors)?,
-        None => (0.0, 0),
+        None => (0.0, 0.0, 0),
     };
     let t = trainer.timings();
     Ok(Measured {
@@ -370,13 +375,15 @@ fn follower_iterations(
         episode_steps,
         transport,
         snapshot_ms,
+        snapshot_build_ms,
         snapshot_bytes,
     })
 }
 
 /// Milliseconds for `n` clients of the run's transport at once to fetch the newest
-/// snapshot (the median of 5; each round a fresh version), and its size.
-fn snapshot_to_all(remote: &mut crate::remote::Remote, n: usize) -> Result<(f64, usize)> {
+/// snapshot (the median of 5; each round a fresh version), of which the learner spent
+/// building the blob (median), and its size.
+fn snapshot_to_all(remote: &mut crate::remote::Remote, n: usize) -> Result<(f64, f64, usize)> {
     let hash = remote.intake.info().clone();
     let hello = transport::Hello {
         name: "bench".into(),
@@ -388,6 +395,7 @@ fn snapshot_to_all(remote: &mut crate::remote::Remote, n: usize) -> Result<(f64,
     let grpc = remote.server.as_ref().map(|s| format!("grpc://{}", s.addr));
     let iox = remote.iox.as_ref().map(|i| i.name.clone());
     let mut times = Vec::new();
+    let mut builds = Vec::new();
     let mut bytes = 0;
     for round in 0..5u64 {
         let version = 1_000_000 + round;
@@ -425,7 +433,9 @@ fn snapshot_to_all(remote: &mut crate::remote::Remote, n: usize) -> Result<(f64,
                 .collect();
             ready.wait();
             let clock = Instant::now();
+            let built = remote.stats.snapshot_seconds;
             remote.publish(version);
+            builds.push((remote.stats.snapshot_seconds - built) * 1e3);
             let done: Vec<(usize, Instant)> = handles
                 .into_iter()
                 .map(|h| h.join().ok().and_then(Result::ok).unwrap_or((0, clock)))
@@ -440,7 +450,8 @@ fn snapshot_to_all(remote: &mut crate::remote::Remote, n: usize) -> Result<(f64,
         bytes = sizes.into_iter().min().unwrap_or(0);
     }
     times.sort_by(f64::total_cmp);
-    Ok((times[times.len() / 2], bytes))
+    builds.sort_by(f64::total_cmp);
+    Ok((times[times.len() / 2], builds[builds.len() / 2], bytes))
 }
 
 fn speaker_iterations(
@@ -507,6 +518,7 @@ fn speaker_iterations(
         episode_steps: 0,
         transport: 0.0,
         snapshot_ms: 0.0,
+        snapshot_build_ms: 0.0,
         snapshot_bytes: 0,
     })
 }

@@ -158,6 +158,8 @@ pub struct Remote {
     pub iox: Option<transport::iox::IoxServer>,
     children: Children,
     pub stats: RemoteStats,
+    /// Blobs published before: the next snapshot is written into one nobody holds any more.
+    spare_blobs: Vec<Arc<Vec<u8>>>,
     /// Policy lag of each record applied since the last export.
     lags: Vec<u64>,
     /// Asynchronous actors: records at most this many versions old are used.
@@ -264,6 +266,7 @@ impl Remote {
             iox,
             children,
             stats: RemoteStats::default(),
+            spare_blobs: Vec::new(),
             lags: Vec::new(),
             exported: Exported::default(),
             max_lag: d.max_lag,
@@ -332,7 +335,15 @@ impl Remote {
     /// Publishes the policy as `version`.
     pub fn publish(&mut self, version: u64) {
         let clock = Instant::now();
-        let snapshot = Snapshot::of_variables(&self.variables, version);
+        let free = self.spare_blobs.iter().position(|b| Arc::strong_count(b) == 1);
+        let buffer = free
+            .and_then(|i| Arc::try_unwrap(self.spare_blobs.remove(i)).ok())
+            .unwrap_or_default();
+        let snapshot = Snapshot::of_variables_in(&self.variables, version, buffer);
+        self.spare_blobs.push(Arc::clone(&snapshot.blob));
+        if self.spare_blobs.len() > 3 {
+            self.spare_blobs.remove(0);
+        }
         self.stats.snapshot_bytes = snapshot.len();
         self.intake.publish(snapshot);
         self.stats.snapshot_seconds += clock.elapsed().as_secs_f64();

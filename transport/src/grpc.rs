@@ -19,7 +19,7 @@ use tonic::{Code, Request, Response, Status};
 
 use crate::intake::Intake;
 use crate::link::{ActorLink, Hello, LinkError, Welcome};
-use crate::snapshot::Snapshot;
+use crate::snapshot::{Snapshot, SnapshotView};
 
 /// Bytes of snapshot per streamed message.
 pub const CHUNK: usize = 1 << 20;
@@ -199,6 +199,7 @@ pub struct GrpcLink {
     runtime: tokio::runtime::Runtime,
     client: RolloutClient<Channel>,
     session: Option<(u32, String)>,
+    latest: Option<Snapshot>,
 }
 
 impl GrpcLink {
@@ -226,6 +227,7 @@ impl GrpcLink {
             runtime,
             client,
             session: None,
+            latest: None,
         })
     }
 
@@ -247,7 +249,7 @@ impl ActorLink for GrpcLink {
         Ok(Welcome::from(r))
     }
 
-    fn snapshot(&mut self, min_version: u64) -> Result<Option<Snapshot>, LinkError> {
+    fn snapshot(&mut self, min_version: u64) -> Result<Option<SnapshotView<'_>>, LinkError> {
         let (actor_id, _) = self.session()?;
         let mut client = self.client.clone();
         let result = self.runtime.block_on(async move {
@@ -276,9 +278,10 @@ impl ActorLink for GrpcLink {
             Ok(blob)
         });
         match result {
-            Ok(blob) => Snapshot::from_blob(blob)
-                .map(Some)
-                .map_err(|e| LinkError::Invalid(e.to_string())),
+            Ok(blob) => {
+                let s = Snapshot::from_blob(blob).map_err(|e| LinkError::Invalid(e.to_string()))?;
+                Ok(Some(self.latest.insert(s).view()))
+            }
             Err(s) if s.code() == Code::Unavailable && s.message().starts_with("no snapshot") => Ok(None),
             Err(s) => Err(link_error(s)),
         }

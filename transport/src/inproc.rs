@@ -8,12 +8,13 @@ use proto::WorkOrder;
 
 use crate::intake::Intake;
 use crate::link::{ActorLink, Hello, LinkError, Welcome};
-use crate::snapshot::Snapshot;
+use crate::snapshot::{Snapshot, SnapshotView};
 
 #[derive(Debug)]
 pub struct InProcLink {
     intake: Arc<Intake>,
     session: Option<(u32, String)>,
+    latest: Option<Snapshot>,
 }
 
 impl InProcLink {
@@ -21,6 +22,7 @@ impl InProcLink {
         InProcLink {
             intake,
             session: None,
+            latest: None,
         }
     }
 
@@ -39,9 +41,10 @@ impl ActorLink for InProcLink {
         Ok(w)
     }
 
-    fn snapshot(&mut self, min_version: u64) -> Result<Option<Snapshot>, LinkError> {
+    fn snapshot(&mut self, min_version: u64) -> Result<Option<SnapshotView<'_>>, LinkError> {
         let (id, run) = self.session()?;
-        self.intake.snapshot(id, run, min_version)
+        self.latest = self.intake.snapshot(id, run, min_version)?;
+        Ok(self.latest.as_ref().map(Snapshot::view))
     }
 
     fn next_order(&mut self, wait: Duration) -> Result<Option<WorkOrder>, LinkError> {

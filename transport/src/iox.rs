@@ -2,7 +2,8 @@
 //! Three publish–subscribe services of byte slices under `envdrop/NAME/`:
 //!
 //! - `snapshot`: the learner publishes each snapshot once (history 1, so an actor that
-//!   joins late still gets the newest); every actor reads the same shared-memory sample.
+//!   joins late still gets the newest); every actor reads the same shared-memory sample
+//!   in place, holding it until a newer one arrives (no copy out of shared memory).
 //! - `requests`: actors → learner. `replies`: learner → actors, each addressed by the
 //!   requesting actor's token.
 //!
@@ -24,12 +25,13 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
 use prost::Message;
 use proto::{WorkOrder, v1};
 
 use crate::intake::Intake;
 use crate::link::{ActorLink, Hello, LinkError, Welcome};
-use crate::snapshot::Snapshot;
+use crate::snapshot::{Snapshot, SnapshotView};
 
 const MAGIC: [u8; 4] = *b"EDRP";
 const HEADER: usize = 4 + 1 + 8 + 4;
@@ -111,6 +113,7 @@ fn node() -> anyhow::Result<Node<ipc::Service>> {
 
 type BytesPublisher = Publisher<ipc::Service, [u8], ()>;
 type BytesSubscriber = Subscriber<ipc::Service, [u8], ()>;
+type BytesSample = Sample<ipc::Service, [u8], ()>;
 
 struct Ports {
     snapshot_pub: Option<BytesPublisher>,
@@ -392,8 +395,9 @@ pub struct IoxLink {
     ports: Ports,
     token: u64,
     session: Option<(u32, String)>,
-    /// The newest snapshot seen on the service.
-    latest: Option<Snapshot>,
+    /// The newest snapshot seen on the service: its version and the shared-memory sample
+    /// itself, read in place (no copy out of shared memory).
+    latest: Option<(u64, BytesSample)>,
 }
 
 impl std::fmt::Debug for IoxLink {
@@ -475,7 +479,7 @@ impl ActorLink for IoxLink {
         Ok(Welcome::from(r))
     }
 
-    fn snapshot(&mut self, min_version: u64) -> Result<Option<Snapshot>, LinkError> {
+    fn snapshot(&mut self, min_version: u64) -> Result<Option<SnapshotView<'_>>, LinkError> {
         let (actor_id, _) = self.session()?;
         let body = v1::SnapshotRequest {
             actor_id,
@@ -489,15 +493,17 @@ impl ActorLink for IoxLink {
         };
         let subscriber = self.ports.snapshot_sub.as_ref().expect("actor ports");
         let deadline = Instant::now() + Duration::from_secs(10);
-        while self.latest.as_ref().is_none_or(|s| s.version < version) {
+        while self.latest.as_ref().is_none_or(|(v, _)| *v < version) {
             match subscriber
                 .receive()
                 .map_err(|e| LinkError::Unavailable(format!("iceoryx2 receive: {e:?}")))?
             {
                 Some(sample) => {
-                    let s = Snapshot::from_blob(sample.payload().to_vec())
-                        .map_err(|e| LinkError::Invalid(e.to_string()))?;
-                    self.latest = Some(s);
+                    let v = SnapshotView::parse(sample.payload())
+                        .map_err(|e| LinkError::Invalid(e.to_string()))?
+                        .version;
+                    // The sample held before goes back to the publisher here.
+                    self.latest = Some((v, sample));
                 }
                 None if Instant::now() >= deadline => {
                     return Err(LinkError::Unavailable(format!(
@@ -507,7 +513,10 @@ impl ActorLink for IoxLink {
                 None => std::thread::sleep(Duration::from_micros(200)),
             }
         }
-        Ok(self.latest.clone())
+        Ok(self.latest.as_ref().map(|(version, sample)| SnapshotView {
+            version: *version,
+            bytes: sample.payload(),
+        }))
     }
 
     fn next_order(&mut self, wait: Duration) -> Result<Option<WorkOrder>, LinkError> {

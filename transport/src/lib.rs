@@ -28,4 +28,4 @@ pub mod worker;
 pub use intake::{Arrival, Intake, IntakeStats, RunInfo};
 pub use link::{ActorLink, Hello, LinkError, Welcome};
 pub use proto::{OrderEpisode, WorkOrder};
-pub use snapshot::{Snapshot, SnapshotError};
+pub use snapshot::{Snapshot, SnapshotError, SnapshotView};

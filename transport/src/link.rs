@@ -5,7 +5,7 @@ use std::time::Duration;
 use actor::Trajectory;
 use proto::WorkOrder;
 
-use crate::snapshot::Snapshot;
+use crate::snapshot::SnapshotView;
 
 /// What an actor says when it joins.
 #[derive(Debug, Clone, PartialEq)]
@@ -92,7 +92,8 @@ impl From<proto::v1::RegisterReply> for Welcome {
 pub trait ActorLink {
     fn register(&mut self, hello: &Hello) -> Result<Welcome, LinkError>;
     /// The newest snapshot at or after `min_version`; `None` if the learner has none yet.
-    fn snapshot(&mut self, min_version: u64) -> Result<Option<Snapshot>, LinkError>;
+    /// The link keeps it (over iceoryx2: the shared-memory sample itself) until the next call.
+    fn snapshot(&mut self, min_version: u64) -> Result<Option<SnapshotView<'_>>, LinkError>;
     /// The next work order, waiting up to `wait`.
     fn next_order(&mut self, wait: Duration) -> Result<Option<WorkOrder>, LinkError>;
     /// Submits the record of order `order_id`; returns whether it was a duplicate.

@@ -5,6 +5,9 @@
 
 use std::sync::Arc;
 
+#[cfg(not(target_endian = "little"))]
+compile_error!("snapshot blobs are little-endian f32, read in place");
+
 use prost::Message;
 use proto::v1;
 use tch::{Device, Kind, Tensor, nn};
@@ -40,6 +43,12 @@ impl Snapshot {
     /// Named tensors at `version`. Each tensor's values are copied once, straight into
     /// the blob.
     pub fn of_variables(vars: &[(String, Tensor)], version: u64) -> Snapshot {
+        Snapshot::of_variables_in(vars, version, Vec::new())
+    }
+
+    /// As [`Snapshot::of_variables`], written into `buffer` (an earlier blob whose memory
+    /// is already mapped: a fresh 50 MB allocation costs more in page faults than the copy).
+    pub fn of_variables_in(vars: &[(String, Tensor)], version: u64, buffer: Vec<u8>) -> Snapshot {
         let mut header = v1::SnapshotHeader {
             version,
             dtype: "f32".into(),
@@ -64,7 +73,12 @@ impl Snapshot {
         }
         let head = header.encode_to_vec();
         let start = 4 + head.len();
-        let mut blob = vec![0u8; start + offset as usize];
+        let mut blob = buffer;
+        // Every byte is written below; only a change of length needs a resize.
+        if blob.len() != start + offset as usize {
+            blob.clear();
+            blob.resize(start + offset as usize, 0);
+        }
         blob[..4].copy_from_slice(&(head.len() as u32).to_le_bytes());
         blob[4..start].copy_from_slice(&head);
         for (flat, info) in flats.iter().zip(&header.tensors) {
@@ -95,10 +109,59 @@ impl Snapshot {
         self.blob.is_empty()
     }
 
+    /// The blob, borrowed.
+    pub fn view(&self) -> SnapshotView<'_> {
+        SnapshotView {
+            version: self.version,
+            bytes: &self.blob,
+        }
+    }
+
     /// Copies the snapshot into the variables of `vs`: every variable must be there with
     /// its shape.
     pub fn load_into(&self, vs: &nn::VarStore) -> Result<(), SnapshotError> {
-        let (header, data) = parse(&self.blob)?;
+        self.view().load_into(vs)
+    }
+}
+
+/// A snapshot's blob where it lies — in a [`Snapshot`] or, over iceoryx2, in the shared
+/// memory sample itself (read without a copy).
+#[derive(Debug, Clone, Copy)]
+pub struct SnapshotView<'a> {
+    pub version: u64,
+    pub bytes: &'a [u8],
+}
+
+impl<'a> SnapshotView<'a> {
+    /// A blob received whole, checked.
+    pub fn parse(bytes: &'a [u8]) -> Result<SnapshotView<'a>, SnapshotError> {
+        let (header, _) = parse(bytes)?;
+        Ok(SnapshotView {
+            version: header.version,
+            bytes,
+        })
+    }
+
+    pub fn len(&self) -> usize {
+        self.bytes.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.bytes.is_empty()
+    }
+
+    /// An owned copy.
+    pub fn to_snapshot(&self) -> Snapshot {
+        Snapshot {
+            version: self.version,
+            blob: Arc::new(self.bytes.to_vec()),
+        }
+    }
+
+    /// Copies the values into the variables of `vs`: every variable must be there with
+    /// its shape. Each tensor is read straight from the blob.
+    pub fn load_into(&self, vs: &nn::VarStore) -> Result<(), SnapshotError> {
+        let (header, data) = parse(self.bytes)?;
         let vars = vs.variables();
         let device = vs.device();
         for info in &header.tensors {
@@ -125,13 +188,8 @@ impl Snapshot {
             let bytes = data
                 .get(start..end)
                 .ok_or_else(|| SnapshotError::Corrupt(format!("{name}: values past the end")))?;
-            let values: Vec<f32> = bytes
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect();
-            let src = Tensor::from_slice(&values)
-                .view(info.shape.as_slice())
-                .to_device(device);
+            // The blob is little-endian f32, as libtorch holds it on every platform we build for.
+            let src = Tensor::from_data_size(bytes, info.shape.as_slice(), Kind::Float).to_device(device);
             tch::no_grad(|| {
                 let mut var = var.shallow_clone();
                 var.copy_(&src);

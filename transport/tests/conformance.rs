@@ -223,7 +223,7 @@ fn a_snapshot_larger_than_a_chunk_arrives_whole() {
         assert!(link.snapshot(6).unwrap().is_none(), "{name}: not that new yet");
         let got = link.snapshot(5).unwrap().expect("a snapshot");
         assert_eq!(got.version, 5, "{name}");
-        assert_eq!(got.blob, snapshot.blob, "{name}");
+        assert_eq!(got.bytes, snapshot.blob.as_slice(), "{name}");
         let other = nn::VarStore::new(Device::Cpu);
         let b = other.root().var("big", &[750_000], nn::Init::Const(0.0));
         let s = other.root().var("small", &[3, 4], nn::Init::Const(0.0));
