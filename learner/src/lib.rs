@@ -21,7 +21,6 @@ use std::io::Write;
 use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::{Receiver, Sender};
 use std::time::Instant;
 
 use actor::{
@@ -39,7 +38,7 @@ use sim::dataset::Split;
 use sim::env::EnvConfig;
 use sim::features::FeatureStore;
 use sim::{BatchEnv, World};
-use tch::{Tensor, nn};
+use tch::{Device, Tensor, nn};
 use transport::{OrderEpisode, WorkOrder};
 
 pub use settings::{Mode, Options, RunRecord, Settings};
@@ -83,14 +82,8 @@ pub struct Trainer<'a> {
     /// One actor per rollout of an iteration: a teacher-forced one for IL, a sampling one
     /// for RL, both for IL+RL (each on its own batch).
     pub actors: Vec<Actor<'a>>,
-    /// The learner's queue: in-process actors deliver their rollouts here, and records
-    /// from other processes are delivered the same way.
-    sender: Sender<Delivery>,
-    queue: Receiver<Delivery>,
     replay_env: BatchEnv<'a>,
     replay_timings: RolloutTimings,
-    /// Records dropped because they did not fit the world or the model.
-    pub rejected: u64,
     /// The second stage's augmentation, in `--mode bt`.
     pub back_translation: Option<BackTranslation<'a>>,
     /// Actor processes that run the rollouts on annotated episodes (none: in-process).
@@ -196,17 +189,13 @@ impl<'a> Trainer<'a> {
             .enumerate()
             .map(|(id, &f)| Actor::new(id as u32, f, world, env_config, episodes, seed))
             .collect();
-        let (sender, queue) = std::sync::mpsc::channel();
         Trainer {
             featurizer,
             follower,
             vocab,
             actors,
-            sender,
-            queue,
             replay_env: BatchEnv::new(world, env_config),
             replay_timings: RolloutTimings::default(),
-            rejected: 0,
             back_translation: None,
             remote: None,
             planned: BTreeMap::new(),
@@ -299,11 +288,6 @@ impl<'a> Trainer<'a> {
             }
         }
         jobs
-    }
-
-    /// A sender into the learner's queue.
-    pub fn sender(&self) -> Sender<Delivery> {
-        self.sender.clone()
     }
 
     pub fn policy(&self) -> Policy<'_> {
@@ -460,7 +444,11 @@ impl<'a> Trainer<'a> {
             self.planned.insert(it, jobs);
             self.planned_through = it;
         }
-        let mut parts: Vec<(Tensor, Option<f64>, Trajectory)> = Vec::new();
+        // Each rollout's loss goes backward as soon as it is there (gradients accumulate;
+        // the weights do not change before the step), so one rollout's graph is alive at
+        // a time, in slot order whatever the transport.
+        optimizer.zero_grad();
+        let mut sum = Accumulated::new(self.featurizer.device());
         if let Some(mut remote) = self.remote.take() {
             let world = self.replay_env.world();
             remote.publish(version);
@@ -491,85 +479,63 @@ impl<'a> Trainer<'a> {
             let jobs = self.planned.remove(&iter).expect("planned");
             let ids = jobs.iter().map(|j| iter * 16 + u64::from(j.slot)).collect();
             let collected = remote.collect(ids, version, |arrival| {
-                self.loss(Delivery::Record(arrival.trajectory), weights)
+                let part = self.loss(Delivery::Record(arrival.trajectory), weights)?;
+                sum.add(part);
+                Ok(())
             });
             self.remote = Some(remote);
-            parts = collected?;
+            collected?;
         } else {
             let jobs = self.planned.remove(&iter).expect("planned");
-            let policy = Policy {
-                follower: &self.follower,
-                featurizer: &self.featurizer,
-                vocab: self.vocab,
-            };
-            let rollouts: Vec<Rollout> = self
-                .actors
-                .iter_mut()
-                .zip(&jobs)
-                .map(|(a, j)| a.act_on(policy, &j.inputs, version, j.seed, None))
-                .collect();
-            for r in rollouts {
-                parts.push(self.loss(Delivery::Live(r), weights)?);
+            for (k, j) in jobs.iter().enumerate() {
+                let policy = Policy {
+                    follower: &self.follower,
+                    featurizer: &self.featurizer,
+                    vocab: self.vocab,
+                };
+                let rollout = self.actors[k].act_on(policy, &j.inputs, version, j.seed, None);
+                sum.add(self.loss(Delivery::Live(rollout), weights)?);
             }
         }
         let bt_here = self.remote.as_ref().is_none_or(|r| !r.speaks);
-        if let Some(bt) = self.back_translation.as_mut().filter(|_| bt_here) {
+        let bt_actors = match &self.back_translation {
+            Some(bt) if bt_here => bt.actors.len(),
+            _ => 0,
+        };
+        for k in 0..bt_actors {
+            let bt = self.back_translation.as_mut().expect("back translation");
             let policy = Policy {
                 follower: &self.follower,
                 featurizer: &self.featurizer,
                 vocab: self.vocab,
             };
-            for a in &mut bt.actors {
-                let actor_seed = derive_seed(seed, u64::from(a.id));
-                let draw = bt_draw(bt.kind, bt.p, actor_seed);
-                let routes: Vec<&sim::dataset::Route> = a
-                    .next_batch(mix.batch)
-                    .into_iter()
-                    .map(|i| &bt.routes[i])
-                    .collect();
-                let clock = Instant::now();
-                let inputs =
-                    actor::speak::back_translate(&bt.speaker, &self.featurizer, bt.world, &routes, &draw)?;
-                bt.speak_seconds += clock.elapsed().as_secs_f64();
-                let rollout = a.act_on(policy, &inputs, version, actor_seed, Some(draw));
-                self.sender
-                    .send(Delivery::Live(rollout))
-                    .expect("the trainer holds the queue");
-            }
-        }
-        let mut loss = Tensor::zeros([], (tch::Kind::Float, self.featurizer.device()));
-        let mut sampled_sr = f64::NAN;
-        let (mut episodes, mut steps, mut episode_steps) = (0, 0, 0);
-        let mut add = |(l, sr, t): (Tensor, Option<f64>, Trajectory)| {
-            episodes += t.episodes.len();
-            steps += t.steps();
-            episode_steps += t.episodes.iter().map(|e| e.actions.len()).sum::<usize>();
-            loss += l;
-            if t.environment.is_none() {
-                sampled_sr = sr.unwrap_or(sampled_sr);
-            }
-        };
-        for part in parts {
-            add(part);
-        }
-        while let Ok(delivery) = self.queue.try_recv() {
-            // A record from elsewhere that does not fit is dropped, not the run.
-            let from_elsewhere = matches!(delivery, Delivery::Record(_));
-            match self.loss(delivery, weights) {
-                Ok(taken) => add(taken),
-                Err(e) if from_elsewhere => {
-                    self.rejected += 1;
-                    tracing::warn!("dropping a trajectory record: {e:#}");
-                }
-                Err(e) => return Err(e),
-            }
+            let a = &mut bt.actors[k];
+            let actor_seed = derive_seed(seed, u64::from(a.id));
+            let draw = bt_draw(bt.kind, bt.p, actor_seed);
+            let routes: Vec<&sim::dataset::Route> = a
+                .next_batch(mix.batch)
+                .into_iter()
+                .map(|i| &bt.routes[i])
+                .collect();
+            let clock = Instant::now();
+            let inputs =
+                actor::speak::back_translate(&bt.speaker, &self.featurizer, bt.world, &routes, &draw)?;
+            bt.speak_seconds += clock.elapsed().as_secs_f64();
+            let rollout = a.act_on(policy, &inputs, version, actor_seed, Some(draw));
+            sum.add(self.loss(Delivery::Live(rollout), weights)?);
         }
         let clock = Instant::now();
-        optimizer.zero_grad();
-        loss.backward();
         model::follower::clip_gradients(optimizer, GRAD_CLIP);
         optimizer.step();
-        *backward_seconds += clock.elapsed().as_secs_f64();
+        *backward_seconds += sum.backward_seconds + clock.elapsed().as_secs_f64();
+        let Accumulated {
+            loss,
+            sampled_sr,
+            episodes,
+            steps,
+            episode_steps,
+            ..
+        } = sum;
         Ok(IterationReport {
             loss: loss.double_value(&[]),
             sampled_sr,
@@ -577,6 +543,44 @@ impl<'a> Trainer<'a> {
             steps,
             episode_steps,
         })
+    }
+}
+
+/// An iteration's losses so far: each part's graph is freed by its backward; what is kept
+/// is the sum's value and the counts.
+struct Accumulated {
+    loss: Tensor,
+    sampled_sr: f64,
+    episodes: usize,
+    steps: usize,
+    episode_steps: usize,
+    backward_seconds: f64,
+}
+
+impl Accumulated {
+    fn new(device: Device) -> Accumulated {
+        Accumulated {
+            loss: Tensor::zeros([], (tch::Kind::Float, device)),
+            sampled_sr: f64::NAN,
+            episodes: 0,
+            steps: 0,
+            episode_steps: 0,
+            backward_seconds: 0.0,
+        }
+    }
+
+    /// Counts a rollout's loss and takes its gradients.
+    fn add(&mut self, (loss, sr, t): (Tensor, Option<f64>, Trajectory)) {
+        self.episodes += t.episodes.len();
+        self.steps += t.steps();
+        self.episode_steps += t.episodes.iter().map(|e| e.actions.len()).sum::<usize>();
+        if t.environment.is_none() {
+            self.sampled_sr = sr.unwrap_or(self.sampled_sr);
+        }
+        let clock = Instant::now();
+        loss.backward();
+        self.backward_seconds += clock.elapsed().as_secs_f64();
+        self.loss += loss.detach();
     }
 }
 
@@ -961,7 +965,10 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
         if !interactive && (iter % 50 == 0 || iter == start_iter) {
             eprintln!("iter {iter}/{}  {message}", settings.iters);
         }
-        if iter % record.eval_every == 0 || iter == settings.iters {
+        let out_of_time = settings
+            .minutes
+            .is_some_and(|m| started.elapsed().as_secs_f64() >= 60.0 * m);
+        if iter % record.eval_every == 0 || iter == settings.iters || out_of_time {
             let evaluation = evaluate(&trainer, &world, &evals, env_config, iter, &bar)?;
             writeln!(metrics_file, "{}", serde_json::to_string(&evaluation)?)?;
             metrics_file.flush()?;
@@ -979,6 +986,10 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
         }
         if stop.load(Ordering::Relaxed) {
             bar.suspend(|| tracing::info!("stopping after iteration {iter} as asked"));
+            break;
+        }
+        if out_of_time {
+            bar.suspend(|| tracing::info!("stopping after iteration {iter}: the --minutes budget is spent"));
             break;
         }
     }

@@ -179,6 +179,10 @@ pub struct Options {
     /// Write last/ every N iterations as well as after each evaluation [default: 200].
     #[arg(long)]
     pub save_every: Option<u64>,
+    /// Wall-clock budget: after the iteration that spends it, evaluate, write the
+    /// checkpoints and stop (as at --iters) [default: none].
+    #[arg(long, value_name = "M")]
+    pub minutes: Option<f64>,
     /// Asynchronous actors: they act on the newest snapshot they hold, up to K iterations
     /// ahead of the learner; older records are dropped; the RL loss uses V-trace. 0 is the
     /// synchronous loss exactly [default: synchronous].
@@ -271,6 +275,7 @@ impl Options {
             actor_threads: self.actor_threads.or(base.actor_threads),
             actor_timeout: self.actor_timeout.or(base.actor_timeout),
             save_every: self.save_every.or(base.save_every),
+            minutes: self.minutes.or(base.minutes),
             metrics_addr: self.metrics_addr.or(base.metrics_addr),
             max_lag: self.max_lag.or(base.max_lag),
             iox_name: self.iox_name.or(base.iox_name),
@@ -306,6 +311,7 @@ impl Options {
             back_translation: None,
             distributed: None,
             save_every: self.save_every.unwrap_or(200),
+            minutes: self.minutes,
             metrics_addr: match &self.metrics_addr {
                 Some(a) => Some(
                     a.parse()
@@ -317,6 +323,9 @@ impl Options {
         };
         if settings.save_every == 0 {
             bail!("--save-every must be at least 1");
+        }
+        if settings.minutes.is_some_and(|m| !(m > 0.0 && m.is_finite())) {
+            bail!("--minutes must be a positive number of minutes");
         }
         let actors = explicit.actors.unwrap_or(0);
         if actors > 0 || explicit.listen.is_some() || explicit.transport.is_some() {
@@ -439,6 +448,8 @@ pub struct Settings {
     pub distributed: Option<Distributed>,
     /// Iterations between last/ checkpoints.
     pub save_every: u64,
+    /// Wall-clock budget of this invocation, minutes.
+    pub minutes: Option<f64>,
     /// Where Prometheus metrics are served.
     pub metrics_addr: Option<std::net::SocketAddr>,
     /// The options as given, before defaults: what `--resume` checks against the run.

@@ -9,7 +9,7 @@
 //! dropout in one pass: the same values as the tensor path, bit for bit, in a third of
 //! the memory traffic.
 
-use sim::features::{Dtype, FeatureStore, StoreError};
+use sim::features::{FeatureStore, StoreError};
 use sim::panorama::{VIEWS, ViewOrientationTable, orientation_feature};
 use sim::{BatchEnv, ViewIndex, World};
 use tch::{Device, Kind, Tensor};
@@ -252,20 +252,30 @@ fn dropout_mask(state: &mut u64, keep: f64, n: usize) -> Vec<f32> {
 
 /// The feature table kept in host memory (CPU device).
 #[derive(Debug)]
-enum HostTable {
-    F16(Vec<half::f16>),
-    F32(Vec<f32>),
+/// The feature store's own array (shared with the store, not copied: the paper's
+/// 2048-d features of R2R's buildings are a gigabyte) read through the store row of each
+/// of the world's viewpoints. Table row `v·36 + view` is view `view` of the world's
+/// viewpoint `v`; every row past the last is the all-zero stop candidate.
+struct HostTable {
+    store: FeatureStore,
+    rows: Vec<u32>,
 }
 
 impl HostTable {
-    /// The table as a `[rows, dim]` tensor on `device`.
+    /// Where table row `row` starts in the store's array; `None` for the zero row.
+    #[inline]
+    fn start(&self, row: usize, dim: usize) -> Option<usize> {
+        let viewpoint = *self.rows.get(row / VIEWS)? as usize;
+        Some((viewpoint * VIEWS + row % VIEWS) * dim)
+    }
+
+    /// The table, zero row included, as a `[rows, dim]` tensor on `device`.
     fn to_tensor(&self, dim: usize, device: Device) -> Tensor {
-        match self {
-            HostTable::F16(v) => Tensor::from_slice(v),
-            HostTable::F32(v) => Tensor::from_slice(v),
-        }
-        .view([-1, dim as i64])
-        .to_device(device)
+        let count = self.rows.len() * VIEWS;
+        let index: Vec<i64> = (0..=count as i64).collect();
+        Tensor::from_slice(&self.gather(&index, dim, None))
+            .view([-1, dim as i64])
+            .to_device(device)
     }
 
     /// Rows `index` as f32, `[index.len(), dim]`; with `dropout`, multiplied by the mask
@@ -273,6 +283,7 @@ impl HostTable {
     fn gather(&self, index: &[i64], dim: usize, dropout: Option<(&mut u64, f64)>) -> Vec<f32> {
         let mut out = vec![0.0f32; index.len() * dim];
         let mask = dropout.map(|(state, keep)| (splitmix(state), keep));
+        let (f16s, f32s) = (self.store.as_f16(), self.store.as_f32());
         for_each_chunk(&mut out, |chunk_index, chunk| {
             // Copy the row segments that fall in this chunk.
             let start = chunk_index * MASK_CHUNK;
@@ -282,12 +293,16 @@ impl HostTable {
                 let (row, col) = (index[flat / dim] as usize, flat % dim);
                 let len = (dim - col).min(chunk.len() - done);
                 let target = &mut chunk[done..done + len];
-                let from = row * dim + col;
-                match self {
-                    HostTable::F16(data) => {
-                        half::slice::HalfFloatSliceExt::convert_to_f32_slice(&data[from..from + len], target)
+                if let Some(at) = self.start(row, dim) {
+                    let from = at + col;
+                    match (f16s, f32s) {
+                        (Some(data), _) => half::slice::HalfFloatSliceExt::convert_to_f32_slice(
+                            &data[from..from + len],
+                            target,
+                        ),
+                        (None, Some(data)) => target.copy_from_slice(&data[from..from + len]),
+                        (None, None) => unreachable!("a store is f16 or f32"),
                     }
-                    HostTable::F32(data) => target.copy_from_slice(&data[from..from + len]),
                 }
                 done += len;
             }
@@ -336,7 +351,8 @@ impl Noise {
 }
 
 impl Featurizer {
-    /// Copies `store`'s rows for `world`'s viewpoints onto `device`.
+    /// The features of `world`'s viewpoints: on the CPU read from `store`'s own memory
+    /// (shared, not copied), on another device copied there once.
     pub fn new(
         store: &FeatureStore,
         world: &World,
@@ -347,25 +363,9 @@ impl Featurizer {
         let rows = store.rows_for(world)?;
         let dim = store.dim();
         let count = rows.len() * VIEWS;
-        let visual = match store.dtype() {
-            Dtype::F16 => {
-                let data = store.as_f16().expect("f16 store");
-                let mut out = Vec::with_capacity((count + 1) * dim);
-                for &r in &rows {
-                    out.extend_from_slice(&data[r as usize * VIEWS * dim..(r as usize + 1) * VIEWS * dim]);
-                }
-                out.extend(std::iter::repeat_n(half::f16::ZERO, dim));
-                HostTable::F16(out)
-            }
-            Dtype::F32 => {
-                let data = store.as_f32().expect("f32 store");
-                let mut out = Vec::with_capacity((count + 1) * dim);
-                for &r in &rows {
-                    out.extend_from_slice(&data[r as usize * VIEWS * dim..(r as usize + 1) * VIEWS * dim]);
-                }
-                out.extend(std::iter::repeat_n(0.0f32, dim));
-                HostTable::F32(out)
-            }
+        let visual = HostTable {
+            store: store.clone(),
+            rows,
         };
         let visual = match device {
             Device::Cpu => Table::Host(visual),
@@ -648,17 +648,37 @@ mod tests {
     #[test]
     fn host_gather_with_dropout_equals_gather_then_mask() {
         let dim = 7; // MASK_CHUNK is not a multiple of it: chunks split rows
-        let rows = 50;
+        let rows = 2 * VIEWS;
         let data: Vec<f32> = (0..rows * dim).map(|i| i as f32 * 0.25 - 3.0).collect();
         let f16: Vec<half::f16> = data.iter().map(|&x| half::f16::from_f32(x)).collect();
+        let keys = vec![("s".to_owned(), "a".to_owned()), ("s".to_owned(), "b".to_owned())];
+        // Table rows of viewpoint 0 are the store's second viewpoint, and the other way round;
+        // row `rows` is the zero row.
         let index: Vec<i64> = (0..(3 * MASK_CHUNK / dim + 5) as i64)
-            .map(|i| (i * 31) % rows as i64)
+            .map(|i| (i * 31) % (rows as i64 + 1))
             .collect();
+        let values = &data;
         let expected_rows: Vec<f32> = index
             .iter()
-            .flat_map(|&r| data[r as usize * dim..(r as usize + 1) * dim].iter().copied())
+            .flat_map(|&r| {
+                let r = r as usize;
+                let from = match r {
+                    _ if r == rows => None,
+                    _ if r < VIEWS => Some(r + VIEWS),
+                    _ => Some(r - VIEWS),
+                };
+                (0..dim).map(move |c| from.map_or(0.0, |f| values[f * dim + c]))
+            })
             .collect();
-        for table in [HostTable::F32(data.clone()), HostTable::F16(f16)] {
+        let stores = [
+            FeatureStore::from_f32(keys.clone(), dim, data.clone()).unwrap(),
+            FeatureStore::from_f16(keys, dim, f16).unwrap(),
+        ];
+        for store in stores {
+            let table = HostTable {
+                store,
+                rows: vec![1, 0],
+            };
             assert_eq!(table.gather(&index, dim, None), expected_rows);
             let (mut a, mut b) = (99u64, 99u64);
             let fused = table.gather(&index, dim, Some((&mut a, 0.7)));

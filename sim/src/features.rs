@@ -162,14 +162,15 @@ enum Backing {
     F16(Vec<f16>),
 }
 
-/// A `[viewpoints, 36, D]` feature array with its key table.
+/// A `[viewpoints, 36, D]` feature array with its key table. Clones share the array.
+#[derive(Clone)]
 pub struct FeatureStore {
     origin: PathBuf,
     dim: usize,
     dtype: Dtype,
     keys: Vec<(String, String)>,
     rows: HashMap<(String, String), u32>,
-    backing: Backing,
+    backing: std::sync::Arc<Backing>,
     data_offset: usize,
 }
 
@@ -241,7 +242,7 @@ impl FeatureStore {
             dtype: Dtype::F32,
             keys,
             rows,
-            backing: Backing::F32(data),
+            backing: std::sync::Arc::new(Backing::F32(data)),
             data_offset: 0,
         })
     }
@@ -265,7 +266,7 @@ impl FeatureStore {
             dtype: Dtype::F16,
             keys,
             rows,
-            backing: Backing::F16(data),
+            backing: std::sync::Arc::new(Backing::F16(data)),
             data_offset: 0,
         })
     }
@@ -373,7 +374,7 @@ impl FeatureStore {
             dtype,
             keys,
             rows,
-            backing: Backing::Mapped(map),
+            backing: std::sync::Arc::new(Backing::Mapped(map)),
             data_offset: data_offset as usize,
         })
     }
@@ -420,7 +421,7 @@ impl FeatureStore {
     }
 
     fn bytes(&self) -> &[u8] {
-        match &self.backing {
+        match &*self.backing {
             Backing::Mapped(m) => &m[self.data_offset..],
             Backing::F32(v) => bytemuck::cast_slice(v),
             Backing::F16(v) => bytemuck::cast_slice(v),
