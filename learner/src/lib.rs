@@ -787,6 +787,123 @@ pub fn stop_flag() -> Result<Arc<AtomicBool>> {
     Ok(flag)
 }
 
+/// The progress bar (or, without a terminal, a line every 50 iterations) and the rates
+/// the metrics exporter serves.
+struct Progress {
+    bar: indicatif::ProgressBar,
+    interactive: bool,
+    started: Instant,
+    iters: u64,
+    episodes: usize,
+    episode_steps: usize,
+}
+
+impl Progress {
+    fn new(iters: u64, done: u64) -> Progress {
+        Progress {
+            bar: progress_bar(iters, done),
+            interactive: std::io::IsTerminal::is_terminal(&std::io::stderr()),
+            started: Instant::now(),
+            iters,
+            episodes: 0,
+            episode_steps: 0,
+        }
+    }
+
+    /// Iteration `iter` is done (`first`: the first of this invocation); `eval_sr`: the
+    /// selection split's success rate at the last evaluation.
+    fn iteration(
+        &mut self,
+        iter: u64,
+        first: bool,
+        report: &IterationReport,
+        eval_sr: Option<f64>,
+        exported: &metrics::LearnerMetrics,
+    ) {
+        self.episodes += report.episodes;
+        self.episode_steps += report.episode_steps;
+        let seconds = self.started.elapsed().as_secs_f64();
+        exported.iterations.inc();
+        exported
+            .episode_steps_per_second
+            .set(self.episode_steps as f64 / seconds);
+        let rate = self.episodes as f64 / seconds;
+        let eval_sr = eval_sr.map_or(String::from("-"), |sr| format!("{:.1}%", 100.0 * sr));
+        // IL-only runs have no sampled rollout to report.
+        let sampled = if report.sampled_sr.is_nan() {
+            String::new()
+        } else {
+            format!("  sampled SR {:.1}%", 100.0 * report.sampled_sr)
+        };
+        let message = format!(
+            "loss {:.3}{sampled}  eval SR {eval_sr}  {rate:.0} ep/s",
+            report.loss
+        );
+        self.bar.set_position(iter);
+        self.bar.set_message(message.clone());
+        if !self.interactive && (iter % 50 == 0 || first) {
+            eprintln!("iter {iter}/{}  {message}", self.iters);
+        }
+    }
+}
+
+/// What a run reads before it trains: the world, its features, the splits, the
+/// vocabulary and the follower's configuration (a checkpoint's, when there is one).
+struct Inputs {
+    world: World,
+    store: FeatureStore,
+    train_split: Split,
+    evals: Vec<Split>,
+    hash: String,
+    vocab: Vocab,
+    config: FollowerConfig,
+}
+
+fn load_inputs(record: &RunRecord, resumed: Option<&Manifest>, init: Option<&Manifest>) -> Result<Inputs> {
+    let world = World::load(&record.data_dir)?;
+    let store = FeatureStore::open(&record.features)?;
+    let train_file = sim::world::split_path(&record.data_dir, &record.train_split);
+    let train_split = Split::load(&record.data_dir, &record.train_split, &world)?;
+    if train_split.episodes.is_empty() {
+        bail!("{}: no episodes to train on", train_file.display());
+    }
+    let evals: Vec<Split> = record
+        .eval_splits
+        .iter()
+        .map(|s| Split::load(&record.data_dir, s, &world))
+        .collect::<Result<_, _>>()?;
+    let hash = dataset_hash(&train_file, &store)?;
+    let vocab = match (resumed, init) {
+        (None, Some(m)) => m.vocab.clone(),
+        (Some(m), _) => {
+            if m.dataset_hash != hash {
+                bail!(
+                    "--resume: the training split or feature store changed since the checkpoint (dataset hash {} ≠ {hash})",
+                    m.dataset_hash
+                );
+            }
+            m.vocab.clone()
+        }
+        (None, None) => Vocab::build(
+            train_split.episodes.iter().map(|e| e.instruction.as_str()),
+            record.min_count,
+        ),
+    };
+    let config = match resumed.or(init) {
+        Some(m) => m.follower.clone(),
+        None => FollowerConfig::paper(vocab.len() as i64, store.dim() as i64),
+    };
+    Ok(Inputs {
+        world,
+        store,
+        train_split,
+        evals,
+        hash,
+        vocab,
+        config,
+    })
+}
+
 /// Trains as `settings` say until done or `stop` is raised; returns the last evaluation.
 pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord>> {
     tch::set_num_threads(settings.threads);
@@ -809,39 +926,15 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
         _ => None,
     };
 
-    let world = World::load(&record.data_dir)?;
-    let store = FeatureStore::open(&record.features)?;
-    let train_file = sim::world::split_path(&record.data_dir, &record.train_split);
-    let train_split = Split::load(&record.data_dir, &record.train_split, &world)?;
-    if train_split.episodes.is_empty() {
-        bail!("{}: no episodes to train on", train_file.display());
-    }
-    let evals: Vec<Split> = record
-        .eval_splits
-        .iter()
-        .map(|s| Split::load(&record.data_dir, s, &world))
-        .collect::<Result<_, _>>()?;
-    let hash = dataset_hash(&train_file, &store)?;
-    let vocab = match (&resumed, &init) {
-        (None, Some(m)) => m.vocab.clone(),
-        (Some(m), _) => {
-            if m.dataset_hash != hash {
-                bail!(
-                    "--resume: the training split or feature store changed since the checkpoint (dataset hash {} ≠ {hash})",
-                    m.dataset_hash
-                );
-            }
-            m.vocab.clone()
-        }
-        (None, None) => Vocab::build(
-            train_split.episodes.iter().map(|e| e.instruction.as_str()),
-            record.min_count,
-        ),
-    };
-    let config = match resumed.as_ref().or(init.as_ref()) {
-        Some(m) => m.follower.clone(),
-        None => FollowerConfig::paper(vocab.len() as i64, store.dim() as i64),
-    };
+    let Inputs {
+        world,
+        store,
+        train_split,
+        evals,
+        hash,
+        vocab,
+        config,
+    } = load_inputs(&record, resumed.as_ref(), init.as_ref())?;
     let mut vs = nn::VarStore::new(settings.device);
     tch::manual_seed(record.seed as i64);
     let follower = Follower::new(&vs.root(), config.clone());
@@ -908,8 +1001,7 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
         "training on {}",
         record.data_dir.display()
     );
-    let bar = progress_bar(settings.iters, start_iter - 1);
-    let interactive = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let mut progress = Progress::new(settings.iters, start_iter - 1);
     let mix = Mix {
         mode: record.mode,
         batch: record.batch,
@@ -920,9 +1012,6 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
     if let Some(addr) = settings.metrics_addr {
         exported.serve(addr)?;
     }
-    let mut steps_done = 0usize;
-    let started = Instant::now();
-    let mut episodes_done = 0usize;
     let mut backward = 0.0;
     let mut last_eval = metrics.last().cloned();
     let mut completed = start_iter - 1;
@@ -936,40 +1025,19 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
             &mut backward,
         )?;
         completed = iter;
-        episodes_done += report.episodes;
-        steps_done += report.episode_steps;
-        exported.iterations.inc();
-        exported
-            .episode_steps_per_second
-            .set(steps_done as f64 / started.elapsed().as_secs_f64());
-        if let Some(r) = &mut trainer.remote {
-            r.export(&exported);
-        }
-        let rate = episodes_done as f64 / started.elapsed().as_secs_f64();
         let last_sr = last_eval
             .as_ref()
             .and_then(|r| select.as_ref().and_then(|s| r.splits.get(s)))
-            .map_or(String::from("-"), |m| format!("{:.1}%", 100.0 * m.sr));
-        // IL-only runs have no sampled rollout to report.
-        let sampled = if report.sampled_sr.is_nan() {
-            String::new()
-        } else {
-            format!("  sampled SR {:.1}%", 100.0 * report.sampled_sr)
-        };
-        let message = format!(
-            "loss {:.3}{sampled}  eval SR {last_sr}  {rate:.0} ep/s",
-            report.loss
-        );
-        bar.set_position(iter);
-        bar.set_message(message.clone());
-        if !interactive && (iter % 50 == 0 || iter == start_iter) {
-            eprintln!("iter {iter}/{}  {message}", settings.iters);
+            .map(|m| m.sr);
+        progress.iteration(iter, iter == start_iter, &report, last_sr, &exported);
+        if let Some(r) = &mut trainer.remote {
+            r.export(&exported);
         }
         let out_of_time = settings
             .minutes
-            .is_some_and(|m| started.elapsed().as_secs_f64() >= 60.0 * m);
+            .is_some_and(|m| progress.started.elapsed().as_secs_f64() >= 60.0 * m);
         if iter % record.eval_every == 0 || iter == settings.iters || out_of_time {
-            let evaluation = evaluate(&trainer, &world, &evals, env_config, iter, &bar)?;
+            let evaluation = evaluate(&trainer, &world, &evals, env_config, iter, &progress.bar)?;
             writeln!(metrics_file, "{}", serde_json::to_string(&evaluation)?)?;
             metrics_file.flush()?;
             metrics.push(evaluation.clone());
@@ -985,15 +1053,19 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
             checkpoint::save(&out.join("last"), &vs, &optimizer.state(), &manifest_for(iter))?;
         }
         if stop.load(Ordering::Relaxed) {
-            bar.suspend(|| tracing::info!("stopping after iteration {iter} as asked"));
+            progress
+                .bar
+                .suspend(|| tracing::info!("stopping after iteration {iter} as asked"));
             break;
         }
         if out_of_time {
-            bar.suspend(|| tracing::info!("stopping after iteration {iter}: the --minutes budget is spent"));
+            progress
+                .bar
+                .suspend(|| tracing::info!("stopping after iteration {iter}: the --minutes budget is spent"));
             break;
         }
     }
-    bar.finish_and_clear();
+    progress.bar.finish_and_clear();
     if let Some(r) = &trainer.remote {
         r.log_summary();
     }
