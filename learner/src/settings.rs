@@ -554,6 +554,23 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_time_budget_must_be_a_positive_number_of_minutes() {
+        let with = |m: f64| {
+            Options {
+                minutes: Some(m),
+                ..Default::default()
+            }
+            .resolve()
+        };
+        assert_eq!(with(1.5).unwrap().minutes, Some(1.5));
+        for bad in [0.0, -2.0, f64::NAN, f64::INFINITY] {
+            let e = with(bad).expect_err("refused").to_string();
+            assert!(e.contains("--minutes"), "{bad}: {e}");
+        }
+        assert_eq!(Options::default().resolve().unwrap().minutes, None);
+    }
+
+    #[test]
     fn resume_refuses_a_contradicting_flag_by_name() {
         let record = RunRecord {
             data_dir: PathBuf::from("world"),
