@@ -433,9 +433,12 @@ fn instructions_equal_the_in_process_speakers_and_bad_input_is_refused_precisely
             }
         }
         assert!(answered > 100, "only {answered} of 2000 answered");
-        // Still serving, and still the same.
-        let again = c.speak(calls[0].clone()).await.unwrap().into_inner();
-        assert_eq!(again, replies[0]);
+        // Still serving, and still the same: an isolated request bit for bit (a joined one,
+        // like calls[0], may have shared its first decode with other callers' routes, which
+        // moves its log-probabilities in the last bits).
+        assert!(calls[6].isolated);
+        let again = c.speak(calls[6].clone()).await.unwrap().into_inner();
+        assert_eq!(again, replies[6]);
         // Health.
         let channel = tonic::transport::Endpoint::from_shared(url.clone())
             .unwrap()
