@@ -230,12 +230,59 @@ fn one_il_update_lowers_the_loss_on_a_fixed_batch() {
     let mut optimizer = RmsProp::new(vs.variables(), 1e-4);
     let (before, _) = il_rollout(&t, &follower, &featurizer, false, 0);
     optimizer.zero_grad();
-    before.backward();
+    follower.backward(&before);
     model::follower::clip_gradients(&mut optimizer, 40.0);
     optimizer.step();
     let (after, _) = il_rollout(&t, &follower, &featurizer, false, 0);
     let (b, a) = (before.double_value(&[]), after.double_value(&[]));
     assert!(a < b, "loss {b} → {a}");
+}
+
+/// The decoder step's weight gradients taken after the backward pass (the tape) equal
+/// autograd's own, for every parameter, over two rollouts accumulated (two backward
+/// passes, as an IL+RL iteration) with dropout on.
+#[test]
+fn deferred_step_gradients_equal_autograds() {
+    let t = tiny();
+    let vs = nn::VarStore::new(Device::Cpu);
+    let follower = Follower::new(&vs.root(), small_config(&t.vocab, 0.3));
+    let featurizer = Featurizer::new(&t.store, &t.world, 16, Device::Cpu).unwrap();
+    let mut optimizer = RmsProp::new(vs.variables(), 1e-4);
+    let mut gradients = |defer: bool| {
+        follower.defer_step_gradients(defer);
+        optimizer.zero_grad();
+        for seed in [3, 4] {
+            let (loss, _) = il_rollout(&t, &follower, &featurizer, true, seed);
+            follower.backward(&loss);
+        }
+        let mut named: Vec<(String, Tensor)> = vs
+            .variables()
+            .into_iter()
+            .map(|(name, v)| {
+                let g = v.grad();
+                (name, if g.defined() { g.copy() } else { g })
+            })
+            .collect();
+        named.sort_by(|a, b| a.0.cmp(&b.0));
+        named
+    };
+    let by_autograd = gradients(false);
+    let by_tape = gradients(true);
+    let mut checked = Vec::new();
+    for ((name, a), (_, b)) in by_autograd.iter().zip(&by_tape) {
+        assert_eq!(a.defined(), b.defined(), "{name}");
+        if !a.defined() {
+            continue; // the critic: an IL loss does not reach it
+        }
+        let scale = a.abs().max().double_value(&[]);
+        assert!(scale > 0.0, "{name}: zero gradient");
+        let diff = (a - b).abs().max().double_value(&[]);
+        assert!(diff <= 1e-5 * scale, "{name}: max |Δ| {diff} against max |g| {scale}");
+        checked.push(name.as_str());
+    }
+    for taped in ["decoder.weight_ih_l0", "decoder.weight_hh_l0", "view_attention.weight", "word_attention.weight", "attention_out.weight", "candidate_attention.weight"] {
+        assert!(checked.contains(&taped), "{taped} not among {checked:?}");
+    }
 }
 
 #[test]
@@ -248,7 +295,7 @@ fn il_on_a_tiny_world_reaches_full_success_on_its_training_episodes() {
     for i in 0..150 {
         let (loss, _) = il_rollout(&t, &follower, &featurizer, true, i);
         optimizer.zero_grad();
-        loss.backward();
+        follower.backward(&loss);
         model::follower::clip_gradients(&mut optimizer, 40.0);
         optimizer.step();
     }

@@ -480,7 +480,7 @@ impl<'a> Trainer<'a> {
             let ids = jobs.iter().map(|j| iter * 16 + u64::from(j.slot)).collect();
             let collected = remote.collect(ids, version, |arrival| {
                 let part = self.loss(Delivery::Record(arrival.trajectory), weights)?;
-                sum.add(part);
+                sum.add(&self.follower, part);
                 Ok(())
             });
             self.remote = Some(remote);
@@ -494,7 +494,8 @@ impl<'a> Trainer<'a> {
                     vocab: self.vocab,
                 };
                 let rollout = self.actors[k].act_on(policy, &j.inputs, version, j.seed, None);
-                sum.add(self.loss(Delivery::Live(rollout), weights)?);
+                let part = self.loss(Delivery::Live(rollout), weights)?;
+                sum.add(&self.follower, part);
             }
         }
         let bt_here = self.remote.as_ref().is_none_or(|r| !r.speaks);
@@ -522,7 +523,8 @@ impl<'a> Trainer<'a> {
                 actor::speak::back_translate(&bt.speaker, &self.featurizer, bt.world, &routes, &draw)?;
             bt.speak_seconds += clock.elapsed().as_secs_f64();
             let rollout = a.act_on(policy, &inputs, version, actor_seed, Some(draw));
-            sum.add(self.loss(Delivery::Live(rollout), weights)?);
+            let part = self.loss(Delivery::Live(rollout), weights)?;
+            sum.add(&self.follower, part);
         }
         let clock = Instant::now();
         model::follower::clip_gradients(optimizer, GRAD_CLIP);
@@ -570,7 +572,7 @@ impl Accumulated {
     }
 
     /// Counts a rollout's loss and takes its gradients.
-    fn add(&mut self, (loss, sr, t): (Tensor, Option<f64>, Trajectory)) {
+    fn add(&mut self, follower: &Follower, (loss, sr, t): (Tensor, Option<f64>, Trajectory)) {
         self.episodes += t.episodes.len();
         self.steps += t.steps();
         self.episode_steps += t.episodes.iter().map(|e| e.actions.len()).sum::<usize>();
@@ -578,7 +580,7 @@ impl Accumulated {
             self.sampled_sr = sr.unwrap_or(self.sampled_sr);
         }
         let clock = Instant::now();
-        loss.backward();
+        follower.backward(&loss);
         self.backward_seconds += clock.elapsed().as_secs_f64();
         self.loss += loss.detach();
     }

@@ -20,7 +20,15 @@ use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
 use crate::batch::Noise;
-use crate::layers::{BiLstm, LstmCell, drop, linear, padding_mask, scores};
+use crate::layers::{BiLstm, LstmCell, Tape, drop, linear, padding_mask, scores};
+
+/// The decoder step's products whose weight gradients go on the [`Tape`].
+const DECODER_IH: usize = 0;
+const DECODER_HH: usize = 1;
+const VIEW_ATTENTION: usize = 2;
+const WORD_ATTENTION: usize = 3;
+const ATTENTION_OUT: usize = 4;
+const CANDIDATE_ATTENTION: usize = 5;
 
 /// Every size of the follower; travels with its checkpoint.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -190,6 +198,7 @@ pub struct Follower {
     candidate_attention: nn::Linear,
     critic_hidden: nn::Linear,
     critic_out: nn::Linear,
+    tape: Tape,
 }
 
 impl Follower {
@@ -197,7 +206,7 @@ impl Follower {
         let c = &config;
         let context = 2 * c.encoder_hidden;
         let width = c.feature_width();
-        Follower {
+        let mut f = Follower {
             embedding: nn::embedding(
                 p / "embedding",
                 c.vocab_size,
@@ -219,8 +228,38 @@ impl Follower {
             candidate_attention: linear(p / "candidate_attention", c.hidden, width, false),
             critic_hidden: linear(p / "critic_hidden", c.hidden, c.hidden, true),
             critic_out: linear(p / "critic_out", c.hidden, 1, true),
+            tape: Tape::new(Vec::new()),
             config,
-        }
+        };
+        // In the order of the slot constants.
+        f.tape = Tape::new(
+            [
+                &f.decoder.w_ih,
+                &f.decoder.w_hh,
+                &f.view_attention.ws,
+                &f.word_attention.ws,
+                &f.attention_out.ws,
+                &f.candidate_attention.ws,
+            ]
+            .map(Tensor::shallow_clone)
+            .into(),
+        );
+        f
+    }
+
+    /// Backward from `loss` (a sum over rollouts stepped by this follower), then the
+    /// decoder step's weight gradients from the [`Tape`]: every training backward of a
+    /// follower's loss goes through here, or those gradients are missing.
+    pub fn backward(&self, loss: &Tensor) {
+        loss.backward();
+        self.tape.flush();
+    }
+
+    /// Whether the decoder step's weight gradients are taken after the backward pass (the
+    /// default) or by autograd at every step (the same gradients up to rounding, slower:
+    /// for comparisons).
+    pub fn defer_step_gradients(&self, on: bool) {
+        self.tape.set_enabled(on);
     }
 
     pub fn config(&self) -> &FollowerConfig {
@@ -294,7 +333,9 @@ impl Follower {
         );
         let visual = self.drop_visual(&input.panorama.0, &input.visual_dropout, noise);
         let orientation = &input.panorama.1;
-        let query = self.view_attention.forward(&drop(&state.h_tilde, d, noise));
+        let tape = &self.tape;
+        let taped = |slot: usize, x: &Tensor| tape.probe(tape.linear(slot, x, None), &[(slot, x)]);
+        let query = taped(VIEW_ATTENTION, &drop(&state.h_tilde, d, noise));
         let alpha = self
             .split_scores(&visual, orientation, &query)
             .softmax(1, Kind::Float)
@@ -302,18 +343,21 @@ impl Follower {
         let attended_visual = alpha.bmm(&visual).squeeze_dim(1);
         let attended_orientation = alpha.bmm(orientation).squeeze_dim(1);
         let lstm_input = Tensor::cat(&[&attended_visual, &attended_orientation, &action], 1);
-        let (h, cell) = self.decoder.step(&lstm_input, &state.h_tilde, &state.cell);
+        let (h, cell) = self.decoder.step_taped(
+            tape,
+            (DECODER_IH, DECODER_HH),
+            &lstm_input,
+            &state.h_tilde,
+            &state.cell,
+        );
         let h_drop = drop(&h, d, noise);
-        let word_scores = scores(&context.words, &self.word_attention.forward(&h_drop))
+        let word_scores = scores(&context.words, &taped(WORD_ATTENTION, &h_drop))
             .masked_fill(&context.padding, f64::NEG_INFINITY);
         let beta = word_scores.softmax(1, Kind::Float);
         let attended_words = beta.unsqueeze(1).bmm(&context.words).squeeze_dim(1);
-        let h_tilde = self
-            .attention_out
-            .forward(&Tensor::cat(&[&attended_words, &h_drop], 1))
-            .tanh();
+        let h_tilde = taped(ATTENTION_OUT, &Tensor::cat(&[&attended_words, &h_drop], 1)).tanh();
         let candidate_visual = self.drop_visual(&input.candidates.0, &input.visual_dropout, noise);
-        let query = self.candidate_attention.forward(&drop(&h_tilde, d, noise));
+        let query = taped(CANDIDATE_ATTENTION, &drop(&h_tilde, d, noise));
         let logits = self
             .split_scores(&candidate_visual, &input.candidates.1, &query)
             .masked_fill(&input.candidate_mask.logical_not(), f64::NEG_INFINITY);

@@ -1,7 +1,10 @@
 //! Layers shared by the follower and the speaker, initialised as PyTorch initialises them
 //! (the paper's code relies on it): linear layers, an LSTM cell stepped with ATen's
-//! `lstm_cell`, a bidirectional LSTM over packed sequences, seeded dropout and attention
-//! scores.
+//! `lstm_cell`, a bidirectional LSTM over packed sequences, seeded dropout, attention
+//! scores, and the tape that takes the weight gradients of per-step products in one
+//! product per weight after the backward pass.
+
+use std::cell::{Cell, RefCell};
 
 use tch::nn;
 use tch::{Device, Kind, Tensor};
@@ -67,6 +70,25 @@ impl LstmCell {
             Some(&self.b_ih),
             Some(&self.b_hh),
         )
+    }
+
+    /// [`LstmCell::step`] with both weight products on `tape` (`slots`: input weights,
+    /// hidden weights): the same gates, the weight gradients taken by [`Tape::flush`].
+    pub(crate) fn step_taped(
+        &self,
+        tape: &Tape,
+        (ih, hh): (usize, usize),
+        x: &Tensor,
+        h: &Tensor,
+        c: &Tensor,
+    ) -> (Tensor, Tensor) {
+        // ATen's CPU `lstm_cell`: linear_hh(h) + linear_ih(x), then the gates.
+        let gates = tape.linear(hh, h, Some(&self.b_hh)) + tape.linear(ih, x, Some(&self.b_ih));
+        let gates = tape.probe(gates, &[(hh, h), (ih, x)]);
+        let g = gates.chunk(4, 1);
+        let cell = g[1].sigmoid() * c + g[0].sigmoid() * g[2].tanh();
+        let h = g[3].sigmoid() * cell.tanh();
+        (h, cell)
     }
 
     fn params(&self) -> [&Tensor; 4] {
@@ -159,4 +181,93 @@ pub(crate) fn drop(x: &Tensor, p: f64, noise: Option<&Noise>) -> Tensor {
 /// Dot-product attention scores `keys · (W query)`: `[B, N]`.
 pub(crate) fn scores(keys: &Tensor, projected_query: &Tensor) -> Tensor {
     keys.bmm(&projected_query.unsqueeze(2)).squeeze_dim(2)
+}
+
+/// Weight gradients of products taken at every decoder step, computed after the backward
+/// pass as one product per weight over all the steps of a rollout.
+///
+/// Left to autograd, a weight W used in T steps gets T gradients `gᵀ x` of rank B (the
+/// batch), each a full W-sized tensor written and summed into the next: for the decoder's
+/// 2048 × 2240 input weights that is memory traffic of about 55 MB per step, and a GEMM with
+/// an inner size of only B. On the tape, the step's product uses W detached (autograd
+/// still takes the input's gradient through it) and adds a zero *probe* that requires
+/// gradient; after `backward`, the probe's gradient is ∂loss/∂y of that step, and
+/// [`Tape::flush`] adds `Σ_t g_tᵀ x_t` to W's gradient as one product over the stacked
+/// steps. The forward values are the same as without the tape (y + 0 = y).
+#[derive(Debug)]
+pub(crate) struct Tape {
+    weights: Vec<Tensor>,
+    taped: RefCell<Vec<(usize, Tensor, Tensor)>>,
+    enabled: Cell<bool>,
+}
+
+impl Tape {
+    /// A tape for `weights` (shallow clones of the parameters), each named by its index.
+    pub(crate) fn new(weights: Vec<Tensor>) -> Tape {
+        Tape {
+            weights,
+            taped: RefCell::new(Vec::new()),
+            enabled: Cell::new(true),
+        }
+    }
+
+    /// Whether products go through the tape (on by default); off, autograd takes every
+    /// gradient itself. For comparisons.
+    pub(crate) fn set_enabled(&self, on: bool) {
+        self.enabled.set(on);
+    }
+
+    /// `x · W_slotᵀ (+ bias)`, W's gradient left to the tape. Only for products whose
+    /// result passes through [`Tape::probe`] with `(slot, x)` listed.
+    pub(crate) fn linear(&self, slot: usize, x: &Tensor, bias: Option<&Tensor>) -> Tensor {
+        let w = &self.weights[slot];
+        if self.enabled.get() {
+            x.linear(&w.detach(), bias)
+        } else {
+            x.linear(w, bias)
+        }
+    }
+
+    /// `y`, with a probe recording `inputs` as the products (slot, input) that made it.
+    /// Outside a graph (no gradient wanted) nothing is recorded.
+    pub(crate) fn probe(&self, y: Tensor, inputs: &[(usize, &Tensor)]) -> Tensor {
+        if !self.enabled.get() || !y.requires_grad() {
+            return y;
+        }
+        let probe = y.zeros_like().set_requires_grad(true);
+        let mut taped = self.taped.borrow_mut();
+        for &(slot, x) in inputs {
+            taped.push((slot, x.detach(), probe.shallow_clone()));
+        }
+        y + probe
+    }
+
+    /// Adds the taped products' weight gradients (of the steps whose probes received a
+    /// gradient) to the weights' gradients, and empties the tape. Call after every
+    /// `backward` of a loss whose graph went through the tape.
+    pub(crate) fn flush(&self) {
+        let taped = std::mem::take(&mut *self.taped.borrow_mut());
+        tch::no_grad(|| {
+            for (slot, w) in self.weights.iter().enumerate() {
+                let (inputs, grads): (Vec<&Tensor>, Vec<Tensor>) = taped
+                    .iter()
+                    .filter(|(s, _, _)| *s == slot)
+                    .map(|(_, x, probe)| (x, probe.grad()))
+                    .filter(|(_, g)| g.defined())
+                    .unzip();
+                if inputs.is_empty() {
+                    continue;
+                }
+                let x = Tensor::cat(&inputs, 0);
+                let g = Tensor::cat(&grads, 0);
+                if !w.grad().defined() {
+                    // No gradient yet: let autograd create a zero one (d/dW Σ W ⊙ 0 = 0),
+                    // so that the sum below is the same product whether or not it existed
+                    // (a resumed run's first step equals an uninterrupted run's).
+                    tch::with_grad(|| (w * 0.0).sum(Kind::Float).backward());
+                }
+                let _ = w.grad().addmm_(&g.tr(), &x);
+            }
+        });
+    }
 }
