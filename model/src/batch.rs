@@ -282,35 +282,64 @@ impl HostTable {
     /// that [`dropout_mask`] draws from the same state (one draw from it), chunk by chunk.
     fn gather(&self, index: &[i64], dim: usize, dropout: Option<(&mut u64, f64)>) -> Vec<f32> {
         let mut out = vec![0.0f32; index.len() * dim];
+        self.gather_into(index, dim, dropout, None, &mut out);
+        out
+    }
+
+    /// [`HostTable::gather`] into `out` (every value written), then multiplied by the
+    /// environment mask `environment` (one multiplier per column) if there is one.
+    fn gather_into(
+        &self,
+        index: &[i64],
+        dim: usize,
+        dropout: Option<(&mut u64, f64)>,
+        environment: Option<&[f32]>,
+        out: &mut [f32],
+    ) {
         let mask = dropout.map(|(state, keep)| (splitmix(state), keep));
         let (f16s, f32s) = (self.store.as_f16(), self.store.as_f32());
-        for_each_chunk(&mut out, |chunk_index, chunk| {
-            // Copy the row segments that fall in this chunk.
+        // The row segments `(offset in chunk, column, length)` of a chunk.
+        let segments = |chunk_index: usize, chunk_len: usize| {
             let start = chunk_index * MASK_CHUNK;
             let mut done = 0;
-            while done < chunk.len() {
-                let flat = start + done;
-                let (row, col) = (index[flat / dim] as usize, flat % dim);
-                let len = (dim - col).min(chunk.len() - done);
-                let target = &mut chunk[done..done + len];
-                if let Some(at) = self.start(row, dim) {
-                    let from = at + col;
-                    match (f16s, f32s) {
-                        (Some(data), _) => half::slice::HalfFloatSliceExt::convert_to_f32_slice(
-                            &data[from..from + len],
-                            target,
-                        ),
-                        (None, Some(data)) => target.copy_from_slice(&data[from..from + len]),
-                        (None, None) => unreachable!("a store is f16 or f32"),
-                    }
+            std::iter::from_fn(move || {
+                (done < chunk_len).then(|| {
+                    let flat = start + done;
+                    let (row, col) = (flat / dim, flat % dim);
+                    let len = (dim - col).min(chunk_len - done);
+                    let segment = (done, row, col, len);
+                    done += len;
+                    segment
+                })
+            })
+        };
+        for_each_chunk(out, |chunk_index, chunk| {
+            for (at, row, col, len) in segments(chunk_index, chunk.len()) {
+                let target = &mut chunk[at..at + len];
+                let Some(from) = self.start(index[row] as usize, dim).map(|s| s + col) else {
+                    target.fill(0.0);
+                    continue;
+                };
+                match (f16s, f32s) {
+                    (Some(data), _) => half::slice::HalfFloatSliceExt::convert_to_f32_slice(
+                        &data[from..from + len],
+                        target,
+                    ),
+                    (None, Some(data)) => target.copy_from_slice(&data[from..from + len]),
+                    (None, None) => unreachable!("a store is f16 or f32"),
                 }
-                done += len;
             }
             if let Some((base, keep)) = mask {
                 mask_chunk(base, chunk_index, keep, chunk, MaskUse::Apply);
             }
+            if let Some(environment) = environment {
+                for (at, _, col, len) in segments(chunk_index, chunk.len()) {
+                    for (v, m) in chunk[at..at + len].iter_mut().zip(&environment[col..col + len]) {
+                        *v *= m;
+                    }
+                }
+            }
         });
-        out
     }
 }
 
@@ -446,16 +475,24 @@ impl Featurizer {
         let rows = match &self.visual {
             Table::Host(host) => {
                 let mut state = dropout;
-                let mut rows = host.gather(index, self.dim, state.as_mut().map(|(s, keep)| (s, *keep)));
-                self.dropout.set(state);
-                if let Some(mask) = environment.as_ref() {
-                    for row in rows.chunks_exact_mut(self.dim) {
-                        for (v, m) in row.iter_mut().zip(mask.values()) {
-                            *v *= m;
-                        }
-                    }
+                // Written straight into the tensor's memory: no zeroed buffer, no copy.
+                let rows = Tensor::empty([n, self.dim as i64], (Kind::Float, Device::Cpu));
+                let len = index.len() * self.dim;
+                if len > 0 {
+                    // SAFETY: `rows` is a fresh contiguous f32 tensor of `len` values that
+                    // nothing else references while the slice lives.
+                    #[allow(unsafe_code)]
+                    let out = unsafe { std::slice::from_raw_parts_mut(rows.data_ptr().cast::<f32>(), len) };
+                    host.gather_into(
+                        index,
+                        self.dim,
+                        state.as_mut().map(|(s, keep)| (s, *keep)),
+                        environment.as_ref().map(|m| m.values()),
+                        out,
+                    );
                 }
-                Tensor::from_slice(&rows).view([n, self.dim as i64])
+                self.dropout.set(state);
+                rows.to_device(self.device)
             }
             Table::Device(table) => {
                 let index = Tensor::from_slice(index).to_device(self.device);
