@@ -483,7 +483,8 @@ fn speaker_iterations(
             .iter()
             .map(|e| RouteWalk::from(split.route_of(e)))
             .collect();
-        let input = featurizer.route_input(world, &walks)?;
+        let dropout = speaker.config().feature_dropout;
+        let input = crate::speaker::training_route_input(&featurizer, world, &walks, dropout, i as u64)?;
         let encoded: Vec<Vec<i64>> = chosen
             .iter()
             .map(|e| vocab.encode(&e.instruction).tokens)

@@ -13,7 +13,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use actor::{EpisodeStream, derive_seed};
 use anyhow::{Context, Result, bail};
 use model::adam::Adam;
-use model::batch::{Featurizer, Noise, pad_tokens};
+use model::batch::{FeatureNoise, Featurizer, Noise, pad_tokens};
 use model::checkpoint::{self, SpeakerManifest};
 use model::speaker::{Decoding, RouteWalk, Speaker, SpeakerConfig};
 use model::vocab::Vocab;
@@ -163,6 +163,27 @@ pub fn evaluate(
     })
 }
 
+/// The speaker's training input for `routes`, with its feature dropout (rate `p`, drawn
+/// from `seed`) applied by the featurizer as it gathers the features: the same
+/// independent per-value dropout the speaker would draw itself, without a mask, a copy
+/// and a product the size of the routes' panoramas (150 MB for 64 R2R routes of 2048-d
+/// features).
+pub(crate) fn training_route_input(
+    featurizer: &Featurizer,
+    world: &World,
+    routes: &[RouteWalk],
+    p: f64,
+    seed: u64,
+) -> Result<model::speaker::RouteInput> {
+    featurizer.set_noise(&FeatureNoise::Elementwise {
+        seed: derive_seed(seed, 2),
+        p,
+    });
+    let input = featurizer.route_input(world, routes);
+    featurizer.set_noise(&FeatureNoise::Clean);
+    Ok(input?)
+}
+
 /// One teacher-forced iteration on the next `batch` instructions; returns the loss.
 #[allow(clippy::too_many_arguments)]
 fn iteration(
@@ -181,7 +202,8 @@ fn iteration(
         .into_iter()
         .map(|i| &split.episodes[i])
         .collect();
-    let input = featurizer.route_input(world, &walks(split, &chosen))?;
+    let dropout = speaker.config().feature_dropout;
+    let input = training_route_input(featurizer, world, &walks(split, &chosen), dropout, seed)?;
     let encoded: Vec<Vec<i64>> = chosen
         .iter()
         .map(|e| vocab.encode(&e.instruction).tokens)
