@@ -277,10 +277,20 @@ fn deferred_step_gradients_equal_autograds() {
         let scale = a.abs().max().double_value(&[]);
         assert!(scale > 0.0, "{name}: zero gradient");
         let diff = (a - b).abs().max().double_value(&[]);
-        assert!(diff <= 1e-5 * scale, "{name}: max |Δ| {diff} against max |g| {scale}");
+        assert!(
+            diff <= 1e-5 * scale,
+            "{name}: max |Δ| {diff} against max |g| {scale}"
+        );
         checked.push(name.as_str());
     }
-    for taped in ["decoder.weight_ih_l0", "decoder.weight_hh_l0", "view_attention.weight", "word_attention.weight", "attention_out.weight", "candidate_attention.weight"] {
+    for taped in [
+        "decoder.weight_ih_l0",
+        "decoder.weight_hh_l0",
+        "view_attention.weight",
+        "word_attention.weight",
+        "attention_out.weight",
+        "candidate_attention.weight",
+    ] {
         assert!(checked.contains(&taped), "{taped} not among {checked:?}");
     }
 }

@@ -109,6 +109,68 @@ fn one_teacher_forced_step_lowers_the_loss_on_a_fixed_batch() {
     assert!(after < before, "loss {before} → {after}");
 }
 
+/// The training loss, its head computed at the real tokens' rows only, equals the
+/// cross-entropy of the padded teacher-forced logits, and so do its gradients, for
+/// instructions of different lengths in one batch.
+#[test]
+fn the_loss_at_real_tokens_equals_the_padded_teacher_forced_one() {
+    let t = tiny(6);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let speaker = Speaker::new(&vs.root(), small(&t.vocab, 0.0));
+    let featurizer = Featurizer::new(&t.store, &t.world, 16, Device::Cpu).unwrap();
+    let walks: Vec<RouteWalk> = t
+        .split
+        .episodes
+        .iter()
+        .map(|e| RouteWalk::from(t.split.route_of(e)))
+        .collect();
+    let input = featurizer.route_input(&t.world, &walks).unwrap();
+    let encoded: Vec<Vec<i64>> = t
+        .split
+        .episodes
+        .iter()
+        .map(|e| t.vocab.encode(&e.instruction).tokens)
+        .collect();
+    let lengths: Vec<usize> = encoded.iter().map(Vec::len).collect();
+    assert!(lengths.iter().min() < lengths.iter().max(), "lengths {lengths:?}");
+    let (tokens, _) = pad_tokens(&encoded, Device::Cpu);
+    let gradients = |loss: &Tensor| -> Vec<Tensor> {
+        for v in vs.trainable_variables() {
+            let mut g = v.grad();
+            if g.defined() {
+                let _ = g.zero_();
+            }
+        }
+        loss.backward();
+        vs.trainable_variables().iter().map(|v| v.grad().copy()).collect()
+    };
+    let (loss, correct, real) = speaker.loss(&speaker.encode(&input, None), &tokens, None);
+    let fast = gradients(&loss);
+    let logits = speaker.teacher_forced(&speaker.encode(&input, None), &tokens, None);
+    let flat = tokens.reshape([-1]);
+    let padded = logits.reshape([flat.size()[0], -1]).cross_entropy_loss::<Tensor>(
+        &flat,
+        None,
+        tch::Reduction::Mean,
+        model::vocab::PAD,
+        0.0,
+    );
+    let slow = gradients(&padded);
+    assert_eq!(real as usize, lengths.iter().sum::<usize>());
+    let argmax = logits.argmax(2, false).reshape([-1]);
+    let hits = argmax.eq_tensor(&flat).logical_and(&flat.ne(model::vocab::PAD));
+    assert_eq!(correct, hits.sum(Kind::Int64).int64_value(&[]));
+    let (a, b) = (loss.double_value(&[]), padded.double_value(&[]));
+    assert!((a - b).abs() < 1e-5, "loss {a} against {b}");
+    for (f, s) in fast.iter().zip(&slow) {
+        assert!(
+            f.allclose(s, 1e-4, 1e-6, false),
+            "gradient differs by {}",
+            (f - s).abs().max()
+        );
+    }
+}
+
 /// The same words, and log-probabilities equal up to the rounding of another batch
 /// composition (a beam's batch shrinks as routes finish; greedy decoding keeps all rows).
 fn same_words(a: &[model::speaker::Written], b: &[model::speaker::Written]) {

@@ -321,10 +321,9 @@ impl HostTable {
                     continue;
                 };
                 match (f16s, f32s) {
-                    (Some(data), _) => half::slice::HalfFloatSliceExt::convert_to_f32_slice(
-                        &data[from..from + len],
-                        target,
-                    ),
+                    (Some(data), _) => {
+                        half::slice::HalfFloatSliceExt::convert_to_f32_slice(&data[from..from + len], target)
+                    }
                     (None, Some(data)) => target.copy_from_slice(&data[from..from + len]),
                     (None, None) => unreachable!("a store is f16 or f32"),
                 }

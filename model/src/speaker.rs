@@ -274,29 +274,54 @@ impl Speaker {
 
     /// The teacher-forced loss (mean cross-entropy over real target tokens, as the
     /// released code's `CrossEntropyLoss(ignore_index=<PAD>)`) and the number of target
-    /// tokens predicted exactly (argmax).
+    /// tokens predicted exactly (argmax), out of the number of real tokens.
+    ///
+    /// The same values as [`Speaker::teacher_forced`]'s logits at the real tokens, computed
+    /// at those tokens only: the decoder LSTM runs over the padded batch in one fused
+    /// kernel (ATen's packed-sequence path, forward and backward, was slower here), then
+    /// the attention, the output layer and the projection to the vocabulary read only the
+    /// rows of real tokens (in a batch padded to its longest instruction, less than half).
     pub fn loss(&self, context: &RouteContext, tokens: &Tensor, noise: Option<&Noise>) -> (Tensor, i64, i64) {
-        let logits = self.teacher_forced(context, tokens, noise);
-        let vocab = self.config.vocab_size;
-        let flat = tokens.reshape([-1]);
-        let loss = logits.reshape([-1, vocab]).cross_entropy_loss::<Tensor>(
-            &flat,
-            None,
-            tch::Reduction::Mean,
-            PAD,
-            0.0,
-        );
-        let real = flat.ne(PAD);
-        let correct = logits
-            .argmax(2, false)
-            .reshape([-1])
-            .eq_tensor(&flat)
-            .logical_and(&real);
-        (
-            loss,
-            correct.sum(Kind::Int64).int64_value(&[]),
-            real.sum(Kind::Int64).int64_value(&[]),
-        )
+        let (batch, len) = tokens.size2().expect("[B, L] tokens");
+        let d = self.config.dropout;
+        let real = tokens.ne(PAD);
+        let bos = Tensor::full([batch, 1], BOS, (Kind::Int64, tokens.device()));
+        let previous = Tensor::cat(&[&bos, &tokens.narrow(1, 0, len - 1)], 1);
+        let embedded = drop(&self.embedding.forward(&previous), d, noise);
+        let outputs = drop(&self.decoder.sequence(&embedded), d, noise);
+        let rows = real.reshape([-1]).nonzero().squeeze_dim(1);
+        let owners = rows.floor_divide_scalar(len);
+        let outputs = outputs.reshape([batch * len, -1]).index_select(0, &rows);
+        let logits = self.word_logits_of_rows(&outputs, &owners, context, noise);
+        let targets = tokens.reshape([-1]).index_select(0, &rows);
+        let loss = logits.cross_entropy_loss::<Tensor>(&targets, None, tch::Reduction::Mean, PAD, 0.0);
+        let correct = logits.argmax(1, false).eq_tensor(&targets);
+        (loss, correct.sum(Kind::Int64).int64_value(&[]), targets.size()[0])
+    }
+
+    /// [`Speaker::word_logits`] for decoder outputs `[N, H]` at tokens of any rows:
+    /// `owners` (`[N]`) names each one's route in `context`. Logits `[N, V]`.
+    fn word_logits_of_rows(
+        &self,
+        outputs: &Tensor,
+        owners: &Tensor,
+        context: &RouteContext,
+        noise: Option<&Noise>,
+    ) -> Tensor {
+        let states = context.states.index_select(0, owners);
+        let query = self.word_attention.forward(outputs);
+        let weights = states
+            .bmm(&query.unsqueeze(2))
+            .squeeze_dim(2)
+            .masked_fill(&context.padding.index_select(0, owners), f64::NEG_INFINITY)
+            .softmax(1, Kind::Float);
+        let attended = weights.unsqueeze(1).bmm(&states).squeeze_dim(1);
+        let h_tilde = self
+            .word_attention_out
+            .forward(&Tensor::cat(&[&attended, outputs], 1))
+            .tanh();
+        self.projection
+            .forward(&drop(&h_tilde, self.config.dropout, noise))
     }
 
     /// One decoding step: `(h, c)` after reading `words` (`[N]`) and the log-probabilities
