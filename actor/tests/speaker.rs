@@ -67,8 +67,9 @@ fn small(vocab: &Vocab, dropout: f64) -> SpeakerConfig {
     }
 }
 
-/// The teacher-forced loss on every instruction of the split (one per episode).
-fn teacher_loss(t: &Tiny, speaker: &Speaker, featurizer: &Featurizer, noise: Option<&Noise>) -> Tensor {
+/// Every route of the split with its instruction (one per episode): the speaker's input,
+/// the padded tokens and each instruction's length.
+fn teacher_batch(t: &Tiny, featurizer: &Featurizer) -> (speaker::RouteInput, Tensor, Vec<usize>) {
     let walks: Vec<RouteWalk> = t
         .split
         .episodes
@@ -83,6 +84,12 @@ fn teacher_loss(t: &Tiny, speaker: &Speaker, featurizer: &Featurizer, noise: Opt
         .map(|e| t.vocab.encode(&e.instruction).tokens)
         .collect();
     let (tokens, _) = pad_tokens(&encoded, Device::Cpu);
+    (input, tokens, encoded.iter().map(Vec::len).collect())
+}
+
+/// The teacher-forced loss on every instruction of the split.
+fn teacher_loss(t: &Tiny, speaker: &Speaker, featurizer: &Featurizer, noise: Option<&Noise>) -> Tensor {
+    let (input, tokens, _) = teacher_batch(t, featurizer);
     let context = speaker.encode(&input, noise);
     speaker.loss(&context, &tokens, noise).0
 }
@@ -118,22 +125,8 @@ fn the_loss_at_real_tokens_equals_the_padded_teacher_forced_one() {
     let vs = nn::VarStore::new(Device::Cpu);
     let speaker = Speaker::new(&vs.root(), small(&t.vocab, 0.0));
     let featurizer = Featurizer::new(&t.store, &t.world, 16, Device::Cpu).unwrap();
-    let walks: Vec<RouteWalk> = t
-        .split
-        .episodes
-        .iter()
-        .map(|e| RouteWalk::from(t.split.route_of(e)))
-        .collect();
-    let input = featurizer.route_input(&t.world, &walks).unwrap();
-    let encoded: Vec<Vec<i64>> = t
-        .split
-        .episodes
-        .iter()
-        .map(|e| t.vocab.encode(&e.instruction).tokens)
-        .collect();
-    let lengths: Vec<usize> = encoded.iter().map(Vec::len).collect();
+    let (input, tokens, lengths) = teacher_batch(&t, &featurizer);
     assert!(lengths.iter().min() < lengths.iter().max(), "lengths {lengths:?}");
-    let (tokens, _) = pad_tokens(&encoded, Device::Cpu);
     let gradients = |loss: &Tensor| -> Vec<Tensor> {
         for v in vs.trainable_variables() {
             let mut g = v.grad();
