@@ -249,7 +249,11 @@ impl Follower {
 
     /// Backward from `loss` (a sum over rollouts stepped by this follower), then the
     /// decoder step's weight gradients from the [`Tape`]: every training backward of a
-    /// follower's loss goes through here, or those gradients are missing.
+    /// follower's loss goes through here, or those gradients are missing. The tape holds
+    /// every step taken with gradients since the last call, so `loss` must cover all of
+    /// them: a rollout stepped after the one `loss` comes from, and not part of it, would
+    /// lose its decoder weight gradients here (the learner backpropagates each rollout
+    /// before it steps the next).
     pub fn backward(&self, loss: &Tensor) {
         loss.backward();
         self.tape.flush();

@@ -276,7 +276,7 @@ impl Speaker {
     /// released code's `CrossEntropyLoss(ignore_index=<PAD>)`) and the number of target
     /// tokens predicted exactly (argmax), out of the number of real tokens.
     ///
-    /// The same values as [`Speaker::teacher_forced`]'s logits at the real tokens, computed
+    /// Without dropout, the same values as [`Speaker::teacher_forced`]'s logits at the real tokens, computed
     /// at those tokens only: the decoder LSTM runs over the padded batch in one fused
     /// kernel (ATen's packed-sequence path, forward and backward, was slower here), then
     /// the attention, the output layer and the projection to the vocabulary read only the
