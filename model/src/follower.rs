@@ -318,7 +318,10 @@ impl Follower {
     /// q = [q_v; q_o]: f·q = visual·q_v + orientation·q_o.
     fn split_scores(&self, visual: &Tensor, orientation: &Tensor, query: &Tensor) -> Tensor {
         let (d, o) = (self.config.feature_dim, self.config.orientation);
-        scores(visual, &query.narrow(1, 0, d)) + scores(orientation, &query.narrow(1, d, o))
+        // One split, not two narrows: autograd joins a split's gradients in one copy, where
+        // each narrow's backward zero-fills a full-width gradient that is then summed.
+        let q = query.split_with_sizes([d, o], 1);
+        scores(visual, &q[0]) + scores(orientation, &q[1])
     }
 
     /// One decoder step: the new state and the masked candidate logits `[B, K]`.

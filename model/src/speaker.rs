@@ -199,11 +199,11 @@ impl Speaker {
             .view([n, 36, dim]);
         let orientation = route.panorama.1.view([n, 36, o]);
         let query = self.view_attention.forward(&states.view([n, -1]));
-        let weights = (visual.bmm(&query.narrow(1, 0, dim).unsqueeze(2))
-            + orientation.bmm(&query.narrow(1, dim, o).unsqueeze(2)))
-        .squeeze_dim(2)
-        .softmax(1, Kind::Float)
-        .unsqueeze(1);
+        let q = query.split_with_sizes([dim, o], 1);
+        let weights = (visual.bmm(&q[0].unsqueeze(2)) + orientation.bmm(&q[1].unsqueeze(2)))
+            .squeeze_dim(2)
+            .softmax(1, Kind::Float)
+            .unsqueeze(1);
         let attended = Tensor::cat(
             &[
                 weights.bmm(&visual).squeeze_dim(1),
