@@ -99,7 +99,7 @@ fn masking_makes_non_candidates_impossible() {
     // The stop candidate is real and carries an all-zero feature.
     for (i, o) in env.observations().iter().enumerate() {
         assert!(bool::try_from(input.candidate_mask.get(i as i64).get(o.candidate_count as i64)).unwrap());
-        for part in [&input.candidates.0, &input.candidates.1] {
+        for part in [&input.candidates.0.dense(), &input.candidates.1] {
             let stop = part.get(i as i64).get(o.candidate_count as i64);
             assert_eq!(stop.abs().sum(Kind::Float).double_value(&[]), 0.0);
         }
@@ -439,6 +439,94 @@ fn the_host_and_device_feature_paths_give_the_same_rollout() {
         for (x, y) in a.graph.teacher_log_probs.iter().zip(&b.graph.teacher_log_probs) {
             assert!(x.equal(y), "{feedback:?}: teacher log-probs bit-exact");
         }
+    }
+}
+
+/// An f16 store keeps its features f16 into the model (the attention's products read them
+/// through `model::rows`): the rollout, its log-probabilities and every gradient equal
+/// those from an f32 store of the same values, with the featurizer's dropout applied.
+#[test]
+fn an_f16_store_gives_the_f32_stores_rollout_and_gradients() {
+    let t = tiny();
+    let values: Vec<half::f16> = t
+        .store
+        .as_f32()
+        .unwrap()
+        .iter()
+        .map(|&x| half::f16::from_f32(x))
+        .collect();
+    let dim = t.store.dim();
+    let f16_store = FeatureStore::from_f16(t.store.keys().to_vec(), dim, values.clone()).unwrap();
+    let f32_store = FeatureStore::from_f32(
+        t.store.keys().to_vec(),
+        dim,
+        values.iter().map(|x| x.to_f32()).collect(),
+    )
+    .unwrap();
+    let vs = nn::VarStore::new(Device::Cpu);
+    let follower = Follower::new(&vs.root(), small_config(&t.vocab, 0.3));
+    let mut optimizer = RmsProp::new(vs.variables(), 1e-4);
+    let mut outcome = |store: &FeatureStore| {
+        let featurizer = Featurizer::new(store, &t.world, 16, Device::Cpu).unwrap();
+        optimizer.zero_grad();
+        let (loss, out) = il_rollout(&t, &follower, &featurizer, true, 5);
+        follower.backward(&loss);
+        let mut grads: Vec<(String, Tensor)> = vs
+            .variables()
+            .into_iter()
+            .filter(|(_, v)| v.grad().defined())
+            .map(|(name, v)| (name, v.grad().copy()))
+            .collect();
+        grads.sort_by(|a, b| a.0.cmp(&b.0));
+        (out, grads)
+    };
+    // The f16 store's features reach the model as f16, the f32 store's as f32.
+    let mut env = BatchEnv::new(&t.world, EnvConfig::default());
+    env.reset(starts(&t.split)).unwrap();
+    let alive: Vec<usize> = (0..t.split.episodes.len()).collect();
+    for (store, half) in [(&f16_store, true), (&f32_store, false)] {
+        let (input, _) = Featurizer::new(store, &t.world, 16, Device::Cpu)
+            .unwrap()
+            .step_input(&env, &alive);
+        for visual in [&input.panorama.0, &input.candidates.0] {
+            assert_eq!(matches!(visual, model::rows::Visual::Half { .. }), half);
+        }
+    }
+    let (half, half_grads) = outcome(&f16_store);
+    let (full, full_grads) = outcome(&f32_store);
+    // The same actions and rewards; log-probabilities equal up to rounding (the products'
+    // sums run in another order).
+    for (a, b) in half.trajectory.episodes.iter().zip(&full.trajectory.episodes) {
+        assert_eq!(
+            (&a.actions, &a.rewards),
+            (&b.actions, &b.rewards),
+            "{}",
+            a.instr_id
+        );
+        let close = a
+            .log_probs
+            .iter()
+            .zip(&b.log_probs)
+            .all(|(x, y)| (x - y).abs() <= 1e-5);
+        assert!(close, "{}: {:?} vs {:?}", a.instr_id, a.log_probs, b.log_probs);
+    }
+    for (x, y) in half
+        .graph
+        .teacher_log_probs
+        .iter()
+        .zip(&full.graph.teacher_log_probs)
+    {
+        assert!(x.allclose(y, 1e-5, 1e-6, false), "teacher log-probs");
+    }
+    assert_eq!(half_grads.len(), full_grads.len());
+    assert!(half_grads.iter().any(|(n, _)| n == "view_attention.weight"));
+    for ((name, a), (_, b)) in half_grads.iter().zip(&full_grads) {
+        let scale = a.abs().max().double_value(&[]);
+        let diff = (a - b).abs().max().double_value(&[]);
+        assert!(
+            diff <= 1e-5 * scale.max(1e-6),
+            "{name}: max |Δ| {diff} against max |g| {scale}"
+        );
     }
 }
 

@@ -256,8 +256,14 @@ fn the_environment_mask_is_shared_by_all_views_and_episodes_and_spares_orientati
     featurizer.set_noise(&FeatureNoise::Clean);
     let plain_route = featurizer.route_input(&t.world, &walks).unwrap();
     let m = Tensor::from_slice(mask.values());
-    assert!(dropped.panorama.0.equal(&(&plain.panorama.0 * &m)));
-    assert!(dropped.candidates.0.equal(&(&plain.candidates.0 * &m)));
+    assert!(dropped.panorama.0.dense().equal(&(plain.panorama.0.dense() * &m)));
+    assert!(
+        dropped
+            .candidates
+            .0
+            .dense()
+            .equal(&(plain.candidates.0.dense() * &m))
+    );
     assert!(dropped.panorama.1.equal(&plain.panorama.1));
     assert!(dropped.candidates.1.equal(&plain.candidates.1));
     assert!(route.panorama.0.equal(&(&plain_route.panorama.0 * &m)));
@@ -267,7 +273,7 @@ fn the_environment_mask_is_shared_by_all_views_and_episodes_and_spares_orientati
     // The mask zeroes whole dimensions: a dropped dimension is zero in every row.
     let zero_dims: Vec<i64> = (0..16).filter(|&d| mask.values()[d as usize] == 0.0).collect();
     for d in zero_dims {
-        let column = dropped.panorama.0.select(2, d);
+        let column = dropped.panorama.0.dense().select(2, d);
         assert_eq!(column.abs().sum(Kind::Float).double_value(&[]), 0.0);
     }
 }
@@ -393,7 +399,7 @@ fn tied_draws_show_speaker_and_follower_one_mask_and_untied_two() {
         featurizer.set_noise(&FeatureNoise::Clean);
         (
             shared_mask(&route.panorama.0, &plain_route.panorama.0),
-            shared_mask(&step.panorama.0, &plain_step.panorama.0),
+            shared_mask(&step.panorama.0.dense(), &plain_step.panorama.0.dense()),
         )
     };
     let draw = |kind| EnvironmentDraw {

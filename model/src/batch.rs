@@ -15,6 +15,7 @@ use sim::{BatchEnv, ViewIndex, World};
 use tch::{Device, Kind, Tensor};
 
 use crate::follower::{StepInput, VisualDropout};
+use crate::rows::Visual;
 use crate::speaker::{RouteInput, RouteWalk};
 
 /// A route the speaker cannot describe.
@@ -183,37 +184,48 @@ fn mask_chunk(base: u64, chunk_index: usize, keep: f64, chunk: &mut [f32], how: 
 }
 
 fn mask_chunk_as<const APPLY: bool>(base: u64, chunk_index: usize, keep: f64, chunk: &mut [f32]) {
-    let threshold = (keep * 65536.0).round() as u64;
     let scale = (1.0 / keep) as f32;
+    mask_quads(base, chunk_index, keep, chunk, |v, kept| {
+        let m = if kept { scale } else { 0.0 };
+        if APPLY { v * m } else { m }
+    });
+}
+
+/// Zeroes the values of an f16 chunk that the mask of [`mask_chunk`] drops (the same
+/// draws), leaving the kept ones unscaled.
+fn mask_chunk_zero(base: u64, chunk_index: usize, keep: f64, chunk: &mut [half::f16]) {
+    mask_quads(base, chunk_index, keep, chunk, |v, kept| {
+        // Branch-free: a dropped value's bits are and-ed with 0.
+        half::f16::from_bits(v.to_bits() & u16::from(kept).wrapping_neg())
+    });
+}
+
+/// Each value `v` of chunk `chunk_index` becomes `op(v, kept)`, where `kept` comes from the
+/// mask drawn from `base` (probability `keep`, 16-bit resolution, four values per draw).
+#[inline(always)]
+fn mask_quads<T: Copy>(base: u64, chunk_index: usize, keep: f64, chunk: &mut [T], op: impl Fn(T, bool) -> T) {
+    let threshold = (keep * 65536.0).round() as u64;
     let mut s = base ^ (chunk_index as u64).wrapping_mul(0xd1b5_4a32_d192_ed03);
-    let lanes = |r: u64| -> [f32; 4] {
-        std::array::from_fn(|lane| {
-            if (r >> (16 * lane)) & 0xffff < threshold {
-                scale
-            } else {
-                0.0
-            }
-        })
-    };
+    let lanes = |r: u64| -> [bool; 4] { std::array::from_fn(|lane| (r >> (16 * lane)) & 0xffff < threshold) };
     let mut quads = chunk.chunks_exact_mut(4);
     for quad in &mut quads {
-        let m = lanes(splitmix(&mut s));
-        for (slot, m) in quad.iter_mut().zip(m) {
-            *slot = if APPLY { *slot * m } else { m };
+        let kept = lanes(splitmix(&mut s));
+        for (slot, k) in quad.iter_mut().zip(kept) {
+            *slot = op(*slot, k);
         }
     }
     let rest = quads.into_remainder();
     if !rest.is_empty() {
-        let m = lanes(splitmix(&mut s));
-        for (slot, m) in rest.iter_mut().zip(m) {
-            *slot = if APPLY { *slot * m } else { m };
+        let kept = lanes(splitmix(&mut s));
+        for (slot, k) in rest.iter_mut().zip(kept) {
+            *slot = op(*slot, k);
         }
     }
 }
 
 /// Runs `fill(chunk_index, chunk)` over the [`MASK_CHUNK`]-sized chunks of `out`, on all
 /// cores when there are several chunks.
-fn for_each_chunk(out: &mut [f32], fill: impl Fn(usize, &mut [f32]) + Sync) {
+fn for_each_chunk<T: Send>(out: &mut [T], fill: impl Fn(usize, &mut [T]) + Sync) {
     let workers = std::thread::available_parallelism()
         .map_or(1, |n| n.get())
         .min(out.len().div_ceil(MASK_CHUNK));
@@ -223,13 +235,13 @@ fn for_each_chunk(out: &mut [f32], fill: impl Fn(usize, &mut [f32]) + Sync) {
         }
         return;
     }
-    let chunks: Vec<(usize, &mut [f32])> = out.chunks_mut(MASK_CHUNK).enumerate().collect();
+    let chunks: Vec<(usize, &mut [T])> = out.chunks_mut(MASK_CHUNK).enumerate().collect();
     let per_worker = chunks.len().div_ceil(workers);
     let mut chunks = chunks.into_iter();
     let fill = &fill;
     std::thread::scope(|scope| {
         for _ in 0..workers {
-            let mine: Vec<(usize, &mut [f32])> = chunks.by_ref().take(per_worker).collect();
+            let mine: Vec<(usize, &mut [T])> = chunks.by_ref().take(per_worker).collect();
             scope.spawn(move || {
                 for (i, chunk) in mine {
                     fill(i, chunk);
@@ -298,21 +310,7 @@ impl HostTable {
     ) {
         let mask = dropout.map(|(state, keep)| (splitmix(state), keep));
         let (f16s, f32s) = (self.store.as_f16(), self.store.as_f32());
-        // The row segments `(offset in chunk, column, length)` of a chunk.
-        let segments = |chunk_index: usize, chunk_len: usize| {
-            let start = chunk_index * MASK_CHUNK;
-            let mut done = 0;
-            std::iter::from_fn(move || {
-                (done < chunk_len).then(|| {
-                    let flat = start + done;
-                    let (row, col) = (flat / dim, flat % dim);
-                    let len = (dim - col).min(chunk_len - done);
-                    let segment = (done, row, col, len);
-                    done += len;
-                    segment
-                })
-            })
-        };
+        let segments = |chunk_index, chunk_len| segments(dim, chunk_index, chunk_len);
         for_each_chunk(out, |chunk_index, chunk| {
             for (at, row, col, len) in segments(chunk_index, chunk.len()) {
                 let target = &mut chunk[at..at + len];
@@ -340,6 +338,65 @@ impl HostTable {
             }
         });
     }
+
+    /// Rows `index` as f16 into `out` (every value written): the store's values, zero where
+    /// the dropout mask drawn from `dropout` (the same draws as [`HostTable::gather_into`]'s)
+    /// or the environment mask drops one, and unscaled; the model multiplies by the masks'
+    /// scale. `None` when the store is not f16.
+    fn gather_half_into(
+        &self,
+        index: &[i64],
+        dim: usize,
+        dropout: Option<(&mut u64, f64)>,
+        environment: Option<&[f32]>,
+        out: &mut [half::f16],
+    ) -> Option<()> {
+        let data = self.store.as_f16()?;
+        let mask = dropout.map(|(state, keep)| (splitmix(state), keep));
+        for_each_chunk(out, |chunk_index, chunk| {
+            for (at, row, col, len) in segments(dim, chunk_index, chunk.len()) {
+                let target = &mut chunk[at..at + len];
+                match self.start(index[row] as usize, dim).map(|s| s + col) {
+                    Some(from) => target.copy_from_slice(&data[from..from + len]),
+                    None => target.fill(half::f16::ZERO),
+                }
+            }
+            if let Some((base, keep)) = mask {
+                mask_chunk_zero(base, chunk_index, keep, chunk);
+            }
+            if let Some(environment) = environment {
+                for (at, _, col, len) in segments(dim, chunk_index, chunk.len()) {
+                    for (v, m) in chunk[at..at + len].iter_mut().zip(&environment[col..col + len]) {
+                        if *m == 0.0 {
+                            *v = half::f16::ZERO;
+                        }
+                    }
+                }
+            }
+        });
+        Some(())
+    }
+}
+
+/// The row segments `(offset in chunk, row, column, length)` of chunk `chunk_index`
+/// (`chunk_len` values) of a row-major array of rows of `dim` values.
+fn segments(
+    dim: usize,
+    chunk_index: usize,
+    chunk_len: usize,
+) -> impl Iterator<Item = (usize, usize, usize, usize)> {
+    let start = chunk_index * MASK_CHUNK;
+    let mut done = 0;
+    std::iter::from_fn(move || {
+        (done < chunk_len).then(|| {
+            let flat = start + done;
+            let (row, col) = (flat / dim, flat % dim);
+            let len = (dim - col).min(chunk_len - done);
+            let segment = (done, row, col, len);
+            done += len;
+            segment
+        })
+    })
 }
 
 /// Where the feature table lives.
@@ -512,28 +569,85 @@ impl Featurizer {
         (rows, dropout.is_some() || environment.is_some())
     }
 
+    /// Rows `index` of an f16 host table as [`Visual::Half`] `[index.len() / n, n, D]`,
+    /// with the current feature dropout (one draw from its state) and environment mask,
+    /// and whether anything was applied; `None` for other tables.
+    fn visual_rows_half(&self, index: &[i64], n: i64) -> Option<(Visual, bool)> {
+        let Table::Host(host) = &self.visual else {
+            return None;
+        };
+        host.store.as_f16()?;
+        let dropout = self.dropout.get();
+        let environment = self.environment.borrow();
+        let rows = Tensor::empty(
+            [index.len() as i64 / n, n, self.dim as i64],
+            (Kind::Half, Device::Cpu),
+        );
+        let len = index.len() * self.dim;
+        let mut state = dropout;
+        if len > 0 {
+            // SAFETY: `rows` is a fresh contiguous f16 tensor of `len` values that nothing
+            // else references while the slice lives.
+            #[allow(unsafe_code)]
+            let out = unsafe { std::slice::from_raw_parts_mut(rows.data_ptr().cast::<half::f16>(), len) };
+            host.gather_half_into(
+                index,
+                self.dim,
+                state.as_mut().map(|(s, keep)| (s, *keep)),
+                environment.as_ref().map(|m| m.values()),
+                out,
+            )?;
+        }
+        self.dropout.set(state);
+        // The kept values' multiplier of each mask (all of a mask's nonzero values are equal).
+        let mut scale = 1.0f32;
+        if let Some((_, keep)) = dropout {
+            scale *= (1.0 / keep) as f32;
+        }
+        if let Some(mask) = environment.as_ref() {
+            scale *= mask.values().iter().copied().find(|&m| m != 0.0).unwrap_or(1.0);
+        }
+        let visual = Visual::Half {
+            values: rows,
+            scale: f64::from(scale),
+        };
+        Some((visual, dropout.is_some() || environment.is_some()))
+    }
+
     /// The visual features of the panorama and candidate rows, `[B, 36, D]` and
-    /// `[B, K, D]`, and how feature dropout reaches them.
+    /// `[B, K, D]`, and how feature dropout reaches them. From an f16 host table they stay
+    /// f16 ([`Visual::Half`]); otherwise f32.
     fn visual_inputs(
         &self,
         panorama_index: &[i64],
         candidate_index: &[i64],
         b: i64,
         k: i64,
-    ) -> (Tensor, Tensor, VisualDropout) {
+    ) -> (Visual, Visual, VisualDropout) {
         let d = self.dim as i64;
-        let (panorama, applied) = self.visual_rows(panorama_index);
-        let (candidates, _) = self.visual_rows(candidate_index);
+        let (panorama, candidates, applied) = match self.visual_rows_half(panorama_index, VIEWS as i64) {
+            Some((panorama, applied)) => {
+                let (candidates, _) = self
+                    .visual_rows_half(candidate_index, k)
+                    .expect("the same table gives f16 rows twice");
+                (panorama, candidates, applied)
+            }
+            None => {
+                let (panorama, applied) = self.visual_rows(panorama_index);
+                let (candidates, _) = self.visual_rows(candidate_index);
+                (
+                    Visual::Dense(panorama.view([b, VIEWS as i64, d])),
+                    Visual::Dense(candidates.view([b, k, d])),
+                    applied,
+                )
+            }
+        };
         let how = if applied {
             VisualDropout::Applied
         } else {
             VisualDropout::FromNoise
         };
-        (
-            panorama.view([b, VIEWS as i64, d]),
-            candidates.view([b, k, d]),
-            how,
-        )
+        (panorama, candidates, how)
     }
 
     /// The speaker's input for `routes`: at each step of each route, the 36 views
@@ -727,6 +841,24 @@ mod tests {
                     .zip(&expected)
                     .all(|(x, y)| x.to_bits() == y.to_bits())
             );
+            // The f16 gather zeroes the same values and leaves the scale to the model:
+            // f32(value) · (1/keep) is the f32 gather's value (bit for bit but for the sign of
+            // a dropped negative value's zero).
+            if table.store.as_f16().is_some() {
+                let mut c = 99u64;
+                let mut half_rows = vec![half::f16::ZERO; index.len() * dim];
+                table
+                    .gather_half_into(&index, dim, Some((&mut c, 0.7)), None, &mut half_rows)
+                    .unwrap();
+                assert_eq!(c, b, "one draw from the state");
+                let scale = (1.0 / 0.7f64) as f32;
+                assert!(
+                    half_rows
+                        .iter()
+                        .zip(&fused)
+                        .all(|(h, f)| h.to_f32() * scale == *f)
+                );
+            }
         }
     }
 

@@ -21,6 +21,7 @@ use tch::{Kind, Tensor};
 
 use crate::batch::Noise;
 use crate::layers::{BiLstm, LstmCell, Tape, drop, linear, padding_mask, scores};
+use crate::rows::Visual;
 
 /// The decoder step's products whose weight gradients go on the [`Tape`].
 const DECODER_IH: usize = 0;
@@ -164,10 +165,10 @@ pub struct StepInput {
     /// `[B, 36, D]` visual and `[B, 36, O]` orientation features of the views. The two
     /// parts of a view's feature f = [visual; orientation] are kept apart so that
     /// dropout touches only the visual part and nothing copies the panorama to join them.
-    pub panorama: (Tensor, Tensor),
+    pub panorama: (Visual, Tensor),
     /// `[B, K, D]` and `[B, K, O]`: candidates, then the all-zero stop candidate, then
     /// padding.
-    pub candidates: (Tensor, Tensor),
+    pub candidates: (Visual, Tensor),
     /// `[B, K]`, true for real candidates and stop.
     pub candidate_mask: Tensor,
     /// How feature dropout reaches the visual dimensions in training steps.
@@ -307,21 +308,27 @@ impl Follower {
     }
 
     /// Feature dropout on visual features, unless the featurizer has applied it.
-    fn drop_visual(&self, visual: &Tensor, how: &VisualDropout, noise: Option<&Noise>) -> Tensor {
-        match (noise, how) {
-            (Some(n), VisualDropout::FromNoise) => n.dropout(visual, self.config.feature_dropout),
-            _ => visual.shallow_clone(),
+    fn drop_visual(&self, visual: &Visual, how: &VisualDropout, noise: Option<&Noise>) -> Visual {
+        match (noise, how, visual) {
+            (Some(n), VisualDropout::FromNoise, _) => {
+                Visual::Dense(n.dropout(&visual.dense(), self.config.feature_dropout))
+            }
+            (_, _, Visual::Dense(t)) => Visual::Dense(t.shallow_clone()),
+            (_, _, Visual::Half { values, scale }) => Visual::Half {
+                values: values.shallow_clone(),
+                scale: *scale,
+            },
         }
     }
 
     /// Scores `[B, N]` of features f = [visual; orientation] against a projected query
     /// q = [q_v; q_o]: f·q = visual·q_v + orientation·q_o.
-    fn split_scores(&self, visual: &Tensor, orientation: &Tensor, query: &Tensor) -> Tensor {
+    fn split_scores(&self, visual: &Visual, orientation: &Tensor, query: &Tensor) -> Tensor {
         let (d, o) = (self.config.feature_dim, self.config.orientation);
         // One split, not two narrows: autograd joins a split's gradients in one copy, where
         // each narrow's backward zero-fills a full-width gradient that is then summed.
         let q = query.split_with_sizes([d, o], 1);
-        scores(visual, &q[0]) + scores(orientation, &q[1])
+        visual.dot(&q[0]) + scores(orientation, &q[1])
     }
 
     /// One decoder step: the new state and the masked candidate logits `[B, K]`.
@@ -345,10 +352,9 @@ impl Follower {
         let query = taped(VIEW_ATTENTION, &drop(&state.h_tilde, d, noise));
         let alpha = self
             .split_scores(&visual, orientation, &query)
-            .softmax(1, Kind::Float)
-            .unsqueeze(1);
-        let attended_visual = alpha.bmm(&visual).squeeze_dim(1);
-        let attended_orientation = alpha.bmm(orientation).squeeze_dim(1);
+            .softmax(1, Kind::Float);
+        let attended_visual = visual.mix(&alpha);
+        let attended_orientation = alpha.unsqueeze(1).bmm(orientation).squeeze_dim(1);
         let lstm_input = Tensor::cat(&[&attended_visual, &attended_orientation, &action], 1);
         let (h, cell) = self.decoder.step_taped(
             tape,

@@ -14,6 +14,7 @@ mod layers;
 pub mod losses;
 mod params;
 pub mod rmsprop;
+pub mod rows;
 pub mod speaker;
 pub mod vocab;
 
