@@ -180,6 +180,61 @@ fn same_words(a: &[model::speaker::Written], b: &[model::speaker::Written]) {
 }
 
 /// Trained on a tiny world's instructions, greedy decoding writes them back.
+/// An f16 store's route panoramas reach the speaker as f16 (`model::rows`): under an
+/// environment mask, its teacher-forced loss and every gradient equal those from an f32
+/// store of the same values.
+#[test]
+fn an_f16_store_gives_the_f32_stores_speaker_loss_and_gradients() {
+    let t = tiny(6);
+    let values: Vec<half::f16> = t
+        .store
+        .as_f32()
+        .unwrap()
+        .iter()
+        .map(|&x| half::f16::from_f32(x))
+        .collect();
+    let f16_store = FeatureStore::from_f16(t.store.keys().to_vec(), 16, values.clone()).unwrap();
+    let f32_store = FeatureStore::from_f32(
+        t.store.keys().to_vec(),
+        16,
+        values.iter().map(|x| x.to_f32()).collect(),
+    )
+    .unwrap();
+    let vs = nn::VarStore::new(Device::Cpu);
+    let speaker = Speaker::new(&vs.root(), small(&t.vocab, 0.3));
+    let mut adam = Adam::new(vs.variables(), 1e-4);
+    let mut outcome = |store: &FeatureStore, half: bool| {
+        let featurizer = Featurizer::new(store, &t.world, 16, Device::Cpu).unwrap();
+        featurizer.set_noise(&FeatureNoise::Mask(EnvDropMask::new(5, 0.4, 16)));
+        let (input, _, _) = teacher_batch(&t, &featurizer);
+        assert_eq!(matches!(input.panorama.0, model::rows::Visual::Half { .. }), half);
+        adam.zero_grad();
+        let loss = teacher_loss(&t, &speaker, &featurizer, Some(&Noise::new(3)));
+        loss.backward();
+        let mut grads: Vec<(String, Tensor)> = vs
+            .variables()
+            .into_iter()
+            .map(|(name, v)| (name, v.grad().copy()))
+            .collect();
+        grads.sort_by(|a, b| a.0.cmp(&b.0));
+        (loss.double_value(&[]), grads)
+    };
+    let (half_loss, half_grads) = outcome(&f16_store, true);
+    let (full_loss, full_grads) = outcome(&f32_store, false);
+    assert!(
+        (half_loss - full_loss).abs() <= 1e-5 * full_loss.abs(),
+        "{half_loss} vs {full_loss}"
+    );
+    for ((name, a), (_, b)) in half_grads.iter().zip(&full_grads) {
+        let scale = a.abs().max().double_value(&[]);
+        let diff = (a - b).abs().max().double_value(&[]);
+        assert!(
+            diff <= 1e-5 * scale.max(1e-6),
+            "{name}: max |Δ| {diff} against max |g| {scale}"
+        );
+    }
+}
+
 #[test]
 fn the_speaker_reproduces_a_tiny_worlds_training_instructions() {
     let t = tiny(6);
@@ -266,7 +321,13 @@ fn the_environment_mask_is_shared_by_all_views_and_episodes_and_spares_orientati
     );
     assert!(dropped.panorama.1.equal(&plain.panorama.1));
     assert!(dropped.candidates.1.equal(&plain.candidates.1));
-    assert!(route.panorama.0.equal(&(&plain_route.panorama.0 * &m)));
+    assert!(
+        route
+            .panorama
+            .0
+            .dense()
+            .equal(&(plain_route.panorama.0.dense() * &m))
+    );
     assert!(route.actions.0.equal(&(&plain_route.actions.0 * &m)));
     assert!(route.panorama.1.equal(&plain_route.panorama.1));
     assert!(route.dropout_applied && !plain_route.dropout_applied);
@@ -398,7 +459,7 @@ fn tied_draws_show_speaker_and_follower_one_mask_and_untied_two() {
         let (step, _) = featurizer.step_input(&env, &alive);
         featurizer.set_noise(&FeatureNoise::Clean);
         (
-            shared_mask(&route.panorama.0, &plain_route.panorama.0),
+            shared_mask(&route.panorama.0.dense(), &plain_route.panorama.0.dense()),
             shared_mask(&step.panorama.0.dense(), &plain_step.panorama.0.dense()),
         )
     };

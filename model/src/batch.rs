@@ -705,7 +705,13 @@ impl Featurizer {
             }
         }
         let (bt, tt, d, ot) = (b as i64, t as i64, self.dim as i64, o as i64);
-        let (panorama, applied) = self.visual_rows(&panorama_index);
+        let (panorama, applied) = match self.visual_rows_half(&panorama_index, VIEWS as i64) {
+            Some(half) => half,
+            None => {
+                let (panorama, applied) = self.visual_rows(&panorama_index);
+                (Visual::Dense(panorama.view([bt * tt, VIEWS as i64, d])), applied)
+            }
+        };
         let (actions, _) = self.visual_rows(&action_index);
         let views = Tensor::from_slice(&views).to_device(self.device);
         Ok(RouteInput {
@@ -716,7 +722,7 @@ impl Featurizer {
                     .to_device(self.device),
             ),
             panorama: (
-                panorama.view([bt, tt, VIEWS as i64, d]),
+                panorama,
                 self.orientation_table
                     .index_select(0, &views)
                     .view([bt, tt, VIEWS as i64, ot]),

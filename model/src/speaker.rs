@@ -19,6 +19,7 @@ use tch::{Device, Kind, Tensor};
 
 use crate::batch::{Noise, sample_row};
 use crate::layers::{BiLstm, LstmCell, drop, linear, padding_mask};
+use crate::rows::Visual;
 use crate::vocab::{BOS, EOS, PAD};
 
 /// Every size of the speaker; travels with its checkpoint.
@@ -80,8 +81,9 @@ impl From<&sim::dataset::Route> for RouteWalk {
 pub struct RouteInput {
     /// `[B, T, D]` visual and `[B, T, O]` orientation features of each step's action.
     pub actions: (Tensor, Tensor),
-    /// `[B, T, 36, D]` and `[B, T, 36, O]`: the views around the agent at each step.
-    pub panorama: (Tensor, Tensor),
+    /// `[B·T, 36, D]` and `[B, T, 36, O]`: the views around the agent at each step (the
+    /// visual part f16 from an f16 host store, see [`Visual`]).
+    pub panorama: (Visual, Tensor),
     /// Steps per route.
     pub lengths: Vec<i64>,
     /// Feature dropout or an environment mask was applied when the features were built,
@@ -194,20 +196,24 @@ impl Speaker {
         let (states, _) = self.route_encoder.run(&actions, &route.lengths);
         let states = drop(&states, d, noise);
         let n = batch * steps;
-        let visual = self
-            .drop_visual(&route.panorama.0, route, noise)
-            .view([n, 36, dim]);
+        // Dropout the speaker draws itself needs the f32 values; otherwise f16 stays f16.
+        let own_dropout = !route.dropout_applied && noise.is_some();
+        let visual = match (&route.panorama.0, own_dropout) {
+            (Visual::Half { values, scale }, false) => Visual::Half {
+                values: values.shallow_clone(),
+                scale: *scale,
+            },
+            (visual, _) => Visual::Dense(self.drop_visual(&visual.dense(), route, noise)),
+        };
         let orientation = route.panorama.1.view([n, 36, o]);
         let query = self.view_attention.forward(&states.view([n, -1]));
         let q = query.split_with_sizes([dim, o], 1);
-        let weights = (visual.bmm(&q[0].unsqueeze(2)) + orientation.bmm(&q[1].unsqueeze(2)))
-            .squeeze_dim(2)
-            .softmax(1, Kind::Float)
-            .unsqueeze(1);
+        let weights =
+            (visual.dot(&q[0]) + orientation.bmm(&q[1].unsqueeze(2)).squeeze_dim(2)).softmax(1, Kind::Float);
         let attended = Tensor::cat(
             &[
-                weights.bmm(&visual).squeeze_dim(1),
-                weights.bmm(&orientation).squeeze_dim(1),
+                visual.mix(&weights),
+                weights.unsqueeze(1).bmm(&orientation).squeeze_dim(1),
                 states.view([n, -1]),
             ],
             1,
