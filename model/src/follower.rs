@@ -74,10 +74,15 @@ impl FollowerConfig {
 /// The encoded instruction.
 #[derive(Debug)]
 pub struct Context {
-    /// `[B, L, 2·encoder_hidden]`.
+    /// `[B₀, L, 2·encoder_hidden]`, the rows of the batch it was encoded for.
     pub words: Tensor,
-    /// `[B, L]`, true at padding.
+    /// `[B₀, L]`, true at padding.
     pub padding: Tensor,
+    /// After [`Context::select`]: the rows of `words` that the batch's slots read, in
+    /// order (`None`: all of them). A selection shares `words` instead of copying it:
+    /// autograd holds the words of every step for its backward, and a rollout that
+    /// copied the alive rows whenever an episode finished held one copy per finish.
+    rows: Option<Tensor>,
 }
 
 /// The decoder's recurrent state: the instruction-aware h̃ and the LSTM cell, and the
@@ -141,19 +146,69 @@ impl Context {
             );
             (words, padding)
         };
-        let (words, padding): (Vec<Tensor>, Vec<Tensor>) = parts.iter().map(|p| padded(p)).unzip();
+        let dense: Vec<Context> = parts.iter().map(|p| p.dense()).collect();
+        let (words, padding): (Vec<Tensor>, Vec<Tensor>) = dense.iter().map(padded).unzip();
         Context {
             words: Tensor::cat(&words, 0),
             padding: Tensor::cat(&padding, 0),
+            rows: None,
         }
     }
 
-    /// The rows `index`.
+    /// The rows `index` (distinct) of the batch, sharing the words (see `Context::rows`).
     pub fn select(&self, index: &Tensor) -> Context {
+        let rows = match &self.rows {
+            Some(rows) => rows.index_select(0, index),
+            None => index.shallow_clone(),
+        };
         Context {
-            words: self.words.index_select(0, index),
-            padding: self.padding.index_select(0, index),
+            words: self.words.shallow_clone(),
+            padding: self.padding.shallow_clone(),
+            rows: Some(rows),
         }
+    }
+
+    /// The batch's own rows as their own tensors.
+    pub fn dense(&self) -> Context {
+        match &self.rows {
+            Some(rows) => Context {
+                words: self.words.index_select(0, rows),
+                padding: self.padding.index_select(0, rows),
+                rows: None,
+            },
+            None => Context {
+                words: self.words.shallow_clone(),
+                padding: self.padding.shallow_clone(),
+                rows: None,
+            },
+        }
+    }
+
+    /// Attention over the words for queries `[B, 2·encoder_hidden]` (one per slot): the
+    /// attended words `[B, 2·encoder_hidden]`. With a selection, scores and sums run over
+    /// all encoded rows (the queries scattered to their rows, zero elsewhere) and the
+    /// slots' rows are taken from the results; each slot's values are its own row's.
+    fn attend(&self, query: &Tensor) -> Tensor {
+        let Some(rows) = &self.rows else {
+            let beta = scores(&self.words, query)
+                .masked_fill(&self.padding, f64::NEG_INFINITY)
+                .softmax(1, Kind::Float);
+            return beta.unsqueeze(1).bmm(&self.words).squeeze_dim(1);
+        };
+        let all = self.words.size()[0];
+        let spread = |x: &Tensor| {
+            let size = x.size();
+            Tensor::zeros([all, size[1]], (x.kind(), x.device())).index_copy(0, rows, x)
+        };
+        let beta = scores(&self.words, &spread(query))
+            .index_select(0, rows)
+            .masked_fill(&self.padding.index_select(0, rows), f64::NEG_INFINITY)
+            .softmax(1, Kind::Float);
+        spread(&beta)
+            .unsqueeze(1)
+            .bmm(&self.words)
+            .squeeze_dim(1)
+            .index_select(0, rows)
     }
 }
 
@@ -298,7 +353,11 @@ impl Follower {
         let words = drop(&words, self.config.dropout, noise);
         let output = h_tilde.shallow_clone();
         (
-            Context { words, padding },
+            Context {
+                words,
+                padding,
+                rows: None,
+            },
             DecoderState {
                 h_tilde,
                 cell,
@@ -364,10 +423,7 @@ impl Follower {
             &state.cell,
         );
         let h_drop = drop(&h, d, noise);
-        let word_scores = scores(&context.words, &taped(WORD_ATTENTION, &h_drop))
-            .masked_fill(&context.padding, f64::NEG_INFINITY);
-        let beta = word_scores.softmax(1, Kind::Float);
-        let attended_words = beta.unsqueeze(1).bmm(&context.words).squeeze_dim(1);
+        let attended_words = context.attend(&taped(WORD_ATTENTION, &h_drop));
         let h_tilde = taped(ATTENTION_OUT, &Tensor::cat(&[&attended_words, &h_drop], 1)).tanh();
         let candidate_visual = self.drop_visual(&input.candidates.0, &input.visual_dropout, noise);
         let query = taped(CANDIDATE_ATTENTION, &drop(&h_tilde, d, noise));
@@ -428,6 +484,54 @@ pub fn clip_gradients(optimizer: &mut crate::rmsprop::RmsProp, max: f64) -> (f64
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A selected context shares the encoded words; a step on it gives the logits and the
+    /// encoder gradients of a step on a copy of the selected rows.
+    #[test]
+    fn a_selected_context_steps_as_a_copy_of_its_rows() {
+        tch::manual_seed(3);
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let mut config = FollowerConfig::paper(12, 8);
+        (
+            config.word_embedding,
+            config.encoder_hidden,
+            config.hidden,
+            config.orientation,
+        ) = (6, 5, 10, 4);
+        let f = Follower::new(&vs.root(), config);
+        let tokens = Tensor::from_slice2(&[[4i64, 7, 3, 0, 0], [5, 6, 8, 9, 3], [4, 4, 3, 0, 0]]);
+        let lengths = Tensor::from_slice(&[3i64, 5, 3]);
+        let keep = Tensor::from_slice(&[2i64, 0]);
+        let cpu = (Kind::Float, tch::Device::Cpu);
+        let input = StepInput {
+            previous_action: Tensor::randn([2, 4], cpu),
+            panorama: (
+                Visual::Dense(Tensor::randn([2, 36, 8], cpu)),
+                Tensor::randn([2, 36, 4], cpu),
+            ),
+            candidates: (
+                Visual::Dense(Tensor::randn([2, 3, 8], cpu)),
+                Tensor::randn([2, 3, 4], cpu),
+            ),
+            candidate_mask: Tensor::from_slice2(&[[true, true, false], [true, true, true]]),
+            visual_dropout: VisualDropout::Applied,
+        };
+        let embedding = f.embedding.ws.shallow_clone();
+        let run = |copy: bool| {
+            let (context, state) = f.encode(&tokens, &lengths, None);
+            let selected = context.select(&keep);
+            let context = if copy { selected.dense() } else { selected };
+            let (_, logits) = f.step(&context, &state.select(&keep), &input, None);
+            let loss = logits.log_softmax(1, Kind::Float).select(1, 0).sum(Kind::Float);
+            let grad = Tensor::run_backward(&[loss], &[&embedding], false, false).remove(0);
+            (logits, grad)
+        };
+        let (shared, shared_grad) = run(false);
+        let (copied, copied_grad) = run(true);
+        assert!(shared.allclose(&copied, 1e-6, 1e-6, false));
+        assert!(shared_grad.allclose(&copied_grad, 1e-6, 1e-7, false));
+        assert!(shared_grad.abs().sum(Kind::Float).double_value(&[]) > 0.0);
+    }
 
     /// The decoder's start, worked by stepping each direction's cell over the words by
     /// hand: h̃₀ = tanh(W · max_j ctx_j) and c₀ = [backward final cell; forward final
