@@ -489,7 +489,7 @@ fn an_f16_store_gives_the_f32_stores_rollout_and_gradients() {
             .unwrap()
             .step_input(&env, &alive);
         for visual in [&input.panorama.0, &input.candidates.0] {
-            assert_eq!(matches!(visual, model::rows::Visual::Half { .. }), half);
+            assert_eq!(matches!(visual, model::rows::Visual::Rows(_)), half);
         }
     }
     let (half, half_grads) = outcome(&f16_store);

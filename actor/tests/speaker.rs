@@ -207,7 +207,7 @@ fn an_f16_store_gives_the_f32_stores_speaker_loss_and_gradients() {
         let featurizer = Featurizer::new(store, &t.world, 16, Device::Cpu).unwrap();
         featurizer.set_noise(&FeatureNoise::Mask(EnvDropMask::new(5, 0.4, 16)));
         let (input, _, _) = teacher_batch(&t, &featurizer);
-        assert_eq!(matches!(input.panorama.0, model::rows::Visual::Half { .. }), half);
+        assert_eq!(matches!(input.panorama.0, model::rows::Visual::Rows(_)), half);
         adam.zero_grad();
         let loss = teacher_loss(&t, &speaker, &featurizer, Some(&Noise::new(3)));
         loss.backward();

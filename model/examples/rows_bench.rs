@@ -2,7 +2,7 @@
 //! a rollout meets them, 26 steps of distinct features, forward then backward: f32 `bmm`
 //! against the f16 rows kernels of `model::rows`. Prints milliseconds per step.
 //! `cargo run --release -p model --example rows_bench [threads]`.
-use model::rows::Visual;
+use model::rows::{Rows, Visual};
 use std::time::Instant;
 use tch::{Device, Kind, Tensor};
 
@@ -31,9 +31,6 @@ fn main() {
     let dense: Vec<Tensor> = halves.iter().map(|h| h.to_kind(Kind::Float) * 1.25).collect();
     for _ in 0..2 {
         time("f32 bmm", &|s| Visual::Dense(dense[s].shallow_clone()));
-        time("f16 rows", &|s| Visual::Half {
-            values: halves[s].shallow_clone(),
-            scale: 1.25,
-        });
+        time("f16 rows", &|s| Visual::Rows(Rows::of_values(&halves[s], 1.25)));
     }
 }

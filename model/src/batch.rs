@@ -15,7 +15,7 @@ use sim::{BatchEnv, ViewIndex, World};
 use tch::{Device, Kind, Tensor};
 
 use crate::follower::{StepInput, VisualDropout};
-use crate::rows::Visual;
+use crate::rows::{Rows, Visual};
 use crate::speaker::{RouteInput, RouteWalk};
 
 /// A route the speaker cannot describe.
@@ -82,6 +82,9 @@ pub struct Featurizer {
     dropout: std::cell::Cell<Option<(u64, f64)>>,
     /// The environment of the rollout running now, when it is a dropped-out one.
     environment: std::cell::RefCell<Option<EnvDropMask>>,
+    /// An f16 host store's values as a tensor over its own memory, which the model's
+    /// attention reads rows of in place ([`Rows`]).
+    half_table: Option<Tensor>,
 }
 
 /// What perturbs the visual features a policy is shown.
@@ -191,21 +194,39 @@ fn mask_chunk_as<const APPLY: bool>(base: u64, chunk_index: usize, keep: f64, ch
     });
 }
 
-/// Zeroes the values of an f16 chunk that the mask of [`mask_chunk`] drops (the same
-/// draws), leaving the kept ones unscaled.
-fn mask_chunk_zero(base: u64, chunk_index: usize, keep: f64, chunk: &mut [half::f16]) {
-    mask_quads(base, chunk_index, keep, chunk, |v, kept| {
-        // Branch-free: a dropped value's bits are and-ed with 0.
-        half::f16::from_bits(v.to_bits() & u16::from(kept).wrapping_neg())
-    });
+/// The keep bits of chunk `chunk_index` (`elements` values, at most [`MASK_CHUNK`]) of
+/// the mask of [`mask_chunk`] (the same draws) into `out`, bit i of byte i / 8 for value i.
+fn keep_bits_chunk(base: u64, chunk_index: usize, keep: f64, elements: usize, out: &mut [u8]) {
+    let (threshold, mut s) = quad_stream(base, chunk_index, keep);
+    out.fill(0);
+    for quad in 0..elements.div_ceil(4) {
+        let r = splitmix(&mut s);
+        let mut nibble = 0u8;
+        for lane in 0..4 {
+            nibble |= u8::from((r >> (16 * lane)) & 0xffff < threshold) << lane;
+        }
+        out[quad / 2] |= nibble << (4 * (quad % 2));
+    }
+    let tail = elements % 8;
+    if tail != 0 {
+        out[elements / 8] &= (1u8 << tail) - 1;
+    }
+}
+
+/// The threshold and generator state of chunk `chunk_index` of a mask drawn from `base`.
+fn quad_stream(base: u64, chunk_index: usize, keep: f64) -> (u64, u64) {
+    let threshold = (keep * 65536.0).round() as u64;
+    (
+        threshold,
+        base ^ (chunk_index as u64).wrapping_mul(0xd1b5_4a32_d192_ed03),
+    )
 }
 
 /// Each value `v` of chunk `chunk_index` becomes `op(v, kept)`, where `kept` comes from the
 /// mask drawn from `base` (probability `keep`, 16-bit resolution, four values per draw).
 #[inline(always)]
 fn mask_quads<T: Copy>(base: u64, chunk_index: usize, keep: f64, chunk: &mut [T], op: impl Fn(T, bool) -> T) {
-    let threshold = (keep * 65536.0).round() as u64;
-    let mut s = base ^ (chunk_index as u64).wrapping_mul(0xd1b5_4a32_d192_ed03);
+    let (threshold, mut s) = quad_stream(base, chunk_index, keep);
     let lanes = |r: u64| -> [bool; 4] { std::array::from_fn(|lane| (r >> (16 * lane)) & 0xffff < threshold) };
     let mut quads = chunk.chunks_exact_mut(4);
     for quad in &mut quads {
@@ -226,16 +247,21 @@ fn mask_quads<T: Copy>(base: u64, chunk_index: usize, keep: f64, chunk: &mut [T]
 /// Runs `fill(chunk_index, chunk)` over the [`MASK_CHUNK`]-sized chunks of `out`, on all
 /// cores when there are several chunks.
 fn for_each_chunk<T: Send>(out: &mut [T], fill: impl Fn(usize, &mut [T]) + Sync) {
+    for_each_chunk_of(out, MASK_CHUNK, fill);
+}
+
+/// [`for_each_chunk`] over chunks of `size`.
+fn for_each_chunk_of<T: Send>(out: &mut [T], size: usize, fill: impl Fn(usize, &mut [T]) + Sync) {
     let workers = std::thread::available_parallelism()
         .map_or(1, |n| n.get())
-        .min(out.len().div_ceil(MASK_CHUNK));
+        .min(out.len().div_ceil(size));
     if workers <= 1 {
-        for (i, chunk) in out.chunks_mut(MASK_CHUNK).enumerate() {
+        for (i, chunk) in out.chunks_mut(size).enumerate() {
             fill(i, chunk);
         }
         return;
     }
-    let chunks: Vec<(usize, &mut [T])> = out.chunks_mut(MASK_CHUNK).enumerate().collect();
+    let chunks: Vec<(usize, &mut [T])> = out.chunks_mut(size).enumerate().collect();
     let per_worker = chunks.len().div_ceil(workers);
     let mut chunks = chunks.into_iter();
     let fill = &fill;
@@ -339,43 +365,60 @@ impl HostTable {
         });
     }
 
-    /// Rows `index` as f16 into `out` (every value written): the store's values, zero where
-    /// the dropout mask drawn from `dropout` (the same draws as [`HostTable::gather_into`]'s)
-    /// or the environment mask drops one, and unscaled; the model multiplies by the masks'
-    /// scale. `None` when the store is not f16.
-    fn gather_half_into(
-        &self,
-        index: &[i64],
-        dim: usize,
-        dropout: Option<(&mut u64, f64)>,
-        environment: Option<&[f32]>,
-        out: &mut [half::f16],
-    ) -> Option<()> {
-        let data = self.store.as_f16()?;
-        let mask = dropout.map(|(state, keep)| (splitmix(state), keep));
-        for_each_chunk(out, |chunk_index, chunk| {
-            for (at, row, col, len) in segments(dim, chunk_index, chunk.len()) {
-                let target = &mut chunk[at..at + len];
-                match self.start(index[row] as usize, dim).map(|s| s + col) {
-                    Some(from) => target.copy_from_slice(&data[from..from + len]),
-                    None => target.fill(half::f16::ZERO),
-                }
-            }
-            if let Some((base, keep)) = mask {
-                mask_chunk_zero(base, chunk_index, keep, chunk);
-            }
-            if let Some(environment) = environment {
-                for (at, _, col, len) in segments(dim, chunk_index, chunk.len()) {
-                    for (v, m) in chunk[at..at + len].iter_mut().zip(&environment[col..col + len]) {
-                        if *m == 0.0 {
-                            *v = half::f16::ZERO;
-                        }
-                    }
-                }
-            }
-        });
-        Some(())
+    /// The store offset of each table row of `index` (-1 for the zero row).
+    fn offsets(&self, index: &[i64], dim: usize) -> Vec<i64> {
+        index
+            .iter()
+            .map(|&row| self.start(row as usize, dim).map_or(-1, |s| s as i64))
+            .collect()
     }
+}
+
+/// The keep bits of `count` values in rows of `dim` under the dropout mask drawn from
+/// `dropout` (the same draws as [`HostTable::gather_into`]'s) and the environment mask
+/// `environment`; `None` when neither applies.
+fn keep_bits(
+    count: usize,
+    dim: usize,
+    dropout: Option<(&mut u64, f64)>,
+    environment: Option<&[f32]>,
+) -> Option<Vec<u8>> {
+    if dropout.is_none() && environment.is_none() {
+        return None;
+    }
+    let mut bits = vec![0xffu8; count.div_ceil(8)];
+    if let Some((state, keep)) = dropout {
+        let base = splitmix(state);
+        // MASK_CHUNK values are MASK_CHUNK / 8 whole bytes: chunks never share a byte.
+        for_each_chunk_of(&mut bits, MASK_CHUNK / 8, |chunk_index, out| {
+            let elements = (count - chunk_index * MASK_CHUNK).min(MASK_CHUNK);
+            keep_bits_chunk(base, chunk_index, keep, elements, out);
+        });
+    }
+    if let Some(environment) = environment {
+        if dim % 8 == 0 {
+            let row: Vec<u8> = environment
+                .chunks_exact(8)
+                .map(|c| {
+                    c.iter()
+                        .enumerate()
+                        .fold(0u8, |b, (i, m)| b | (u8::from(*m != 0.0) << i))
+                })
+                .collect();
+            for chunk in bits.chunks_mut(row.len()) {
+                for (b, r) in chunk.iter_mut().zip(&row) {
+                    *b &= r;
+                }
+            }
+        } else {
+            for i in 0..count {
+                if environment[i % dim] == 0.0 {
+                    bits[i / 8] &= !(1u8 << (i % 8));
+                }
+            }
+        }
+    }
+    Some(bits)
 }
 
 /// The row segments `(offset in chunk, row, column, length)` of chunk `chunk_index`
@@ -452,9 +495,9 @@ impl Featurizer {
             store: store.clone(),
             rows,
         };
-        let visual = match device {
-            Device::Cpu => Table::Host(visual),
-            _ => Table::Device(visual.to_tensor(dim, device)),
+        let (visual, half_table) = match device {
+            Device::Cpu => (Table::Host(visual), crate::rows::store_table(store)),
+            _ => (Table::Device(visual.to_tensor(dim, device)), None),
         };
         let table = ViewOrientationTable::default();
         let mut orient = Vec::with_capacity(VIEWS * VIEWS * orientation);
@@ -480,6 +523,7 @@ impl Featurizer {
             device,
             dropout: std::cell::Cell::new(None),
             environment: std::cell::RefCell::new(None),
+            half_table,
         })
     }
 
@@ -517,6 +561,7 @@ impl Featurizer {
     pub fn on_device_table(mut self) -> Featurizer {
         if let Table::Host(host) = &self.visual {
             self.visual = Table::Device(host.to_tensor(self.dim, self.device));
+            self.half_table = None;
         }
         self
     }
@@ -569,35 +614,22 @@ impl Featurizer {
         (rows, dropout.is_some() || environment.is_some())
     }
 
-    /// Rows `index` of an f16 host table as [`Visual::Half`] `[index.len() / n, n, D]`,
+    /// Rows `index` of an f16 host table as [`Visual::Rows`] `[index.len() / n, n, D]`,
     /// with the current feature dropout (one draw from its state) and environment mask,
     /// and whether anything was applied; `None` for other tables.
     fn visual_rows_half(&self, index: &[i64], n: i64) -> Option<(Visual, bool)> {
-        let Table::Host(host) = &self.visual else {
+        let (Table::Host(host), Some(table)) = (&self.visual, &self.half_table) else {
             return None;
         };
-        host.store.as_f16()?;
         let dropout = self.dropout.get();
         let environment = self.environment.borrow();
-        let rows = Tensor::empty(
-            [index.len() as i64 / n, n, self.dim as i64],
-            (Kind::Half, Device::Cpu),
-        );
-        let len = index.len() * self.dim;
         let mut state = dropout;
-        if len > 0 {
-            // SAFETY: `rows` is a fresh contiguous f16 tensor of `len` values that nothing
-            // else references while the slice lives.
-            #[allow(unsafe_code)]
-            let out = unsafe { std::slice::from_raw_parts_mut(rows.data_ptr().cast::<half::f16>(), len) };
-            host.gather_half_into(
-                index,
-                self.dim,
-                state.as_mut().map(|(s, keep)| (s, *keep)),
-                environment.as_ref().map(|m| m.values()),
-                out,
-            )?;
-        }
+        let bits = keep_bits(
+            index.len() * self.dim,
+            self.dim,
+            state.as_mut().map(|(s, keep)| (s, *keep)),
+            environment.as_ref().map(|m| m.values()),
+        );
         self.dropout.set(state);
         // The kept values' multiplier of each mask (all of a mask's nonzero values are equal).
         let mut scale = 1.0f32;
@@ -607,16 +639,20 @@ impl Featurizer {
         if let Some(mask) = environment.as_ref() {
             scale *= mask.values().iter().copied().find(|&m| m != 0.0).unwrap_or(1.0);
         }
-        let visual = Visual::Half {
-            values: rows,
-            scale: f64::from(scale),
-        };
-        Some((visual, dropout.is_some() || environment.is_some()))
+        let offsets = Tensor::from_slice(&host.offsets(index, self.dim)).view([index.len() as i64 / n, n]);
+        let rows = Rows::new(
+            table.shallow_clone(),
+            offsets,
+            bits.map(|b| Tensor::from_slice(&b)),
+            self.dim as i64,
+            f64::from(scale),
+        );
+        Some((Visual::Rows(rows), dropout.is_some() || environment.is_some()))
     }
 
     /// The visual features of the panorama and candidate rows, `[B, 36, D]` and
     /// `[B, K, D]`, and how feature dropout reaches them. From an f16 host table they stay
-    /// f16 ([`Visual::Half`]); otherwise f32.
+    /// f16, read in place ([`Visual::Rows`]); otherwise f32.
     fn visual_inputs(
         &self,
         panorama_index: &[i64],
@@ -847,23 +883,22 @@ mod tests {
                     .zip(&expected)
                     .all(|(x, y)| x.to_bits() == y.to_bits())
             );
-            // The f16 gather zeroes the same values and leaves the scale to the model:
-            // f32(value) · (1/keep) is the f32 gather's value (bit for bit but for the sign of
-            // a dropped negative value's zero).
-            if table.store.as_f16().is_some() {
+            // The keep bits and rows read in place give the fused f32 gather's values.
+            if let Some(values) = crate::rows::store_table(&table.store) {
                 let mut c = 99u64;
-                let mut half_rows = vec![half::f16::ZERO; index.len() * dim];
-                table
-                    .gather_half_into(&index, dim, Some((&mut c, 0.7)), None, &mut half_rows)
-                    .unwrap();
+                let bits = keep_bits(index.len() * dim, dim, Some((&mut c, 0.7)), None).unwrap();
                 assert_eq!(c, b, "one draw from the state");
-                let scale = (1.0 / 0.7f64) as f32;
-                assert!(
-                    half_rows
-                        .iter()
-                        .zip(&fused)
-                        .all(|(h, f)| h.to_f32() * scale == *f)
+                let offsets = Tensor::from_slice(&table.offsets(&index, dim)).view([-1, 1]);
+                let rows = Rows::new(
+                    values,
+                    offsets,
+                    Some(Tensor::from_slice(&bits)),
+                    dim as i64,
+                    (1.0 / 0.7f64) as f32 as f64,
                 );
+                let read = Vec::<f32>::try_from(rows.dense().view([-1])).unwrap();
+                // Equal, bit for bit but for the sign of a dropped negative value's zero.
+                assert!(read.iter().zip(&fused).all(|(r, f)| r == f));
             }
         }
     }

@@ -372,11 +372,7 @@ impl Follower {
             (Some(n), VisualDropout::FromNoise, _) => {
                 Visual::Dense(n.dropout(&visual.dense(), self.config.feature_dropout))
             }
-            (_, _, Visual::Dense(t)) => Visual::Dense(t.shallow_clone()),
-            (_, _, Visual::Half { values, scale }) => Visual::Half {
-                values: values.shallow_clone(),
-                scale: *scale,
-            },
+            _ => visual.shallow_clone(),
         }
     }
 

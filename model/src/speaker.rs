@@ -199,10 +199,7 @@ impl Speaker {
         // Dropout the speaker draws itself needs the f32 values; otherwise f16 stays f16.
         let own_dropout = !route.dropout_applied && noise.is_some();
         let visual = match (&route.panorama.0, own_dropout) {
-            (Visual::Half { values, scale }, false) => Visual::Half {
-                values: values.shallow_clone(),
-                scale: *scale,
-            },
+            (Visual::Rows(rows), false) => Visual::Rows(rows.shallow_clone()),
             (visual, _) => Visual::Dense(self.drop_visual(&visual.dense(), route, noise)),
         };
         let orientation = route.panorama.1.view([n, 36, o]);
