@@ -10,7 +10,7 @@ use model::rmsprop::RmsProp;
 use model::{Follower, FollowerConfig, Vocab};
 use sim::dataset::Split;
 use sim::env::{EnvConfig, EpisodeStart};
-use sim::features::FeatureStore;
+use sim::features::{Dtype, FeatureStore};
 use sim::synth::{SynthConfig, write_world};
 use sim::{BatchEnv, World};
 use tch::{Device, Kind, Tensor, nn};
@@ -448,21 +448,8 @@ fn the_host_and_device_feature_paths_give_the_same_rollout() {
 #[test]
 fn an_f16_store_gives_the_f32_stores_rollout_and_gradients() {
     let t = tiny();
-    let values: Vec<half::f16> = t
-        .store
-        .as_f32()
-        .unwrap()
-        .iter()
-        .map(|&x| half::f16::from_f32(x))
-        .collect();
-    let dim = t.store.dim();
-    let f16_store = FeatureStore::from_f16(t.store.keys().to_vec(), dim, values.clone()).unwrap();
-    let f32_store = FeatureStore::from_f32(
-        t.store.keys().to_vec(),
-        dim,
-        values.iter().map(|x| x.to_f32()).collect(),
-    )
-    .unwrap();
+    let f16_store = t.store.converted(Dtype::F16);
+    let f32_store = f16_store.converted(Dtype::F32);
     let vs = nn::VarStore::new(Device::Cpu);
     let follower = Follower::new(&vs.root(), small_config(&t.vocab, 0.3));
     let mut optimizer = RmsProp::new(vs.variables(), 1e-4);

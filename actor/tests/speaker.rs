@@ -13,7 +13,7 @@ use model::{Follower, FollowerConfig, Vocab, speaker};
 use sim::World;
 use sim::dataset::Split;
 use sim::env::EnvConfig;
-use sim::features::FeatureStore;
+use sim::features::{Dtype, FeatureStore};
 use sim::synth::{SynthConfig, write_world};
 use tch::{Device, Kind, Tensor, nn};
 
@@ -186,20 +186,8 @@ fn same_words(a: &[model::speaker::Written], b: &[model::speaker::Written]) {
 #[test]
 fn an_f16_store_gives_the_f32_stores_speaker_loss_and_gradients() {
     let t = tiny(6);
-    let values: Vec<half::f16> = t
-        .store
-        .as_f32()
-        .unwrap()
-        .iter()
-        .map(|&x| half::f16::from_f32(x))
-        .collect();
-    let f16_store = FeatureStore::from_f16(t.store.keys().to_vec(), 16, values.clone()).unwrap();
-    let f32_store = FeatureStore::from_f32(
-        t.store.keys().to_vec(),
-        16,
-        values.iter().map(|x| x.to_f32()).collect(),
-    )
-    .unwrap();
+    let f16_store = t.store.converted(Dtype::F16);
+    let f32_store = f16_store.converted(Dtype::F32);
     let vs = nn::VarStore::new(Device::Cpu);
     let speaker = Speaker::new(&vs.root(), small(&t.vocab, 0.3));
     let mut adam = Adam::new(vs.variables(), 1e-4);

@@ -271,6 +271,22 @@ impl FeatureStore {
         })
     }
 
+    /// The same rows in memory as `dtype` (f32 → f16 rounds to nearest); the store itself
+    /// when it already is.
+    pub fn converted(&self, dtype: Dtype) -> FeatureStore {
+        let keys = self.keys.clone();
+        let store = match (dtype, self.as_f32(), self.as_f16()) {
+            (Dtype::F16, Some(values), _) => {
+                FeatureStore::from_f16(keys, self.dim, values.iter().map(|&x| f16::from_f32(x)).collect())
+            }
+            (Dtype::F32, _, Some(values)) => {
+                FeatureStore::from_f32(keys, self.dim, values.iter().map(|x| x.to_f32()).collect())
+            }
+            _ => return self.clone(),
+        };
+        store.expect("the keys of an existing store are distinct")
+    }
+
     /// Memory-maps a binary store, verifying header, key table and data checksums.
     pub fn open(path: &Path) -> Result<FeatureStore, StoreError> {
         FeatureStore::open_with(path, true)
