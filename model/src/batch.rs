@@ -201,16 +201,22 @@ fn keep_bits_chunk(base: u64, chunk_index: usize, keep: f64, elements: usize, ou
     out.fill(0);
     for quad in 0..elements.div_ceil(4) {
         let r = splitmix(&mut s);
-        let mut nibble = 0u8;
-        for lane in 0..4 {
-            nibble |= u8::from((r >> (16 * lane)) & 0xffff < threshold) << lane;
-        }
+        let nibble = kept_lanes(r, threshold)
+            .iter()
+            .enumerate()
+            .fold(0u8, |n, (lane, &k)| n | (u8::from(k) << lane));
         out[quad / 2] |= nibble << (4 * (quad % 2));
     }
     let tail = elements % 8;
     if tail != 0 {
         out[elements / 8] &= (1u8 << tail) - 1;
     }
+}
+
+/// Which of the four values one draw `r` covers are kept (16 bits each against `threshold`).
+#[inline(always)]
+fn kept_lanes(r: u64, threshold: u64) -> [bool; 4] {
+    std::array::from_fn(|lane| (r >> (16 * lane)) & 0xffff < threshold)
 }
 
 /// The threshold and generator state of chunk `chunk_index` of a mask drawn from `base`.
@@ -227,17 +233,16 @@ fn quad_stream(base: u64, chunk_index: usize, keep: f64) -> (u64, u64) {
 #[inline(always)]
 fn mask_quads<T: Copy>(base: u64, chunk_index: usize, keep: f64, chunk: &mut [T], op: impl Fn(T, bool) -> T) {
     let (threshold, mut s) = quad_stream(base, chunk_index, keep);
-    let lanes = |r: u64| -> [bool; 4] { std::array::from_fn(|lane| (r >> (16 * lane)) & 0xffff < threshold) };
     let mut quads = chunk.chunks_exact_mut(4);
     for quad in &mut quads {
-        let kept = lanes(splitmix(&mut s));
+        let kept = kept_lanes(splitmix(&mut s), threshold);
         for (slot, k) in quad.iter_mut().zip(kept) {
             *slot = op(*slot, k);
         }
     }
     let rest = quads.into_remainder();
     if !rest.is_empty() {
-        let kept = lanes(splitmix(&mut s));
+        let kept = kept_lanes(splitmix(&mut s), threshold);
         for (slot, k) in rest.iter_mut().zip(kept) {
             *slot = op(*slot, k);
         }
@@ -631,13 +636,13 @@ impl Featurizer {
             environment.as_ref().map(|m| m.values()),
         );
         self.dropout.set(state);
-        // The kept values' multiplier of each mask (all of a mask's nonzero values are equal).
+        // The kept values' multiplier of each mask, 1/keep as `dropout_mask` writes it.
         let mut scale = 1.0f32;
         if let Some((_, keep)) = dropout {
             scale *= (1.0 / keep) as f32;
         }
         if let Some(mask) = environment.as_ref() {
-            scale *= mask.values().iter().copied().find(|&m| m != 0.0).unwrap_or(1.0);
+            scale *= (1.0 / (1.0 - mask.p)) as f32;
         }
         let offsets = Tensor::from_slice(&host.offsets(index, self.dim)).view([index.len() as i64 / n, n]);
         let rows = Rows::new(

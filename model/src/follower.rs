@@ -368,8 +368,8 @@ impl Follower {
 
     /// Feature dropout on visual features, unless the featurizer has applied it.
     fn drop_visual(&self, visual: &Visual, how: &VisualDropout, noise: Option<&Noise>) -> Visual {
-        match (noise, how, visual) {
-            (Some(n), VisualDropout::FromNoise, _) => {
+        match (noise, how) {
+            (Some(n), VisualDropout::FromNoise) => {
                 Visual::Dense(n.dropout(&visual.dense(), self.config.feature_dropout))
             }
             _ => visual.shallow_clone(),
