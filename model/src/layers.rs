@@ -61,7 +61,8 @@ impl LstmCell {
         }
     }
 
-    /// `(h, c)` after reading `x`.
+    /// `(h, c)` after reading `x` (the reference the decoders' own steps are tested against).
+    #[cfg(test)]
     pub(crate) fn step(&self, x: &Tensor, h: &Tensor, c: &Tensor) -> (Tensor, Tensor) {
         x.lstm_cell(
             &[h, c],

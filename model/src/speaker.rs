@@ -98,10 +98,34 @@ pub struct RouteContext {
     pub padding: Tensor,
 }
 
-impl RouteContext {
-    fn select(&self, index: &Tensor) -> RouteContext {
-        RouteContext {
-            states: self.states.index_select(0, index),
+/// Words a trained speaker's decode typically writes (R2R instructions average 29).
+const TYPICAL_WORDS: i64 = 30;
+
+/// A decode's per-step weights, see [`Speaker::decoder_for`].
+struct StepWeights {
+    /// `[V, 4H]`: each word's input gates with both biases, when built.
+    words: Option<Tensor>,
+    /// `b_ih + b_hh`, for steps without the word table.
+    bias: Tensor,
+    /// `[N, T, H]` attention keys and values of the context states.
+    keys: Tensor,
+    values: Tensor,
+    /// `W_O2ᵀ` and `W_hhᵀ`, contiguous.
+    out_hidden: Tensor,
+    hh: Tensor,
+    padding: Tensor,
+}
+
+impl StepWeights {
+    /// The weights of the decodes of rows `index` of the context.
+    fn select(&self, index: &Tensor) -> StepWeights {
+        StepWeights {
+            words: self.words.as_ref().map(Tensor::shallow_clone),
+            bias: self.bias.shallow_clone(),
+            keys: self.keys.index_select(0, index),
+            values: self.values.index_select(0, index),
+            out_hidden: self.out_hidden.shallow_clone(),
+            hh: self.hh.shallow_clone(),
             padding: self.padding.index_select(0, index),
         }
     }
@@ -327,17 +351,70 @@ impl Speaker {
             .forward(&drop(&h_tilde, self.config.dropout, noise))
     }
 
-    /// One decoding step: `(h, c)` after reading `words` (`[N]`) and the log-probabilities
-    /// `[N, V]` of the next word.
+    /// What every step of a decode reuses, computed once per decode from the weights and
+    /// the route context (inference only: no dropout). The step then computes, with the
+    /// same values up to rounding as [`Speaker::word_logits`] after the decoder cell:
+    ///
+    /// ```text
+    /// gates_k = G[w_{k−1}] + W_hh h_{k−1}          G = E W_ihᵀ + b_ih + b_hh, [V, 4H]
+    /// δ_k     = softmax_t(h_k · K_t)               K_t = W_Cᵀ c_t
+    /// h̃_k     = tanh(Σ_t δ_{k,t} P_t + W_O2 h_k)   P_t = W_O1 c_t,  W_O = [W_O1 | W_O2]
+    /// ```
+    ///
+    /// which leaves, per step, the products by W_hh, W_O2 and the projection: about 60 %
+    /// of the multiply-adds of the plain step at the paper's sizes (a decode's steps are
+    /// its time: back translation decodes 64 routes at once, up to 121 steps). The word
+    /// table `G` costs `V` rows of the input product once, so it is built only when a
+    /// decode's rows are likely to outnumber it (see [`Speaker::decoder_for`]).
+    fn decoder_for(&self, context: &RouteContext) -> StepWeights {
+        let hidden = self.config.hidden;
+        let rows = context.states.size()[0];
+        let bias = &self.decoder.b_ih + &self.decoder.b_hh;
+        // A decode of a trained speaker runs about 30 steps; the table pays for itself
+        // when its V rows are fewer than the decode's input rows.
+        let words = (rows * TYPICAL_WORDS >= self.config.vocab_size)
+            .then(|| self.embedding.ws.matmul(&self.decoder.w_ih.tr()) + &bias);
+        let out = self.word_attention_out.ws.split_with_sizes([hidden, hidden], 1);
+        StepWeights {
+            words,
+            bias,
+            keys: context.states.matmul(&self.word_attention.ws),
+            values: context.states.matmul(&out[0].tr()),
+            out_hidden: out[1].tr().contiguous(),
+            hh: self.decoder.w_hh.tr().contiguous(),
+            padding: context.padding.shallow_clone(),
+        }
+    }
+
+    /// One decoding step on precomputed weights: `(h, c)` after reading `words` (`[N]`)
+    /// and the log-probabilities `[N, V]` of the next word.
     fn step(
         &self,
-        context: &RouteContext,
+        weights: &StepWeights,
         words: &Tensor,
         h: &Tensor,
         c: &Tensor,
     ) -> (Tensor, Tensor, Tensor) {
-        let (h, c) = self.decoder.step(&self.embedding.forward(words), h, c);
-        let logits = self.word_logits(&h.unsqueeze(1), context, None).squeeze_dim(1);
+        let input = match &weights.words {
+            Some(table) => table.index_select(0, words),
+            None => self.embedding.forward(words).matmul(&self.decoder.w_ih.tr()) + &weights.bias,
+        };
+        let gates = input.addmm(h, &weights.hh).chunk(4, 1);
+        let c = gates[1].sigmoid() * c + gates[0].sigmoid() * gates[2].tanh();
+        let h = gates[3].sigmoid() * c.tanh();
+        let scores = weights
+            .keys
+            .bmm(&h.unsqueeze(2))
+            .squeeze_dim(2)
+            .masked_fill(&weights.padding, f64::NEG_INFINITY)
+            .softmax(1, Kind::Float);
+        let h_tilde = scores
+            .unsqueeze(1)
+            .bmm(&weights.values)
+            .squeeze_dim(1)
+            .addmm(&h, &weights.out_hidden)
+            .tanh();
+        let logits = self.projection.forward(&h_tilde);
         (h, c, logits.log_softmax(1, Kind::Float))
     }
 
@@ -372,8 +449,9 @@ impl Speaker {
             .collect();
         let mut done = vec![false; n as usize];
         let mut state = sampling.map_or(0, |(_, seed)| seed);
+        let weights = self.decoder_for(context);
         for _ in 0..=self.config.max_words {
-            let (h2, c2, log_probs) = self.step(context, &words, &h, &c);
+            let (h2, c2, log_probs) = self.step(&weights, &words, &h, &c);
             (h, c) = (h2, c2);
             let chosen: Vec<i64> = match sampling {
                 None => Vec::try_from(log_probs.argmax(1, false).to_device(Device::Cpu)).expect("words"),
@@ -427,13 +505,14 @@ impl Speaker {
         let mut live: Vec<(usize, Vec<i64>, f64)> = (0..routes).map(|r| (r, Vec::new(), 0.0)).collect();
         let mut ended: Vec<Vec<(Vec<i64>, f64)>> = vec![Vec::new(); routes];
         let (mut h, mut c) = self.zero_state(routes as i64, device);
-        let mut rows_context = context.select(&Tensor::arange(routes as i64, (Kind::Int64, device)));
+        let all = self.decoder_for(context);
+        let mut rows_weights = all.select(&Tensor::arange(routes as i64, (Kind::Int64, device)));
         let mut words = Tensor::full([routes as i64], BOS, (Kind::Int64, device));
         for _ in 0..=self.config.max_words {
             if live.is_empty() {
                 break;
             }
-            let (h2, c2, log_probs) = self.step(&rows_context, &words, &h, &c);
+            let (h2, c2, log_probs) = self.step(&rows_weights, &words, &h, &c);
             let host = Vec::<f32>::try_from(log_probs.to_device(Device::Cpu).view([-1])).expect("log-probs");
             // Candidates per route: (score, parent row, word).
             let mut per_route: Vec<Vec<(f64, usize, i64)>> = vec![Vec::new(); routes];
@@ -492,7 +571,7 @@ impl Speaker {
             c = c2.index_select(0, &parent_rows);
             let route_rows =
                 Tensor::from_slice(&live.iter().map(|x| x.0 as i64).collect::<Vec<_>>()).to_device(device);
-            rows_context = context.select(&route_rows);
+            rows_weights = all.select(&route_rows);
             words = Tensor::from_slice(&keep.iter().map(|&i| next_words[i]).collect::<Vec<_>>())
                 .to_device(device);
         }
@@ -520,4 +599,50 @@ pub fn clip_gradients(optimizer: &mut crate::adam::Adam, max: f64) -> (f64, f64)
         optimizer.clip_grad_norm(encoder, max),
         optimizer.clip_grad_norm(|n| !encoder(n), max),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A decode step on precomputed weights gives the log-probabilities and states of the
+    /// plain step (embedding, LSTM cell, [`Speaker::word_logits`]), with and without the
+    /// word table, padded context positions left out.
+    #[test]
+    fn a_step_on_precomputed_weights_equals_the_plain_step() {
+        tch::manual_seed(11);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let mut config = SpeakerConfig::paper(70, 8);
+        (config.word_embedding, config.hidden, config.orientation) = (6, 10, 4);
+        let speaker = Speaker::new(&vs.root(), config);
+        let cpu = (Kind::Float, Device::Cpu);
+        // One route decodes without the table (1 · 30 < 70 words), four with it.
+        for (routes, table) in [(1i64, false), (4, true)] {
+            let lengths: Vec<i64> = (0..routes).map(|r| 5 - r).collect();
+            let context = RouteContext {
+                states: Tensor::randn([routes, 5, 10], cpu),
+                padding: padding_mask(&lengths, 5, Device::Cpu),
+            };
+            let weights = speaker.decoder_for(&context);
+            assert_eq!(weights.words.is_some(), table);
+            let words = Tensor::from_slice(&(0..routes).map(|r| 3 + 7 * r).collect::<Vec<_>>());
+            let (h, c) = (Tensor::randn([routes, 10], cpu), Tensor::randn([routes, 10], cpu));
+            let (h2, c2, log_probs) = tch::no_grad(|| speaker.step(&weights, &words, &h, &c));
+            let (h1, c1) = speaker.decoder.step(&speaker.embedding.forward(&words), &h, &c);
+            let plain = speaker
+                .word_logits(&h1.unsqueeze(1), &context, None)
+                .squeeze_dim(1)
+                .log_softmax(1, Kind::Float);
+            assert!(h2.allclose(&h1, 1e-5, 1e-6, false));
+            assert!(c2.allclose(&c1, 1e-5, 1e-6, false));
+            assert!(log_probs.allclose(&plain, 1e-5, 1e-5, false));
+            // The padded positions matter: attending them too changes the result.
+            let open = RouteContext {
+                states: context.states.shallow_clone(),
+                padding: Tensor::zeros([routes, 5], (Kind::Bool, Device::Cpu)),
+            };
+            let (_, _, unpadded) = tch::no_grad(|| speaker.step(&speaker.decoder_for(&open), &words, &h, &c));
+            assert_eq!(unpadded.allclose(&log_probs, 1e-5, 1e-5, false), routes == 1);
+        }
+    }
 }
