@@ -4,7 +4,7 @@
 
 use model::batch::{FeatureNoise, Featurizer, RouteError};
 use model::bleu::{Bleu, Convention, corpus_bleu};
-use model::speaker::{Decoding, RouteWalk, Speaker, Written};
+use model::speaker::{Decoding, RouteContext, RouteWalk, Speaker, Written};
 use model::vocab::Vocab;
 use sim::World;
 use sim::dataset::Split;
@@ -40,35 +40,46 @@ pub fn write_instructions(
     Ok(out)
 }
 
-/// Back translation (paper §3.3.1): the speaker writes, greedily and in one batch, an
-/// instruction for each augmentation route under the speaker's side of `draw`; the
-/// episodes the follower then trains on, with those instructions.
+/// Back translation (paper §3.3.1): the speaker writes, greedily, an instruction for each
+/// augmentation route of each group under the speaker's side of the group's draw; the
+/// episodes the follower then trains on, with those instructions, per group. Each group
+/// is encoded under its own draw, and all of them are decoded in one batch (a decode step
+/// costs less per route at 128 routes than at 64).
 pub fn back_translate(
     speaker: &Speaker,
     featurizer: &Featurizer,
     world: &World,
-    routes: &[&sim::dataset::Route],
-    draw: &EnvironmentDraw,
-) -> Result<Vec<EpisodeInput>, RouteError> {
-    let walks: Vec<RouteWalk> = routes.iter().map(|r| RouteWalk::from(*r)).collect();
-    featurizer.set_noise(&draw.speaker_noise(featurizer.dim()));
-    let written = write_instructions(speaker, featurizer, world, &walks, Decoding::Greedy, walks.len());
-    featurizer.set_noise(&FeatureNoise::Clean);
-    Ok(written?
-        .into_iter()
-        .zip(routes)
-        .map(|(w, r)| {
-            let tokens = instruction_tokens(w.tokens);
-            EpisodeInput {
-                instr_id: bt_instr_id(r),
-                start: EpisodeStart {
-                    scan: r.scan,
-                    start: r.start(),
-                    goal: r.goal(),
-                    heading: r.heading,
-                },
-                tokens,
-            }
+    groups: &[(&[&sim::dataset::Route], &EnvironmentDraw)],
+) -> Result<Vec<Vec<EpisodeInput>>, RouteError> {
+    let mut contexts = Vec::with_capacity(groups.len());
+    for (routes, draw) in groups {
+        let walks: Vec<RouteWalk> = routes.iter().map(|r| RouteWalk::from(*r)).collect();
+        featurizer.set_noise(&draw.speaker_noise(featurizer.dim()));
+        let input = featurizer.route_input(world, &walks);
+        featurizer.set_noise(&FeatureNoise::Clean);
+        let input = input?;
+        contexts.push(tch::no_grad(|| speaker.encode(&input, None)));
+    }
+    let mut written = speaker
+        .write(&RouteContext::cat(&contexts), Decoding::Greedy)
+        .into_iter();
+    Ok(groups
+        .iter()
+        .map(|(routes, _)| {
+            routes
+                .iter()
+                .zip(written.by_ref())
+                .map(|(r, w)| EpisodeInput {
+                    instr_id: bt_instr_id(r),
+                    start: EpisodeStart {
+                        scan: r.scan,
+                        start: r.start(),
+                        goal: r.goal(),
+                        heading: r.heading,
+                    },
+                    tokens: instruction_tokens(w.tokens),
+                })
+                .collect()
         })
         .collect())
 }

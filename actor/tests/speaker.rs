@@ -498,8 +498,30 @@ fn a_back_translation_record_replays_bit_exactly() {
             seed: 9,
             p: 0.4,
         };
-        let inputs = back_translate(&speaker, &featurizer, &t.world, &routes, &draw).unwrap();
+        let inputs = back_translate(&speaker, &featurizer, &t.world, &[(&routes, &draw)])
+            .unwrap()
+            .remove(0);
         assert_eq!(inputs.len(), routes.len());
+        // Decoded together with another draw's shorter routes (their context padded to
+        // this group's length), each group gets the words it gets alone.
+        let other = EnvironmentDraw { seed: 10, ..draw };
+        let longest = routes.iter().map(|r| r.path.len()).max().unwrap();
+        let short: Vec<&sim::dataset::Route> = routes
+            .iter()
+            .copied()
+            .filter(|r| r.path.len() < longest)
+            .collect();
+        assert!(!short.is_empty() && short.len() < routes.len());
+        let both = back_translate(
+            &speaker,
+            &featurizer,
+            &t.world,
+            &[(&short, &other), (&routes, &draw)],
+        )
+        .unwrap();
+        let alone = back_translate(&speaker, &featurizer, &t.world, &[(&short, &other)]).unwrap();
+        assert_eq!(both[0], alone[0]);
+        assert_eq!(both[1], inputs);
         assert!(inputs.iter().all(|e| e.tokens.last() == Some(&model::vocab::EOS)));
         let spec = RolloutSpec {
             feedback: Feedback::Sample,

@@ -503,28 +503,44 @@ impl<'a> Trainer<'a> {
             Some(bt) if bt_here => bt.actors.len(),
             _ => 0,
         };
-        for k in 0..bt_actors {
-            let bt = self.back_translation.as_mut().expect("back translation");
-            let policy = Policy {
-                follower: &self.follower,
-                featurizer: &self.featurizer,
-                vocab: self.vocab,
-            };
-            let a = &mut bt.actors[k];
-            let actor_seed = derive_seed(seed, u64::from(a.id));
-            let draw = bt_draw(bt.kind, bt.p, actor_seed);
-            let routes: Vec<&sim::dataset::Route> = a
-                .next_batch(mix.batch)
-                .into_iter()
-                .map(|i| &bt.routes[i])
+        // Every back-translation rollout's routes and draw, their instructions written in
+        // one decode, then the rollouts one after the other.
+        let mut planned_bt = Vec::with_capacity(bt_actors);
+        if let Some(bt) = self.back_translation.as_mut().filter(|_| bt_actors > 0) {
+            for a in &mut bt.actors {
+                let actor_seed = derive_seed(seed, u64::from(a.id));
+                let routes = a.next_batch(mix.batch);
+                planned_bt.push((actor_seed, bt_draw(bt.kind, bt.p, actor_seed), routes));
+            }
+        }
+        if let Some(bt) = self.back_translation.as_ref().filter(|_| bt_actors > 0) {
+            let routes: Vec<Vec<&sim::dataset::Route>> = planned_bt
+                .iter()
+                .map(|(_, _, r)| r.iter().map(|&i| &bt.routes[i]).collect())
+                .collect();
+            let groups: Vec<(&[&sim::dataset::Route], &actor::EnvironmentDraw)> = planned_bt
+                .iter()
+                .zip(&routes)
+                .map(|((_, draw, _), r)| (&r[..], draw))
                 .collect();
             let clock = Instant::now();
-            let inputs =
-                actor::speak::back_translate(&bt.speaker, &self.featurizer, bt.world, &routes, &draw)?;
-            bt.speak_seconds += clock.elapsed().as_secs_f64();
-            let rollout = a.act_on(policy, &inputs, version, actor_seed, Some(draw));
-            let part = self.loss(Delivery::Live(rollout), weights)?;
-            sum.add(&self.follower, part);
+            let inputs = actor::speak::back_translate(&bt.speaker, &self.featurizer, bt.world, &groups)?;
+            let speak_seconds = clock.elapsed().as_secs_f64();
+            for (k, ((actor_seed, draw, _), inputs)) in planned_bt.iter().zip(inputs).enumerate() {
+                let policy = Policy {
+                    follower: &self.follower,
+                    featurizer: &self.featurizer,
+                    vocab: self.vocab,
+                };
+                let a = &mut self.back_translation.as_mut().expect("back translation").actors[k];
+                let rollout = a.act_on(policy, &inputs, version, *actor_seed, Some(draw.clone()));
+                let part = self.loss(Delivery::Live(rollout), weights)?;
+                sum.add(&self.follower, part);
+            }
+            self.back_translation
+                .as_mut()
+                .expect("back translation")
+                .speak_seconds += speak_seconds;
         }
         let clock = Instant::now();
         model::follower::clip_gradients(optimizer, GRAD_CLIP);

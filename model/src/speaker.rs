@@ -98,6 +98,27 @@ pub struct RouteContext {
     pub padding: Tensor,
 }
 
+impl RouteContext {
+    /// The routes of `parts` in one context, in order, each padded to the longest.
+    pub fn cat(parts: &[RouteContext]) -> RouteContext {
+        let steps = parts.iter().map(|p| p.states.size()[1]).max().unwrap_or(0);
+        let pad = |t: &Tensor, value: f64| {
+            let missing = steps - t.size()[1];
+            if missing == 0 {
+                t.shallow_clone()
+            } else {
+                let mut shape = t.size();
+                shape[1] = missing;
+                Tensor::cat(&[t, &Tensor::full(shape, value, (t.kind(), t.device()))], 1)
+            }
+        };
+        RouteContext {
+            states: Tensor::cat(&parts.iter().map(|p| pad(&p.states, 0.0)).collect::<Vec<_>>(), 0),
+            padding: Tensor::cat(&parts.iter().map(|p| pad(&p.padding, 1.0)).collect::<Vec<_>>(), 0),
+        }
+    }
+}
+
 /// Words a trained speaker's decode typically writes (R2R instructions average 29).
 const TYPICAL_WORDS: i64 = 30;
 
