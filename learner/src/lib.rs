@@ -533,7 +533,7 @@ impl<'a> Trainer<'a> {
                     vocab: self.vocab,
                 };
                 let a = &mut self.back_translation.as_mut().expect("back translation").actors[k];
-                let rollout = a.act_on(policy, &inputs, version, *actor_seed, Some(draw.clone()));
+                let rollout = a.act_on(policy, &inputs, version, *actor_seed, Some(*draw));
                 let part = self.loss(Delivery::Live(rollout), weights)?;
                 sum.add(&self.follower, part);
             }
