@@ -60,8 +60,12 @@ pub fn back_translate(
         let input = input?;
         contexts.push(tch::no_grad(|| speaker.encode(&input, None)));
     }
+    // The follower reads at most MAX_INSTRUCTION_LEN − 1 words: no more are decoded.
     let mut written = speaker
-        .write(&RouteContext::cat(&contexts), Decoding::Greedy)
+        .write_greedy_words(
+            &RouteContext::cat(&contexts),
+            model::vocab::MAX_INSTRUCTION_LEN - 1,
+        )
         .into_iter();
     Ok(groups
         .iter()

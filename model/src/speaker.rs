@@ -443,12 +443,21 @@ impl Speaker {
     /// whatever features `context` was encoded from).
     pub fn write(&self, context: &RouteContext, decoding: Decoding) -> Vec<Written> {
         tch::no_grad(|| match decoding {
-            Decoding::Greedy => self.write_sequential(context, None),
+            Decoding::Greedy => self.write_sequential(context, None, self.config.max_words),
             Decoding::Sample { temperature, seed } => {
-                self.write_sequential(context, Some((temperature, seed)))
+                self.write_sequential(context, Some((temperature, seed)), self.config.max_words)
             }
             Decoding::Beam(width) => self.write_beam(context, width.max(1)),
         })
+    }
+
+    /// The first `words` words of each route's greedy instruction (at most the configured
+    /// limit): the same words as [`Speaker::write`]'s, greedy, cut there (each word depends
+    /// only on the ones before), without decoding the rest — for a reader that keeps no
+    /// more (the follower reads at most `MAX_INSTRUCTION_LEN − 1` words). The
+    /// log-probability covers the words written and the step after the last.
+    pub fn write_greedy_words(&self, context: &RouteContext, words: usize) -> Vec<Written> {
+        tch::no_grad(|| self.write_sequential(context, None, words.min(self.config.max_words)))
     }
 
     fn zero_state(&self, n: i64, device: Device) -> (Tensor, Tensor) {
@@ -457,7 +466,12 @@ impl Speaker {
     }
 
     /// Greedy or sampled decoding of every route at once.
-    fn write_sequential(&self, context: &RouteContext, sampling: Option<(f64, u64)>) -> Vec<Written> {
+    fn write_sequential(
+        &self,
+        context: &RouteContext,
+        sampling: Option<(f64, u64)>,
+        max_words: usize,
+    ) -> Vec<Written> {
         let n = context.states.size()[0];
         let device = context.states.device();
         let (mut h, mut c) = self.zero_state(n, device);
@@ -471,7 +485,7 @@ impl Speaker {
         let mut done = vec![false; n as usize];
         let mut state = sampling.map_or(0, |(_, seed)| seed);
         let weights = self.decoder_for(context);
-        for _ in 0..=self.config.max_words {
+        for _ in 0..=max_words {
             let (h2, c2, log_probs) = self.step(&weights, &words, &h, &c);
             (h, c) = (h2, c2);
             let chosen: Vec<i64> = match sampling {
@@ -501,7 +515,7 @@ impl Speaker {
                     continue;
                 }
                 out[i].log_prob += f64::from(host[i]);
-                if chosen[i] == EOS || out[i].tokens.len() == self.config.max_words {
+                if chosen[i] == EOS || out[i].tokens.len() == max_words {
                     done[i] = true;
                 } else {
                     out[i].tokens.push(chosen[i]);
@@ -665,5 +679,34 @@ mod tests {
             let (_, _, unpadded) = tch::no_grad(|| speaker.step(&speaker.decoder_for(&open), &words, &h, &c));
             assert_eq!(unpadded.allclose(&log_probs, 1e-5, 1e-5, false), routes == 1);
         }
+    }
+
+    /// Greedy words cut at a limit are the full greedy instruction's first words.
+    #[test]
+    fn greedy_words_cut_at_a_limit_are_the_first_words_of_the_full_decode() {
+        tch::manual_seed(12);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let mut config = SpeakerConfig::paper(40, 8);
+        (
+            config.word_embedding,
+            config.hidden,
+            config.orientation,
+            config.max_words,
+        ) = (6, 10, 4, 30);
+        let speaker = Speaker::new(&vs.root(), config);
+        let context = RouteContext {
+            states: Tensor::randn([6, 4, 10], (Kind::Float, Device::Cpu)),
+            padding: Tensor::zeros([6, 4], (Kind::Bool, Device::Cpu)),
+        };
+        let full = speaker.write(&context, Decoding::Greedy);
+        assert!(
+            full.iter().any(|w| w.tokens.len() > 7),
+            "some instruction runs past the cut"
+        );
+        let cut = speaker.write_greedy_words(&context, 7);
+        for (f, c) in full.iter().zip(&cut) {
+            assert_eq!(c.tokens, f.tokens[..f.tokens.len().min(7)]);
+        }
+        assert_eq!(speaker.write_greedy_words(&context, 500), full);
     }
 }

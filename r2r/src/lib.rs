@@ -160,6 +160,11 @@ pub enum Command {
         /// Standard deviation of the per-value feature noise.
         #[arg(long)]
         noise: Option<f32>,
+        /// How far each building's look of every object class, room type, floor and
+        /// ceiling departs from the shared one (0, the default: all buildings alike; 1: a
+        /// building's own offset as large as the shared vector).
+        #[arg(long)]
+        object_style: Option<f32>,
         /// Print generation time and size of this world and of one with 10× the buildings.
         #[arg(long)]
         bench: bool,
@@ -420,6 +425,7 @@ pub fn run(cli: Cli, allocations: &dyn Fn() -> u64) -> Result<()> {
             aug_routes,
             style,
             noise,
+            object_style,
             bench,
             json,
         } => {
@@ -435,6 +441,7 @@ pub fn run(cli: Cli, allocations: &dyn Fn() -> u64) -> Result<()> {
                 aug_routes_per_building: aug_routes.unwrap_or(d.aug_routes_per_building),
                 style: style.unwrap_or(d.style),
                 noise: noise.unwrap_or(d.noise),
+                object_style: object_style.unwrap_or(d.object_style),
             };
             if bench {
                 let mut report = serde_json::Map::new();

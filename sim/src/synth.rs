@@ -118,6 +118,18 @@ pub struct SynthConfig {
     pub noise: f32,
     /// Standard deviation of the per-building style shift.
     pub style: f32,
+    /// How much each building's look of every class, room type, floor and ceiling departs
+    /// from the shared one: its embedding is the shared vector plus this many times a
+    /// building's own random vector of the same norm (0: every building looks alike).
+    /// What is learnt about a sink then transfers to unseen houses only in part, as
+    /// sinks of real houses look different: the overfitting environmental dropout is
+    /// for. Left out of `synth/config.json` when 0, so the default world keeps its bytes.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub object_style: f32,
+}
+
+fn is_zero(x: &f32) -> bool {
+    *x == 0.0
 }
 
 impl Default for SynthConfig {
@@ -133,6 +145,7 @@ impl Default for SynthConfig {
             aug_routes_per_building: 100,
             noise: 0.1,
             style: 0.5,
+            object_style: 0.0,
         }
     }
 }
@@ -507,6 +520,21 @@ impl Embeddings {
             table,
         }
     }
+    /// This table as building `seed` sees it: each vector plus `amount` times a random
+    /// vector of its norm drawn from `seed` (the table itself when `amount` is 0).
+    pub fn styled(&self, seed: u64, amount: f32) -> Embeddings {
+        let mut styled = self.clone();
+        if amount == 0.0 {
+            return styled;
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        for v in styled.table.chunks_mut(self.dim) {
+            let offset: Vec<f32> = (0..self.dim).map(|_| normal(&mut rng)).collect();
+            let scale = amount * 2.0 / offset.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-6);
+            v.iter_mut().zip(&offset).for_each(|(x, o)| *x += scale * o);
+        }
+        styled
+    }
     /// Channels of the semantic variant: object classes, room types, floor, ceiling.
     pub fn channels(&self) -> usize {
         self.classes.len() + self.rooms.len() + 2
@@ -520,7 +548,8 @@ impl Embeddings {
     pub fn room_channel(&self, kind: &str) -> usize {
         self.classes.len() + self.rooms.iter().position(|r| *r == kind).expect("known room")
     }
-    fn vector(&self, channel: usize) -> &[f32] {
+    /// The vector of a channel (classes, then room types, floor, ceiling).
+    pub fn vector(&self, channel: usize) -> &[f32] {
         &self.table[channel * self.dim..(channel + 1) * self.dim]
     }
 }
@@ -657,6 +686,10 @@ impl SynthWorld {
         let mut row = vec![0.0f32; VIEWS * width];
         let mut sem = vec![0.0f32; channels];
         for (bi, b) in self.buildings().enumerate() {
+            let looks = emb.styled(
+                self.config.seed ^ ((bi as u64) << 32) ^ 0x0b1e,
+                self.config.object_style,
+            );
             for v in 0..b.viewpoints.len() {
                 let mut rng =
                     ChaCha8Rng::seed_from_u64(self.config.seed ^ ((bi as u64) << 32) ^ v as u64 ^ 0xfea7);
@@ -668,7 +701,7 @@ impl SynthWorld {
                         continue;
                     }
                     out.iter_mut().for_each(|x| *x = 0.0);
-                    embed(&emb, &sem, out);
+                    embed(&looks, &sem, out);
                     for (o, s) in out.iter_mut().zip(&b.style_shift) {
                         *o = *o * b.style_gain + s + self.config.noise * normal(&mut rng);
                     }

@@ -280,3 +280,45 @@ fn tiny_worlds_build_in_memory() {
         .is_err()
     );
 }
+
+/// `object_style` gives each building its own look of every channel: the offset from the
+/// shared vector has the shared vector's norm times the amount, is the same for the same
+/// seed and another for another; the dense features change, the semantic ones and the
+/// rest of the world do not, and 0 is the world as before, `synth/config.json` included.
+#[test]
+fn object_style_gives_each_building_its_own_look() {
+    let emb = Embeddings::new(16);
+    let (a, b) = (emb.styled(7, 1.5), emb.styled(8, 1.5));
+    assert_eq!(emb.styled(7, 0.0).vector(0), emb.vector(0));
+    assert_eq!(emb.styled(7, 1.5).vector(3), a.vector(3));
+    for c in 0..emb.channels() {
+        let offset: f32 = a
+            .vector(c)
+            .iter()
+            .zip(emb.vector(c))
+            .map(|(x, e)| (x - e) * (x - e))
+            .sum::<f32>()
+            .sqrt();
+        assert!((offset - 1.5 * 2.0).abs() < 1e-4, "channel {c}: offset {offset}");
+        assert_ne!(a.vector(c), b.vector(c));
+    }
+    let (plain, styled) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    write_world(&tiny(), plain.path()).unwrap();
+    write_world(
+        &SynthConfig {
+            object_style: 1.0,
+            ..tiny()
+        },
+        styled.path(),
+    )
+    .unwrap();
+    let (fp, fs) = (files(plain.path()), files(styled.path()));
+    for (name, bytes) in &fp {
+        let same = &fs[name] == bytes;
+        match name.as_str() {
+            "features/default.r2rf" | "synth/config.json" => assert!(!same, "{name} unchanged"),
+            _ => assert!(same, "{name} changed"),
+        }
+    }
+    assert!(!String::from_utf8_lossy(&fp["synth/config.json"]).contains("object_style"));
+}
