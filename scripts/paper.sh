@@ -11,10 +11,11 @@
 # run side by side, one libtorch thread each (two seeds fill this 2-core machine).
 #
 # The world: the synthetic world with 6 training buildings of 40 annotated routes each and
-# a per-building style shift of 1.0 (the default world has 18 buildings of 80 routes and
+# a per-building style shift of 2.0 (the default world has 18 buildings of 80 routes and
 # 0.5): few, distinct training environments seen many times over, so that IL+RL learns
-# them and the seen/unseen gap the paper's method addresses can open (README "Results":
-# with 240 routes per building there was none at this budget).
+# their look and the seen/unseen gap the paper's method addresses opens (README
+# "Results": 12-13 points at this budget with style 2.0, 5 with 1.0, none with 240 routes
+# per building).
 #
 # Running it again with the same --out keeps every row already evaluated and finishes the
 # rest. Budgets (env overrides): IL_ITERS, RL_ITERS, ILRL_ITERS (300), SPEAKER_ITERS (600),
@@ -50,7 +51,7 @@ for b in r2r learner evaluator; do cp target/release/$b "$OUT/bin/$b"; done
 BIN="$OUT/bin"
 WORLD="$OUT/world"
 if [ ! -f "$WORLD/R2R_train.json" ]; then
-  "$BIN/r2r" synth --seed 0 --buildings 6 --train-routes 40 --val-seen-routes 24 --style 1.0 --out "$WORLD" >/dev/null
+  "$BIN/r2r" synth --seed 0 --buildings 6 --train-routes 40 --val-seen-routes 24 --style 2.0 --out "$WORLD" >/dev/null
 fi
 if [ ! -f "$WORLD/R2R_explore.json" ]; then
   # Pre-exploration: routes in the unseen buildings, without instructions.
