@@ -14,7 +14,7 @@
 # a per-building style shift of 2.0 (the default world has 18 buildings of 80 routes and
 # 0.5): few, distinct training environments seen many times over, so that IL+RL learns
 # their look and the seen/unseen gap the paper's method addresses opens (README
-# "Results": 12-13 points at this budget with style 2.0, 5 with 1.0, none with 240 routes
+# "Results": 11-12 points at this budget with style 2.0, 5 with 1.0, none with 240 routes
 # per building).
 #
 # Running it again with the same --out keeps every row already evaluated and finishes the
