@@ -20,7 +20,7 @@ use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
 use crate::batch::Noise;
-use crate::layers::{BiLstm, LstmCell, Tape, drop, linear, padding_mask, scores};
+use crate::layers::{BiLstm, LstmCell, Tape, drop, linear, pad_steps, padding_mask, scores};
 use crate::rows::Visual;
 
 /// The decoder step's products whose weight gradients go on the [`Tape`].
@@ -125,26 +125,10 @@ impl Context {
     pub fn cat(parts: &[&Context]) -> Context {
         let longest = parts.iter().map(|p| p.words.size()[1]).max().unwrap_or(0);
         let padded = |p: &Context| {
-            let extra = longest - p.words.size()[1];
-            if extra == 0 {
-                return (p.words.shallow_clone(), p.padding.shallow_clone());
-            }
-            let size = p.words.size();
-            let words = Tensor::cat(
-                &[
-                    &p.words,
-                    &Tensor::zeros([size[0], extra, size[2]], (p.words.kind(), p.words.device())),
-                ],
-                1,
-            );
-            let padding = Tensor::cat(
-                &[
-                    &p.padding,
-                    &Tensor::ones([size[0], extra], (Kind::Bool, p.padding.device())),
-                ],
-                1,
-            );
-            (words, padding)
+            (
+                pad_steps(&p.words, longest, 0.0),
+                pad_steps(&p.padding, longest, 1.0),
+            )
         };
         let dense: Vec<Context> = parts.iter().map(|p| p.dense()).collect();
         let (words, padding): (Vec<Tensor>, Vec<Tensor>) = dense.iter().map(padded).unzip();

@@ -86,10 +86,7 @@ impl LstmCell {
         // ATen's CPU `lstm_cell`: linear_hh(h) + linear_ih(x), then the gates.
         let gates = tape.linear(hh, h, Some(&self.b_hh)) + tape.linear(ih, x, Some(&self.b_ih));
         let gates = tape.probe(gates, &[(hh, h), (ih, x)]);
-        let g = gates.chunk(4, 1);
-        let cell = g[1].sigmoid() * c + g[0].sigmoid() * g[2].tanh();
-        let h = g[3].sigmoid() * cell.tanh();
-        (h, cell)
+        lstm_gates(&gates, c)
     }
 
     fn params(&self) -> [&Tensor; 4] {
@@ -104,6 +101,15 @@ impl LstmCell {
         let (out, _, _) = x.lstm(&[&zeros, &zeros], &self.params(), true, 1, 0.0, true, false, true);
         out
     }
+}
+
+/// `(h, c)` from an LSTM's gate pre-activations `[B, 4H]` (PyTorch's order: input, forget,
+/// cell, output) and the previous cell.
+pub(crate) fn lstm_gates(gates: &Tensor, c: &Tensor) -> (Tensor, Tensor) {
+    let g = gates.chunk(4, 1);
+    let cell = g[1].sigmoid() * c + g[0].sigmoid() * g[2].tanh();
+    let h = g[3].sigmoid() * cell.tanh();
+    (h, cell)
 }
 
 /// A bidirectional LSTM run over packed sequences: each direction reads only a
@@ -169,6 +175,18 @@ pub(crate) fn padding_mask(lengths: &[i64], max_len: i64, device: Device) -> Ten
     Tensor::arange(max_len, (Kind::Int64, device))
         .unsqueeze(0)
         .ge_tensor(&lengths)
+}
+
+/// `t` (`[B, L, …]`) extended along dimension 1 to `len` with `value` (a shallow copy when
+/// it is that long already): batches of sequences padded together.
+pub(crate) fn pad_steps(t: &Tensor, len: i64, value: f64) -> Tensor {
+    let mut shape = t.size();
+    let missing = len - shape[1];
+    if missing == 0 {
+        return t.shallow_clone();
+    }
+    shape[1] = missing;
+    Tensor::cat(&[t, &Tensor::full(shape, value, (t.kind(), t.device()))], 1)
 }
 
 /// Dropout with `noise`'s seeded masks in training; the identity without noise.

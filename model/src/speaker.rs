@@ -18,7 +18,7 @@ use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 
 use crate::batch::{Noise, sample_row};
-use crate::layers::{BiLstm, LstmCell, drop, linear, padding_mask};
+use crate::layers::{BiLstm, LstmCell, drop, linear, lstm_gates, pad_steps, padding_mask};
 use crate::rows::Visual;
 use crate::vocab::{BOS, EOS, PAD};
 
@@ -102,19 +102,18 @@ impl RouteContext {
     /// The routes of `parts` in one context, in order, each padded to the longest.
     pub fn cat(parts: &[RouteContext]) -> RouteContext {
         let steps = parts.iter().map(|p| p.states.size()[1]).max().unwrap_or(0);
-        let pad = |t: &Tensor, value: f64| {
-            let missing = steps - t.size()[1];
-            if missing == 0 {
-                t.shallow_clone()
-            } else {
-                let mut shape = t.size();
-                shape[1] = missing;
-                Tensor::cat(&[t, &Tensor::full(shape, value, (t.kind(), t.device()))], 1)
-            }
+        let all = |part: fn(&RouteContext) -> &Tensor, value: f64| {
+            Tensor::cat(
+                &parts
+                    .iter()
+                    .map(|p| pad_steps(part(p), steps, value))
+                    .collect::<Vec<_>>(),
+                0,
+            )
         };
         RouteContext {
-            states: Tensor::cat(&parts.iter().map(|p| pad(&p.states, 0.0)).collect::<Vec<_>>(), 0),
-            padding: Tensor::cat(&parts.iter().map(|p| pad(&p.padding, 1.0)).collect::<Vec<_>>(), 0),
+            states: all(|p| &p.states, 0.0),
+            padding: all(|p| &p.padding, 1.0),
         }
     }
 }
@@ -420,9 +419,7 @@ impl Speaker {
             Some(table) => table.index_select(0, words),
             None => self.embedding.forward(words).matmul(&self.decoder.w_ih.tr()) + &weights.bias,
         };
-        let gates = input.addmm(h, &weights.hh).chunk(4, 1);
-        let c = gates[1].sigmoid() * c + gates[0].sigmoid() * gates[2].tanh();
-        let h = gates[3].sigmoid() * c.tanh();
+        let (h, c) = lstm_gates(&input.addmm(h, &weights.hh), c);
         let scores = weights
             .keys
             .bmm(&h.unsqueeze(2))
