@@ -181,11 +181,26 @@ fn asynchronous_actors_train_within_their_lag_bound() {
     let run = dir.path().join("async");
     let lines = train(&w, &run, 8, &["--actors", "2", "--max-lag", "2"]);
     assert_eq!(counter(&lines, "applied"), 16);
-    assert!(
-        counter(&lines, "lag_max") <= 2,
-        "no record older than --max-lag is applied"
-    );
-    assert_eq!(metrics(&run).lines().count(), 4, "evaluated every 2 iterations");
+    let lag_max = counter(&lines, "lag_max");
+    assert!(lag_max <= 2, "no record older than --max-lag is applied");
+    assert!(lag_max >= 1, "some record was acted by an older policy");
+    let text = metrics(&run);
+    assert_eq!(text.lines().count(), 4, "evaluated every 2 iterations");
+    // Each line says what V-trace corrected since the one before: something, with ρ ≠ 1.
+    let corrected: Vec<serde_json::Value> = text
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["vtrace"].clone())
+        .collect();
+    let steps: u64 = corrected.iter().map(|v| v["steps"].as_u64().unwrap()).sum();
+    assert!(steps > 0, "V-trace corrected no step: {corrected:?}");
+    for v in corrected.iter().filter(|v| v["steps"].as_u64() > Some(0)) {
+        let (mean, clipped) = (
+            v["rho_mean"].as_f64().unwrap(),
+            v["rho_clipped"].as_f64().unwrap(),
+        );
+        assert!(mean > 0.0 && mean != 1.0, "{v}");
+        assert!((0.0..=1.0).contains(&clipped), "{v}");
+    }
 }
 
 #[test]
@@ -410,7 +425,7 @@ fn second_host() -> Option<(Netns, String, String)> {
     for step in &steps {
         let args: Vec<&str> = step.iter().map(String::as_str).collect();
         if !ip(&args) {
-            eprintln!("SKIPPED: `ip {}` is not permitted here", args.join(" "));
+            e2e::missing_prerequisite(&format!("`ip {}` is not permitted here", args.join(" ")));
             return None;
         }
     }
@@ -456,4 +471,77 @@ fn an_actor_on_another_host_trains_the_same_run() {
         "the run across hosts equals the in-process run"
     );
     assert_eq!(counter(&seen, "applied"), 8);
+}
+
+fn signal(pid: u32, name: &str) {
+    let status = Command::new("kill")
+        .args([&format!("-{name}"), &pid.to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success(), "kill -{name} {pid}");
+}
+
+/// The iteration of the checkpoint in `dir`.
+fn checkpoint_iteration(dir: &Path) -> u64 {
+    let text = std::fs::read_to_string(dir.join("manifest.json")).unwrap();
+    let manifest: serde_json::Value = serde_json::from_str(&text).unwrap();
+    manifest["iteration"].as_u64().unwrap()
+}
+
+/// A learner whose every actor is stopped (SIGSTOP) waits for records; SIGTERM ends the
+/// wait: it writes `last/` of its last complete iteration and exits 0 within 5 s. A
+/// second signal ends a stopping learner at once (exit 130).
+#[test]
+fn a_learner_waiting_for_stopped_actors_stops_on_a_signal() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = world(dir.path(), "2");
+    for second in [false, true] {
+        let run = dir.path().join(format!("signalled-{second}"));
+        let args = learner_args(&w, &run, 1000, &["--listen", "127.0.0.1:0"]);
+        let (mut learner, lines) = start("learner", &args);
+        let mut seen = Vec::new();
+        let url = address(&lines, &mut seen);
+        let (mut actor, _actor_lines) = start("actor", &actor_args(&url, &w));
+        wait_for(&lines, "iter 1/", &mut seen);
+        signal(actor.0.id(), "STOP");
+        let pid = learner.0.id();
+        signal(pid, "TERM");
+        if second {
+            signal(pid, "INT");
+        }
+        let sent = Instant::now();
+        let status = loop {
+            if let Some(status) = learner.0.try_wait().unwrap() {
+                break status;
+            }
+            assert!(
+                sent.elapsed() < Duration::from_secs(5),
+                "still running 5 s after SIGTERM:\n{}",
+                seen.join("\n")
+            );
+            std::thread::sleep(Duration::from_millis(10));
+        };
+        seen.extend(lines.try_iter());
+        signal(actor.0.id(), "CONT");
+        let _ = actor.0.kill();
+        if second {
+            assert_eq!(status.code(), Some(130), "a second signal ends it at once");
+            continue;
+        }
+        assert!(
+            status.success(),
+            "exit 0 after SIGTERM, got {status}:\n{}",
+            seen.join("\n")
+        );
+        let line = seen
+            .iter()
+            .find(|l| l.contains("stopping"))
+            .unwrap_or_else(|| panic!("no stopping line:\n{}", seen.join("\n")));
+        let kept = checkpoint_iteration(&run.join("last"));
+        assert!(kept >= 1, "iteration 1 was complete: {line}");
+        assert!(
+            line.contains(&format!("iteration {kept} ")) || line.ends_with(&format!("iteration {kept}")),
+            "last/ holds the last complete iteration {kept}: {line}"
+        );
+    }
 }

@@ -455,3 +455,91 @@ fn back_translation_fine_tunes_and_resumes_bit_exactly() {
         "{err}"
     );
 }
+
+/// A feature store whose header was crafted (a viewpoint count whose data size overflows,
+/// or a key table past the end of the file) is refused by every binary that opens one:
+/// exit status 1 and a message naming the file, never a panic (101) or an abort.
+#[test]
+fn a_crafted_feature_store_is_refused_by_every_binary() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = world(dir.path());
+    let r = dir.path().join("run");
+    ok(learner(&w, &r, "1", &["--mode", "il"]));
+    let good = std::fs::read(Path::new(&w).join("features/default.r2rf")).unwrap();
+    let crafted: [(&str, usize, u64); 3] = [
+        ("count", 24, u64::MAX / 36 + 1),
+        ("keys_len", 32, u64::MAX - 8),
+        ("data_offset", 40, u64::MAX - 63),
+    ];
+    for (field, at, value) in crafted {
+        let mut bytes = good.clone();
+        bytes[at..at + 8].copy_from_slice(&value.to_le_bytes());
+        let bad = dir.path().join(format!("crafted-{field}.r2rf"));
+        std::fs::write(&bad, &bytes).unwrap();
+        let bad = s(&bad);
+        let out_dir = s(&dir.path().join(format!("out-{field}")));
+        let checkpoint = s(&r.join("last"));
+        let calls: [(&str, Vec<&str>); 5] = [
+            ("r2r", vec!["features", "info", "--store", &bad]),
+            (
+                "learner",
+                vec![
+                    "--data-dir",
+                    &w,
+                    "--features",
+                    &bad,
+                    "--iters",
+                    "1",
+                    "--out",
+                    &out_dir,
+                ],
+            ),
+            (
+                "evaluator",
+                vec![
+                    "run",
+                    "--checkpoint",
+                    &checkpoint,
+                    "--data-dir",
+                    &w,
+                    "--features",
+                    &bad,
+                    "--split",
+                    "val_seen",
+                ],
+            ),
+            (
+                "evaluator",
+                vec![
+                    "serve",
+                    "--checkpoint",
+                    &checkpoint,
+                    "--data-dir",
+                    &w,
+                    "--features",
+                    &bad,
+                    "--listen",
+                    "127.0.0.1:0",
+                ],
+            ),
+            (
+                "actor",
+                vec![
+                    "--learner",
+                    "grpc://127.0.0.1:9",
+                    "--data-dir",
+                    &w,
+                    "--features",
+                    &bad,
+                ],
+            ),
+        ];
+        for (name, args) in calls {
+            let out = run(name, &args);
+            let err = String::from_utf8_lossy(&out.stderr);
+            assert_eq!(out.status.code(), Some(1), "{name} {field}: {err}");
+            assert!(err.contains(&bad), "{name} names the file: {err}");
+            assert!(err.contains(field), "{name} names the field {field}: {err}");
+        }
+    }
+}

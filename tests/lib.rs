@@ -58,6 +58,17 @@ pub fn tiny_world(dir: &std::path::Path, seed: &str) -> PathBuf {
     w
 }
 
+/// A test's prerequisite (root for network namespaces, a data folder) is missing: under
+/// `CI=true`, where every prerequisite is provided, the test fails; elsewhere it prints why
+/// it skips and the caller returns.
+pub fn missing_prerequisite(why: &str) {
+    assert!(
+        std::env::var("CI").as_deref() != Ok("true"),
+        "CI=true and a prerequisite is missing: {why}"
+    );
+    eprintln!("SKIPPED: {why}");
+}
+
 /// Stops its process when dropped, pass or fail: SIGTERM first, so that it exits cleanly
 /// and removes its shared-memory resources, then SIGKILL after a deadline.
 #[derive(Debug)]
@@ -204,4 +215,34 @@ pub fn start_service(name: &'static str, args: &[String]) -> (Guard, Receiver<St
         }
     });
     (guard, rx, format!("http://{addr}"))
+}
+
+/// The gRPC health of `service` at `url` (a `ServingStatus` value).
+pub async fn health(url: &str, service: &str) -> i32 {
+    let channel = tonic::transport::Endpoint::from_shared(url.to_owned())
+        .expect("a URL")
+        .connect()
+        .await
+        .expect("the service is reachable");
+    tonic_health::pb::health_client::HealthClient::new(channel)
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: service.into(),
+        })
+        .await
+        .expect("a health answer")
+        .into_inner()
+        .status
+}
+
+/// Waits (30 s at most) until the health of `service` at `url` is NOT_SERVING.
+pub async fn wait_not_serving(url: &str, service: &str) {
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let not_serving = tonic_health::pb::health_check_response::ServingStatus::NotServing as i32;
+    while health(url, service).await != not_serving {
+        assert!(
+            Instant::now() < deadline,
+            "{service} still SERVING with a dead model thread"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
 }

@@ -9,7 +9,7 @@
 //! actions (which samples nothing) leaves the dropout draws where they were, and nothing
 //! else running in the process changes them.
 
-use model::batch::{FeatureNoise, Featurizer, Noise, pad_tokens, sample_row};
+use model::batch::{FeatureNoise, Featurizer, Noise, NoiseState, pad_tokens, sample_row};
 use model::follower::{Context, DecoderState, Follower};
 use model::vocab::Vocab;
 use sim::BatchEnv;
@@ -142,6 +142,12 @@ pub fn rollout(
 
 /// Runs a recorded trajectory again with its seeds, taking its recorded actions: the
 /// same weights give the same log-probabilities, now with their autograd graph.
+///
+/// The returned trajectory is what this process computed (rewards, success, the critic's
+/// bootstrap) except for `log_probs`, which stay the record's: the behaviour policy's
+/// μ(a) as the actor acted, never overwritten. The current policy's log-probabilities of
+/// the same actions are `graph.log_probs`; a record acted by an older policy shows the
+/// difference (the V-trace ratio ρ = π / μ), one acted by these weights none.
 pub fn replay(
     policy: Policy<'_>,
     env: &mut BatchEnv,
@@ -168,9 +174,9 @@ pub fn replay(
         environment: trajectory.environment,
     };
     let recorded: Vec<&[u16]> = trajectory.episodes.iter().map(|e| e.actions.as_slice()).collect();
-    let out = run(policy, env, &episodes, spec, Some(&recorded), timings)?;
+    let mut out = run(policy, env, &episodes, spec, Some(&recorded), timings)?;
     // The environment must have ended each episode where the record did.
-    for (e, r) in trajectory.episodes.iter().zip(&out.trajectory.episodes) {
+    for (e, r) in trajectory.episodes.iter().zip(&mut out.trajectory.episodes) {
         if r.actions.len() != e.actions.len() {
             return Err(RecordError::Length {
                 instr_id: e.instr_id.clone(),
@@ -179,6 +185,7 @@ pub fn replay(
                 steps: e.actions.len(),
             });
         }
+        r.log_probs.clone_from(&e.log_probs);
     }
     Ok(out)
 }
@@ -191,6 +198,7 @@ fn scatter(values: &Tensor, alive: &Tensor, batch: i64) -> Tensor {
 /// The critic's values for the episodes at `cut` (slots of `alive`) that the step limit
 /// has just ended: one more decoder step on the observation after their last action, as
 /// the released code bootstraps (`last_h_`), without gradient.
+#[allow(clippy::too_many_arguments)]
 fn bootstrap_values(
     policy: Policy<'_>,
     env: &BatchEnv,
@@ -199,11 +207,12 @@ fn bootstrap_values(
     alive: &[usize],
     cut: &[usize],
     noise: Option<&Noise>,
+    features: &mut NoiseState,
 ) -> Vec<f32> {
     let device = policy.device();
     let slots = Tensor::from_slice(&cut.iter().map(|&s| s as i64).collect::<Vec<_>>()).to_device(device);
     let episodes: Vec<usize> = cut.iter().map(|&s| alive[s]).collect();
-    let (input, _) = policy.featurizer.step_input(env, &episodes);
+    let (input, _) = policy.featurizer.step_input(env, &episodes, features);
     tch::no_grad(|| {
         let (next, _) = policy
             .follower
@@ -235,7 +244,7 @@ fn run(
     let noise = spec.train.then(|| Noise::new(spec.seeds.model));
     let noise = noise.as_ref();
     let feature_dropout = follower.config().feature_dropout;
-    featurizer.set_noise(&match (spec.train, &spec.environment) {
+    let mut features = featurizer.noise(&match (spec.train, &spec.environment) {
         (false, _) => FeatureNoise::Clean,
         (true, Some(draw)) => draw.follower_noise(spec.seeds.features, feature_dropout, featurizer.dim()),
         (true, None) => FeatureNoise::Elementwise {
@@ -274,7 +283,7 @@ fn run(
     let mut step = 0usize;
     while !alive.is_empty() {
         let clock = std::time::Instant::now();
-        let (input, teacher) = featurizer.step_input(env, &alive);
+        let (input, teacher) = featurizer.step_input(env, &alive, &mut features);
         let alive_index =
             Tensor::from_slice(&alive.iter().map(|&i| i as i64).collect::<Vec<_>>()).to_device(device);
         timings.featurize += clock.elapsed().as_secs_f64();
@@ -373,7 +382,8 @@ fn run(
                 .filter(|&slot| env.observations()[alive[slot]].done && !env.stopped(alive[slot]))
                 .collect();
             if !cut.is_empty() {
-                let values = bootstrap_values(policy, env, &context, &state, &alive, &cut, noise);
+                let values =
+                    bootstrap_values(policy, env, &context, &state, &alive, &cut, noise, &mut features);
                 for (&slot, v) in cut.iter().zip(values) {
                     bootstrap[alive[slot]] = v;
                 }
@@ -397,7 +407,6 @@ fn run(
         step += 1;
         timings.forward += clock.elapsed().as_secs_f64();
     }
-    featurizer.set_noise(&FeatureNoise::Clean);
     let radius = env.config().success_radius;
     for (i, r) in records.iter_mut().enumerate() {
         r.success = env.stopped(i) && env.observations()[i].distance < radius;

@@ -13,19 +13,22 @@ use sim::env::EpisodeStart;
 use crate::rollout::EpisodeInput;
 use crate::trajectory::EnvironmentDraw;
 
-/// Writes one instruction per route, `batch` routes per decode, with whatever feature
-/// noise the featurizer is set to.
+/// Writes one instruction per route, `batch` routes per decode, the routes' features
+/// perturbed by `noise` (one draw across the chunks).
+#[allow(clippy::too_many_arguments)]
 pub fn write_instructions(
     speaker: &Speaker,
     featurizer: &Featurizer,
     world: &World,
     routes: &[RouteWalk],
+    noise: &FeatureNoise,
     decoding: Decoding,
     batch: usize,
 ) -> Result<Vec<Written>, RouteError> {
     let mut out = Vec::with_capacity(routes.len());
+    let mut noise = featurizer.noise(noise);
     for (k, chunk) in routes.chunks(batch.max(1)).enumerate() {
-        let input = featurizer.route_input(world, chunk)?;
+        let input = featurizer.route_input(world, chunk, &mut noise)?;
         let context = tch::no_grad(|| speaker.encode(&input, None));
         // Each chunk samples from its own stream, so batching does not change a draw.
         let decoding = match decoding {
@@ -54,10 +57,8 @@ pub fn back_translate(
     let mut contexts = Vec::with_capacity(groups.len());
     for (routes, draw) in groups {
         let walks: Vec<RouteWalk> = routes.iter().map(|r| RouteWalk::from(*r)).collect();
-        featurizer.set_noise(&draw.speaker_noise(featurizer.dim()));
-        let input = featurizer.route_input(world, &walks);
-        featurizer.set_noise(&FeatureNoise::Clean);
-        let input = input?;
+        let mut noise = featurizer.noise(&draw.speaker_noise(featurizer.dim()));
+        let input = featurizer.route_input(world, &walks, &mut noise)?;
         contexts.push(tch::no_grad(|| speaker.encode(&input, None)));
     }
     // The follower reads at most MAX_INSTRUCTION_LEN − 1 words: no more are decoded.

@@ -4,7 +4,7 @@ use actor::{
     EpisodeInput, Feedback, Graph, Policy, RecordError, Rollout, RolloutSeeds, RolloutSpec, RolloutTimings,
     Trajectory, replay, rollout,
 };
-use model::batch::{Featurizer, encode_instructions};
+use model::batch::{Featurizer, NoiseState, encode_instructions};
 use model::losses::il_loss;
 use model::rmsprop::RmsProp;
 use model::{Follower, FollowerConfig, Vocab};
@@ -85,7 +85,11 @@ fn masking_makes_non_candidates_impossible() {
         Device::Cpu,
     );
     let (context, state) = follower.encode(&tokens, &lengths, None);
-    let (input, _) = featurizer.step_input(&env, &(0..env.observations().len()).collect::<Vec<_>>());
+    let (input, _) = featurizer.step_input(
+        &env,
+        &(0..env.observations().len()).collect::<Vec<_>>(),
+        &mut NoiseState::clean(),
+    );
     let (_, logits) = follower.step(&context, &state, &input, None);
     let probs = logits.softmax(1, Kind::Float);
     let masked = probs.masked_select(&input.candidate_mask.logical_not());
@@ -474,7 +478,7 @@ fn an_f16_store_gives_the_f32_stores_rollout_and_gradients() {
     for (store, half) in [(&f16_store, true), (&f32_store, false)] {
         let (input, _) = Featurizer::new(store, &t.world, 16, Device::Cpu)
             .unwrap()
-            .step_input(&env, &alive);
+            .step_input(&env, &alive, &mut NoiseState::clean());
         for visual in [&input.panorama.0, &input.candidates.0] {
             assert_eq!(matches!(visual, model::rows::Visual::Rows(_)), half);
         }
@@ -552,7 +556,7 @@ fn a_cut_episode_bootstraps_from_the_state_after_its_last_action() {
     let (context, mut state) = follower.encode(&tokens, &lengths, None);
     let all: Vec<usize> = (0..episodes.len()).collect();
     for step in 0..2 {
-        let (input, _) = featurizer.step_input(&by_hand, &all);
+        let (input, _) = featurizer.step_input(&by_hand, &all, &mut NoiseState::clean());
         state = follower.step(&context, &state, &input, None).0;
         let actions: Vec<sim::env::Action> = out
             .trajectory
@@ -571,7 +575,7 @@ fn a_cut_episode_bootstraps_from_the_state_after_its_last_action() {
         by_hand.step(&actions).unwrap();
     }
     let before = Vec::<f32>::try_from(follower.value(&state.output, None)).unwrap();
-    let (input, _) = featurizer.step_input(&by_hand, &all);
+    let (input, _) = featurizer.step_input(&by_hand, &all, &mut NoiseState::clean());
     let after_step = follower.step(&context, &state, &input, None).0;
     let after = Vec::<f32>::try_from(follower.value(&after_step.output, None)).unwrap();
     let mut cut = 0;

@@ -6,7 +6,7 @@ use actor::{
     Trajectory, replay, rollout,
 };
 use model::adam::Adam;
-use model::batch::{EnvDropMask, FeatureNoise, Featurizer, Noise, pad_tokens};
+use model::batch::{EnvDropMask, FeatureNoise, Featurizer, Noise, NoiseState, pad_tokens};
 use model::checkpoint::{self, SpeakerManifest};
 use model::speaker::{Decoding, RouteWalk, Speaker, SpeakerConfig};
 use model::{Follower, FollowerConfig, Vocab, speaker};
@@ -69,14 +69,20 @@ fn small(vocab: &Vocab, dropout: f64) -> SpeakerConfig {
 
 /// Every route of the split with its instruction (one per episode): the speaker's input,
 /// the padded tokens and each instruction's length.
-fn teacher_batch(t: &Tiny, featurizer: &Featurizer) -> (speaker::RouteInput, Tensor, Vec<usize>) {
+fn teacher_batch(
+    t: &Tiny,
+    featurizer: &Featurizer,
+    noise: &FeatureNoise,
+) -> (speaker::RouteInput, Tensor, Vec<usize>) {
     let walks: Vec<RouteWalk> = t
         .split
         .episodes
         .iter()
         .map(|e| RouteWalk::from(t.split.route_of(e)))
         .collect();
-    let input = featurizer.route_input(&t.world, &walks).unwrap();
+    let input = featurizer
+        .route_input(&t.world, &walks, &mut featurizer.noise(noise))
+        .unwrap();
     let encoded: Vec<Vec<i64>> = t
         .split
         .episodes
@@ -88,8 +94,14 @@ fn teacher_batch(t: &Tiny, featurizer: &Featurizer) -> (speaker::RouteInput, Ten
 }
 
 /// The teacher-forced loss on every instruction of the split.
-fn teacher_loss(t: &Tiny, speaker: &Speaker, featurizer: &Featurizer, noise: Option<&Noise>) -> Tensor {
-    let (input, tokens, _) = teacher_batch(t, featurizer);
+fn teacher_loss(
+    t: &Tiny,
+    speaker: &Speaker,
+    featurizer: &Featurizer,
+    features: &FeatureNoise,
+    noise: Option<&Noise>,
+) -> Tensor {
+    let (input, tokens, _) = teacher_batch(t, featurizer, features);
     let context = speaker.encode(&input, noise);
     speaker.loss(&context, &tokens, noise).0
 }
@@ -101,12 +113,12 @@ fn one_teacher_forced_step_lowers_the_loss_on_a_fixed_batch() {
     let speaker = Speaker::new(&vs.root(), small(&t.vocab, 0.0));
     let featurizer = Featurizer::new(&t.store, &t.world, 16, Device::Cpu).unwrap();
     let mut optimizer = Adam::new(vs.variables(), 1e-3);
-    let before = teacher_loss(&t, &speaker, &featurizer, None);
+    let before = teacher_loss(&t, &speaker, &featurizer, &FeatureNoise::Clean, None);
     optimizer.zero_grad();
     before.backward();
     speaker::clip_gradients(&mut optimizer, 40.0);
     optimizer.step();
-    let after = teacher_loss(&t, &speaker, &featurizer, None).double_value(&[]);
+    let after = teacher_loss(&t, &speaker, &featurizer, &FeatureNoise::Clean, None).double_value(&[]);
     let before = before.double_value(&[]);
     // Untrained, the loss is about ln V per word.
     assert!(
@@ -125,7 +137,7 @@ fn the_loss_at_real_tokens_equals_the_padded_teacher_forced_one() {
     let vs = nn::VarStore::new(Device::Cpu);
     let speaker = Speaker::new(&vs.root(), small(&t.vocab, 0.0));
     let featurizer = Featurizer::new(&t.store, &t.world, 16, Device::Cpu).unwrap();
-    let (input, tokens, lengths) = teacher_batch(&t, &featurizer);
+    let (input, tokens, lengths) = teacher_batch(&t, &featurizer, &FeatureNoise::Clean);
     assert!(lengths.iter().min() < lengths.iter().max(), "lengths {lengths:?}");
     let gradients = |loss: &Tensor| -> Vec<Tensor> {
         for v in vs.trainable_variables() {
@@ -193,11 +205,11 @@ fn an_f16_store_gives_the_f32_stores_speaker_loss_and_gradients() {
     let mut adam = Adam::new(vs.variables(), 1e-4);
     let mut outcome = |store: &FeatureStore, half: bool| {
         let featurizer = Featurizer::new(store, &t.world, 16, Device::Cpu).unwrap();
-        featurizer.set_noise(&FeatureNoise::Mask(EnvDropMask::new(5, 0.4, 16)));
-        let (input, _, _) = teacher_batch(&t, &featurizer);
+        let mask = FeatureNoise::Mask(EnvDropMask::new(5, 0.4, 16));
+        let (input, _, _) = teacher_batch(&t, &featurizer, &mask);
         assert_eq!(matches!(input.panorama.0, model::rows::Visual::Rows(_)), half);
         adam.zero_grad();
-        let loss = teacher_loss(&t, &speaker, &featurizer, Some(&Noise::new(3)));
+        let loss = teacher_loss(&t, &speaker, &featurizer, &mask, Some(&Noise::new(3)));
         loss.backward();
         let mut grads: Vec<(String, Tensor)> = vs
             .variables()
@@ -231,22 +243,55 @@ fn the_speaker_reproduces_a_tiny_worlds_training_instructions() {
     let featurizer = Featurizer::new(&t.store, &t.world, 16, Device::Cpu).unwrap();
     let mut optimizer = Adam::new(vs.variables(), 5e-3);
     for i in 0..250 {
-        let loss = teacher_loss(&t, &speaker, &featurizer, Some(&Noise::new(i)));
+        let loss = teacher_loss(
+            &t,
+            &speaker,
+            &featurizer,
+            &FeatureNoise::Clean,
+            Some(&Noise::new(i)),
+        );
         optimizer.zero_grad();
         loss.backward();
         speaker::clip_gradients(&mut optimizer, 40.0);
         optimizer.step();
     }
     let routes: Vec<RouteWalk> = t.split.routes.iter().map(RouteWalk::from).collect();
-    let written = write_instructions(&speaker, &featurizer, &t.world, &routes, Decoding::Greedy, 4).unwrap();
+    let written = write_instructions(
+        &speaker,
+        &featurizer,
+        &t.world,
+        &routes,
+        &FeatureNoise::Clean,
+        Decoding::Greedy,
+        4,
+    )
+    .unwrap();
     let bleu = split_bleu(&t.vocab, &t.split, &written);
     assert!(bleu.bleu >= 0.9, "BLEU {bleu:?}");
     // Beam search of width 1 is greedy decoding, word for word.
-    let beam = write_instructions(&speaker, &featurizer, &t.world, &routes, Decoding::Beam(1), 4).unwrap();
+    let beam = write_instructions(
+        &speaker,
+        &featurizer,
+        &t.world,
+        &routes,
+        &FeatureNoise::Clean,
+        Decoding::Beam(1),
+        4,
+    )
+    .unwrap();
     same_words(&beam, &written);
     // A wider beam finds hypotheses at least as likely as greedy's (up to the rounding of
     // another batch composition).
-    let wide = write_instructions(&speaker, &featurizer, &t.world, &routes, Decoding::Beam(4), 3).unwrap();
+    let wide = write_instructions(
+        &speaker,
+        &featurizer,
+        &t.world,
+        &routes,
+        &FeatureNoise::Clean,
+        Decoding::Beam(4),
+        3,
+    )
+    .unwrap();
     for (w, g) in wide.iter().zip(&written) {
         assert!(w.log_prob >= g.log_prob - 1e-4, "{} < {}", w.log_prob, g.log_prob);
     }
@@ -256,7 +301,16 @@ fn the_speaker_reproduces_a_tiny_worlds_training_instructions() {
             temperature: 1.0,
             seed: 3,
         };
-        write_instructions(&speaker, &featurizer, &t.world, &routes, d, batch).unwrap()
+        write_instructions(
+            &speaker,
+            &featurizer,
+            &t.world,
+            &routes,
+            &FeatureNoise::Clean,
+            d,
+            batch,
+        )
+        .unwrap()
     };
     assert_eq!(sample(2), sample(2));
 }
@@ -268,8 +322,26 @@ fn beam_of_width_one_equals_greedy_on_an_untrained_speaker() {
     let speaker = Speaker::new(&vs.root(), small(&t.vocab, 0.0));
     let featurizer = Featurizer::new(&t.store, &t.world, 16, Device::Cpu).unwrap();
     let routes: Vec<RouteWalk> = t.split.routes.iter().map(RouteWalk::from).collect();
-    let greedy = write_instructions(&speaker, &featurizer, &t.world, &routes, Decoding::Greedy, 8).unwrap();
-    let beam = write_instructions(&speaker, &featurizer, &t.world, &routes, Decoding::Beam(1), 8).unwrap();
+    let greedy = write_instructions(
+        &speaker,
+        &featurizer,
+        &t.world,
+        &routes,
+        &FeatureNoise::Clean,
+        Decoding::Greedy,
+        8,
+    )
+    .unwrap();
+    let beam = write_instructions(
+        &speaker,
+        &featurizer,
+        &t.world,
+        &routes,
+        &FeatureNoise::Clean,
+        Decoding::Beam(1),
+        8,
+    )
+    .unwrap();
     same_words(&greedy, &beam);
     assert!(greedy.iter().all(|w| w.tokens.len() <= 40));
 }
@@ -291,13 +363,14 @@ fn the_environment_mask_is_shared_by_all_views_and_episodes_and_spares_orientati
     env.reset(t.split.episodes.iter().map(sim::env::EpisodeStart::from))
         .unwrap();
     let alive: Vec<usize> = (0..t.split.episodes.len()).collect();
-    let (plain, _) = featurizer.step_input(&env, &alive);
-    featurizer.set_noise(&FeatureNoise::Mask(mask.clone()));
-    let (dropped, _) = featurizer.step_input(&env, &alive);
+    let (plain, _) = featurizer.step_input(&env, &alive, &mut NoiseState::clean());
+    let mut noise = featurizer.noise(&FeatureNoise::Mask(mask.clone()));
+    let (dropped, _) = featurizer.step_input(&env, &alive, &mut noise);
     let walks: Vec<RouteWalk> = t.split.routes.iter().map(RouteWalk::from).collect();
-    let route = featurizer.route_input(&t.world, &walks).unwrap();
-    featurizer.set_noise(&FeatureNoise::Clean);
-    let plain_route = featurizer.route_input(&t.world, &walks).unwrap();
+    let route = featurizer.route_input(&t.world, &walks, &mut noise).unwrap();
+    let plain_route = featurizer
+        .route_input(&t.world, &walks, &mut NoiseState::clean())
+        .unwrap();
     let m = Tensor::from_slice(mask.values());
     assert!(dropped.panorama.0.dense().equal(&(plain.panorama.0.dense() * &m)));
     assert!(
@@ -341,9 +414,16 @@ fn a_route_that_is_not_a_walk_is_refused_by_name() {
         path: vec![route.path[0], far],
         heading: 0.0,
     };
-    let e = featurizer.route_input(&t.world, &[bad]).unwrap_err().to_string();
+    let e = featurizer
+        .route_input(&t.world, &[bad], &mut NoiseState::clean())
+        .unwrap_err()
+        .to_string();
     assert!(e.contains(scan.viewpoint_id(far)) && e.contains("walk"), "{e}");
-    assert!(featurizer.route_input(&t.world, &[]).is_err());
+    assert!(
+        featurizer
+            .route_input(&t.world, &[], &mut NoiseState::clean())
+            .is_err()
+    );
 }
 
 /// A speaker checkpoint whose feature size or vocabulary does not fit is refused, naming
@@ -438,14 +518,17 @@ fn tied_draws_show_speaker_and_follower_one_mask_and_untied_two() {
     env.reset(t.split.episodes.iter().map(sim::env::EpisodeStart::from))
         .unwrap();
     let alive: Vec<usize> = (0..t.split.episodes.len()).collect();
-    let plain_route = featurizer.route_input(&t.world, &walks).unwrap();
-    let (plain_step, _) = featurizer.step_input(&env, &alive);
+    let plain_route = featurizer
+        .route_input(&t.world, &walks, &mut NoiseState::clean())
+        .unwrap();
+    let (plain_step, _) = featurizer.step_input(&env, &alive, &mut NoiseState::clean());
     let shown = |draw: &EnvironmentDraw| {
-        featurizer.set_noise(&draw.speaker_noise(16));
-        let route = featurizer.route_input(&t.world, &walks).unwrap();
-        featurizer.set_noise(&draw.follower_noise(123, 0.2, 16));
-        let (step, _) = featurizer.step_input(&env, &alive);
-        featurizer.set_noise(&FeatureNoise::Clean);
+        let mut speaker_noise = featurizer.noise(&draw.speaker_noise(16));
+        let route = featurizer
+            .route_input(&t.world, &walks, &mut speaker_noise)
+            .unwrap();
+        let mut follower_noise = featurizer.noise(&draw.follower_noise(123, 0.2, 16));
+        let (step, _) = featurizer.step_input(&env, &alive, &mut follower_noise);
         (
             shared_mask(&route.panorama.0.dense(), &plain_route.panorama.0.dense()),
             shared_mask(&step.panorama.0.dense(), &plain_step.panorama.0.dense()),

@@ -276,7 +276,9 @@ pub fn search(
         let stacked = DecoderState::cat(&states);
         let ctx: Context = context.select(&rows(&which, device));
         let alive: Vec<usize> = (0..expand.len()).collect();
-        let (input, _) = policy.featurizer.step_input(env, &alive);
+        let (input, _) = policy
+            .featurizer
+            .step_input(env, &alive, &mut model::batch::NoiseState::clean());
         let (next, logits) = policy.follower.step(&ctx, &stacked, &input, None);
         let width = logits.size()[1] as usize;
         let log_probs = Vec::<f32>::try_from(
@@ -391,7 +393,7 @@ fn choose(
                 .collect();
             let input = r
                 .featurizer
-                .route_input(world, &walks)
+                .route_input(world, &walks, &mut model::batch::NoiseState::clean())
                 .expect("a searched route is a walk");
             let context = r.speaker.encode(&input, None);
             let repeated: Vec<&[i64]> = walks.iter().map(|_| tokens).collect();

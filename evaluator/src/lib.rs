@@ -275,14 +275,13 @@ pub fn speak(settings: &SpeakSettings) -> Result<Vec<(String, Spoken)>> {
             .with_context(|| format!("loading speaker checkpoint {}", settings.checkpoint.display()))?;
     let world = world_of(&settings.data_dir, &settings.splits)?;
     let featurizer = loaded.featurizer(&store, &world, settings.device)?;
-    if let Some((seed, p)) = settings.envdrop {
-        anyhow::ensure!((0.0..1.0).contains(&p), "--envdrop-p {p}: must be in [0, 1)");
-        featurizer.set_noise(&model::batch::FeatureNoise::Mask(model::batch::EnvDropMask::new(
-            seed,
-            p,
-            store.dim(),
-        )));
-    }
+    let noise = match settings.envdrop {
+        Some((seed, p)) => {
+            anyhow::ensure!((0.0..1.0).contains(&p), "--envdrop-p {p}: must be in [0, 1)");
+            model::batch::FeatureNoise::Mask(model::batch::EnvDropMask::new(seed, p, store.dim()))
+        }
+        None => model::batch::FeatureNoise::Clean,
+    };
     let vocab = &loaded.manifest.vocab;
     let mut out = Vec::new();
     for name in &settings.splits {
@@ -293,6 +292,7 @@ pub fn speak(settings: &SpeakSettings) -> Result<Vec<(String, Spoken)>> {
             &featurizer,
             &world,
             &routes,
+            &noise,
             settings.decoding,
             settings.batch,
         )?;

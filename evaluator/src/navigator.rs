@@ -1,6 +1,6 @@
 //! `evaluator serve`: `vln.v1.Navigator` over one follower, with continuous batching.
 //!
-//! The follower lives on two model threads (each with its own copy of the weights: tch
+//! The follower lives on three model threads (each with its own copy of the weights: tch
 //! tensors are not `Sync`). Requests are checked on the network threads (scan, viewpoint,
 //! heading, instruction, step limit) and queued; the encoding thread encodes whatever has
 //! arrived, together, while the stepping thread runs one batched decoder step after
@@ -8,6 +8,10 @@
 //! next step and leaves it when it stops, reaches its step limit, or its caller goes away
 //! (deadline, cancellation): a late request never waits for a whole batch. When no
 //! episode runs, the first arrival waits up to `--max-wait-ms` for others to start with.
+//! Beam-search requests go to a lane of their own, the search thread (with the speaker
+//! that rescores them), so a search never stalls the greedy episodes' steps. The threads
+//! are tied to the service's health: if one dies, health turns NOT_SERVING and new
+//! requests are UNAVAILABLE.
 //!
 //! Decoding is greedy, as `evaluator run` decodes, so the service's trajectories are the
 //! local run's (`evaluator run --endpoint` checks it).
@@ -27,6 +31,7 @@ use model::follower::{Context, DecoderState};
 use proto::v1;
 use proto::v1::navigator_server::{Navigator, NavigatorServer};
 use serving::ServiceMetrics;
+use serving::worker::{Admission, Life};
 use sim::World;
 use sim::env::{Action, BatchEnv, EnvConfig, EpisodeStart};
 use sim::features::FeatureStore;
@@ -34,6 +39,7 @@ use tch::{Device, Kind, Tensor};
 use tokio::sync::mpsc;
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status};
+use tracing::Instrument;
 
 /// What `evaluator serve` does, as a value.
 #[derive(Debug, Clone)]
@@ -55,6 +61,8 @@ pub struct ServeSettings {
     /// The speaker that rescores beam-search requests, and its weight.
     pub speaker: Option<PathBuf>,
     pub speaker_weight: f64,
+    /// Test hook: the stepping thread panics once this many episodes have ended.
+    pub kill_model_after: Option<u64>,
 }
 
 /// One admitted episode, checked: indices into the world and the vocabulary.
@@ -77,7 +85,7 @@ pub struct NavigatorService {
     vocab: Arc<Vocab>,
     default_max_steps: u16,
     max_steps_cap: u16,
-    queue: channel::SyncSender<Job>,
+    queue: Admission<Job>,
     metrics: Arc<ServiceMetrics>,
 }
 
@@ -167,21 +175,8 @@ impl NavigatorService {
             request_id: r.request_id.clone(),
             events,
         };
-        // Counted before it can be taken, so the gauge never goes below zero.
-        self.metrics.queue_depth.inc();
-        let sent = self.queue.try_send(job);
-        if sent.is_err() {
-            self.metrics.queue_depth.dec();
-        }
-        match sent {
-            Ok(()) => Ok(receiver),
-            Err(channel::TrySendError::Full(_)) => Err(Status::resource_exhausted(
-                "the navigator's queue is full: retry later",
-            )),
-            Err(channel::TrySendError::Disconnected(_)) => {
-                Err(Status::unavailable("the navigator is shutting down"))
-            }
-        }
+        self.queue.admit(job)?;
+        Ok(receiver)
     }
 }
 
@@ -216,21 +211,25 @@ impl Navigator for NavigatorService {
         let arrived = Instant::now();
         let r = request.into_inner();
         let span = tracing::info_span!("navigate", request_id = %r.request_id, scan = %r.scan);
-        let _guard = span.enter();
-        let answer = match self.admit(&r) {
-            Ok(steps) => collect(steps).await.map(|mut reply| {
-                reply.request_id = r.request_id.clone();
-                reply
-            }),
-            Err(e) => Err(e),
-        };
-        let code = answer.as_ref().map_or_else(|s| s.code(), |_| tonic::Code::Ok);
-        self.metrics.answered(arrived, code);
-        match &answer {
-            Ok(reply) => tracing::debug!(steps = reply.steps.len(), "answered"),
-            Err(s) => tracing::info!(code = ?s.code(), "refused: {}", s.message()),
+        // The span is entered for each poll, never held across an await.
+        async move {
+            let answer = match self.admit(&r) {
+                Ok(steps) => collect(steps).await.map(|mut reply| {
+                    reply.request_id = r.request_id.clone();
+                    reply
+                }),
+                Err(e) => Err(e),
+            };
+            let code = answer.as_ref().map_or_else(|s| s.code(), |_| tonic::Code::Ok);
+            self.metrics.answered(arrived, code);
+            match &answer {
+                Ok(reply) => tracing::debug!(steps = reply.steps.len(), "answered"),
+                Err(s) => tracing::info!(code = ?s.code(), "refused: {}", s.message()),
+            }
+            answer.map(Response::new)
         }
-        answer.map(Response::new)
+        .instrument(span)
+        .await
     }
 
     type NavigateStreamStream = StepStream;
@@ -269,8 +268,38 @@ struct Model {
     agent: crate::Agent,
     featurizer: Featurizer,
     version: String,
-    /// The speaker that rescores beam searches, its features and weight.
+}
+
+/// The follower on the search thread, with the speaker that rescores its searches (its
+/// features and weight).
+struct Searcher {
+    agent: crate::Agent,
+    featurizer: Featurizer,
+    version: String,
     speaker: Option<(model::checkpoint::LoadedSpeaker, Featurizer, f64)>,
+}
+
+/// The search thread: each batch of beam-search requests the encoder hands on, searched
+/// together, until the encoder is gone.
+fn run_searches(searcher: Searcher, world: &World, beams: channel::Receiver<Vec<Job>>) {
+    let rescorer = searcher
+        .speaker
+        .as_ref()
+        .map(|(loaded, f, weight)| crate::beam::Rescorer {
+            speaker: &loaded.speaker,
+            featurizer: f,
+            weight: *weight,
+        });
+    while let Ok(jobs) = beams.recv() {
+        search(
+            &searcher.agent,
+            &searcher.featurizer,
+            rescorer.as_ref(),
+            world,
+            &jobs,
+            &searcher.version,
+        );
+    }
 }
 
 /// Beam-search requests, searched together; each answered with one message: the whole
@@ -341,13 +370,6 @@ struct Encoded {
     state: DecoderState,
 }
 
-/// What the encoder hands on: greedy arrivals encoded, and beam-search requests (the
-/// search encodes its own).
-enum Handed {
-    Greedy(Encoded),
-    Beam(Vec<Job>),
-}
-
 impl Encoded {
     /// Splits off the first `n` rows (as a batch of their own).
     fn split_first(&mut self, n: usize) -> Encoded {
@@ -383,7 +405,8 @@ fn point(scan: &sim::graph::Scan, p: &sim::env::TrajectoryPoint) -> v1::Trajecto
 fn run_encoder(
     agent: crate::Agent,
     jobs: channel::Receiver<Job>,
-    encoded: channel::SyncSender<Handed>,
+    encoded: channel::SyncSender<Encoded>,
+    beams: channel::SyncSender<Vec<Job>>,
     settings: &ServeSettings,
     running: &AtomicI64,
     metrics: &ServiceMetrics,
@@ -402,8 +425,8 @@ fn run_encoder(
         metrics.queue_depth.dec_by(arrivals.len() as i64);
         // Callers gone while queued (deadline, cancellation) are not encoded.
         arrivals.retain(|j| !j.events.is_closed());
-        let (beams, arrivals): (Vec<Job>, Vec<Job>) = arrivals.into_iter().partition(|j| j.beam.is_some());
-        if !beams.is_empty() && encoded.send(Handed::Beam(beams)).is_err() {
+        let (searches, arrivals): (Vec<Job>, Vec<Job>) = arrivals.into_iter().partition(|j| j.beam.is_some());
+        if !searches.is_empty() && beams.send(searches).is_err() {
             return;
         }
         if arrivals.is_empty() {
@@ -417,7 +440,7 @@ fn run_encoder(
             context,
             state,
         };
-        if encoded.send(Handed::Greedy(batch)).is_err() {
+        if encoded.send(batch).is_err() {
             return;
         }
     }
@@ -428,7 +451,7 @@ fn run_encoder(
 fn run_steps(
     model: Model,
     world: &World,
-    encoded: channel::Receiver<Handed>,
+    encoded: channel::Receiver<Encoded>,
     settings: &ServeSettings,
     running_count: &AtomicI64,
     metrics: &ServiceMetrics,
@@ -437,13 +460,9 @@ fn run_steps(
         agent,
         featurizer,
         version,
-        speaker,
     } = model;
-    let rescorer = speaker.as_ref().map(|(loaded, f, weight)| crate::beam::Rescorer {
-        speaker: &loaded.speaker,
-        featurizer: f,
-        weight: *weight,
-    });
+    // Episodes answered to their end (for the test hook).
+    let mut ended = 0u64;
     let device = featurizer.device();
     let mut env = BatchEnv::new(
         world,
@@ -465,11 +484,7 @@ fn run_steps(
                 return;
             }
             match encoded.recv() {
-                Ok(Handed::Greedy(e)) => waiting = Some(e),
-                Ok(Handed::Beam(jobs)) => {
-                    search(&agent, &featurizer, rescorer.as_ref(), world, &jobs, &version);
-                    continue;
-                }
+                Ok(e) => waiting = Some(e),
                 Err(_) => return,
             }
         }
@@ -479,12 +494,7 @@ fn run_steps(
             let mut next = match waiting.take() {
                 Some(e) => e,
                 None => match encoded.try_recv() {
-                    Ok(Handed::Greedy(e)) => e,
-                    Ok(Handed::Beam(jobs)) => {
-                        // A search runs to its end here; the running episodes wait for it.
-                        search(&agent, &featurizer, rescorer.as_ref(), world, &jobs, &version);
-                        continue;
-                    }
+                    Ok(e) => e,
                     Err(channel::TryRecvError::Empty) => break,
                     Err(channel::TryRecvError::Disconnected) => {
                         open = false;
@@ -547,7 +557,7 @@ fn run_steps(
         metrics.batch_size.observe(b as f64);
         let alive: Vec<usize> = (0..b).collect();
         let clock = Instant::now();
-        let (input, _) = featurizer.step_input(&env, &alive);
+        let (input, _) = featurizer.step_input(&env, &alive, &mut model::batch::NoiseState::clean());
         let (next, logits) = tch::no_grad(|| agent.follower.step(c, s, &input, None));
         let k = logits.size()[1] as usize;
         let chosen = Vec::<i64>::try_from(logits.argmax(1, false).to_device(Device::Cpu)).expect("argmax");
@@ -607,7 +617,12 @@ fn run_steps(
             let delivered = r.job.events.try_send(Ok(message)).is_ok();
             if delivered && stop == v1::StopReason::Unspecified {
                 keep.push(i);
+            } else {
+                ended += 1;
             }
+        }
+        if settings.kill_model_after.is_some_and(|n| ended >= n) {
+            panic!("test hook: the stepping thread is killed after {ended} episodes");
         }
         if keep.len() < b {
             env.retain(&keep);
@@ -646,6 +661,7 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
         .with_context(|| format!("loading checkpoint {}", settings.checkpoint.display()))?;
     let orientation = agent.manifest.follower.orientation as usize;
     let featurizer = Featurizer::new(&store, &world, orientation, settings.device)?;
+    let search_featurizer = Featurizer::new(&store, &world, orientation, settings.device)?;
     let speaker = match &settings.speaker {
         Some(dir) => {
             let loaded = model::checkpoint::load_speaker(
@@ -673,7 +689,8 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
     if let Some(addr) = settings.metrics_addr {
         metrics.export(addr)?;
     }
-    let (queue, jobs) = channel::sync_channel(settings.queue.max(1));
+    let life = Life::new();
+    let (queue, jobs) = Admission::new(settings.queue, metrics.clone(), Arc::clone(&life), "navigator");
     let service = NavigatorService {
         world: world.clone(),
         vocab,
@@ -683,45 +700,52 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
         metrics: metrics.clone(),
     };
     tracing::info!(%version, scans = world.scans().len(), "navigator model loaded");
+    // Three copies of the follower: one encodes arrivals while another steps, and a third
+    // searches beams.
+    let encoder_agent = agent.duplicate()?;
+    let searcher = Searcher {
+        agent: agent.duplicate()?,
+        featurizer: search_featurizer,
+        version: version.clone(),
+        speaker,
+    };
     let model = Model {
         agent,
         featurizer,
         version,
-        speaker,
     };
-    // Two copies of the follower: one encodes arrivals while the other steps.
-    let encoder_agent = model.agent.duplicate()?;
     let running = AtomicI64::new(0);
     std::thread::scope(|scope| -> Result<()> {
         let (encoded_tx, encoded_rx) = channel::sync_channel(2);
+        let (beams_tx, beams_rx) = channel::sync_channel(2);
         let (encoder_settings, step_settings) = (settings.clone(), settings.clone());
-        let step_world = world.clone();
+        let (step_world, search_world) = (world.clone(), world.clone());
         let (encoder_metrics, step_metrics) = (metrics.clone(), metrics.clone());
         let running = &running;
-        let encoder_thread = std::thread::Builder::new()
-            .name("navigator-encode".into())
-            .spawn_scoped(scope, move || {
-                run_encoder(
-                    encoder_agent,
-                    jobs,
-                    encoded_tx,
-                    &encoder_settings,
-                    running,
-                    &encoder_metrics,
-                )
-            })?;
-        let model_thread = std::thread::Builder::new()
-            .name("navigator-step".into())
-            .spawn_scoped(scope, move || {
-                run_steps(
-                    model,
-                    &step_world,
-                    encoded_rx,
-                    &step_settings,
-                    running,
-                    &step_metrics,
-                )
-            })?;
+        let encoder_thread = serving::worker::spawn(scope, "navigator-encode", &life, move || {
+            run_encoder(
+                encoder_agent,
+                jobs,
+                encoded_tx,
+                beams_tx,
+                &encoder_settings,
+                running,
+                &encoder_metrics,
+            )
+        })?;
+        let model_thread = serving::worker::spawn(scope, "navigator-step", &life, move || {
+            run_steps(
+                model,
+                &step_world,
+                encoded_rx,
+                &step_settings,
+                running,
+                &step_metrics,
+            )
+        })?;
+        let search_thread = serving::worker::spawn(scope, "navigator-search", &life, move || {
+            run_searches(searcher, &search_world, beams_rx)
+        })?;
         let navigator = NavigatorServer::new(service)
             .max_decoding_message_size(serving::MAX_MESSAGE)
             .max_encoding_message_size(serving::MAX_MESSAGE);
@@ -731,6 +755,7 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
             "vln.v1.Navigator",
             tonic::service::Routes::new(navigator),
             false,
+            &life,
         );
         // The service (and with it the queue's last sender) is gone: the encoder ends,
         // then the stepping thread finishes what is running and ends.
@@ -740,6 +765,9 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
         model_thread
             .join()
             .map_err(|_| anyhow::anyhow!("the stepping thread panicked"))?;
+        search_thread
+            .join()
+            .map_err(|_| anyhow::anyhow!("the search thread panicked"))?;
         tracing::info!("navigator stopped");
         served
     })

@@ -584,3 +584,84 @@ fn a_full_queue_is_resource_exhausted_and_sigterm_drains_in_flight_episodes() {
     let status = sv.guard.0.wait().unwrap();
     assert!(status.success(), "exit after drain: {status}");
 }
+
+/// A model thread that dies (killed through the test hook after one episode) turns health
+/// NOT_SERVING, and a new request gets UNAVAILABLE instead of waiting forever.
+#[test]
+fn a_dead_model_thread_is_not_serving_and_new_requests_are_unavailable() {
+    use tonic_health::pb::health_check_response::ServingStatus;
+    let sv = served(&["--test-kill-model-after", "1"]);
+    let rt = runtime();
+    rt.block_on(async {
+        assert_eq!(
+            e2e::health(&sv.url, "vln.v1.Navigator").await,
+            ServingStatus::Serving as i32
+        );
+        let good = requests(&sv.world, "val_seen").remove(0);
+        let mut c = client(&sv.url).await;
+        c.navigate(good.clone())
+            .await
+            .expect("answered before the thread dies");
+        e2e::wait_not_serving(&sv.url, "vln.v1.Navigator").await;
+        let refused = c.navigate(good).await.unwrap_err();
+        assert_eq!(refused.code(), Code::Unavailable, "{refused}");
+    });
+}
+
+/// The median of the wall times of `n` greedy requests made one after the other.
+async fn greedy_latency(c: &NavigatorClient<Channel>, good: &[v1::NavigateRequest], n: usize) -> Duration {
+    let mut times = Vec::with_capacity(n);
+    for r in good.iter().cycle().take(n) {
+        let clock = std::time::Instant::now();
+        c.clone().navigate(r.clone()).await.unwrap();
+        times.push(clock.elapsed());
+    }
+    times.sort();
+    times[n / 2]
+}
+
+/// Beam searches run in a lane of their own: while searches keep the search thread busy,
+/// a greedy request's latency stays within 2× of its latency alone (a search on the
+/// stepping thread stalled every greedy episode until it ended).
+#[test]
+fn a_greedy_request_is_not_stalled_by_beam_searches() {
+    let sv = served(&["--max-batch", "16"]);
+    let rt = runtime();
+    let good = requests(&sv.world, "val_unseen");
+    rt.block_on(async {
+        let c = client(&sv.url).await;
+        greedy_latency(&c, &good, 3).await; // warm
+        let alone = greedy_latency(&c, &good, 9).await;
+        let searching = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(true));
+        let searches = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let mut load = Vec::new();
+        for k in 0..4 {
+            let (mut c, searching, searches) = (c.clone(), searching.clone(), searches.clone());
+            let r = v1::NavigateRequest {
+                decoding: v1::NavigateDecoding::Beam as i32,
+                beam: 32,
+                ..good[k % good.len()].clone()
+            };
+            load.push(tokio::spawn(async move {
+                while searching.load(std::sync::atomic::Ordering::Relaxed) {
+                    c.navigate(r.clone()).await.unwrap();
+                    searches.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                }
+            }));
+        }
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        let busy = greedy_latency(&c, &good, 9).await;
+        searching.store(false, std::sync::atomic::Ordering::Relaxed);
+        for l in load {
+            l.await.unwrap();
+        }
+        eprintln!(
+            "greedy median alone {alone:?}, during {} searches {busy:?}",
+            searches.load(std::sync::atomic::Ordering::Relaxed)
+        );
+        assert!(
+            busy <= 2 * alone,
+            "greedy {busy:?} during searches against {alone:?} alone"
+        );
+    });
+}

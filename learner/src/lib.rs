@@ -52,8 +52,74 @@ pub const GRAD_CLIP: f64 = 40.0;
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct EvalRecord {
     pub iter: u64,
+    /// V-trace's corrections over the iterations since the previous line.
+    #[serde(default)]
+    pub vtrace: VtraceSummary,
     #[serde(flatten)]
     pub splits: BTreeMap<String, sim::metrics::Summary>,
+}
+
+/// What V-trace corrected over some iterations: the RL steps of records acted by an
+/// older policy (asynchronous actors), the mean importance ratio ρ = π/μ of their actions
+/// before clipping, and the share clipped at ρ̄ = 1. Steps 0 (and the rest 0) when every
+/// record was acted by the policy being trained.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct VtraceSummary {
+    pub steps: u64,
+    pub rho_mean: f64,
+    pub rho_clipped: f64,
+}
+
+/// Running sums behind a [`VtraceSummary`].
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct VtraceTally {
+    pub steps: u64,
+    pub rho_sum: f64,
+    pub clipped: u64,
+}
+
+impl VtraceTally {
+    /// Counts the valid steps' `log_rho` (`[T][B]`, `valid` 1 while an episode acts).
+    pub fn count(&mut self, log_rho: &[Vec<f32>], valid: &[Vec<f32>]) {
+        for (rho, valid) in log_rho.iter().zip(valid) {
+            for (&l, &v) in rho.iter().zip(valid) {
+                if v > 0.0 {
+                    let rho = f64::from(l).exp();
+                    self.steps += 1;
+                    self.rho_sum += rho;
+                    self.clipped += u64::from(rho > 1.0);
+                }
+            }
+        }
+    }
+
+    pub fn add(&mut self, other: VtraceTally) {
+        self.steps += other.steps;
+        self.rho_sum += other.rho_sum;
+        self.clipped += other.clipped;
+    }
+
+    pub fn summary(&self) -> VtraceSummary {
+        if self.steps == 0 {
+            return VtraceSummary::default();
+        }
+        VtraceSummary {
+            steps: self.steps,
+            rho_mean: self.rho_sum / self.steps as f64,
+            rho_clipped: self.clipped as f64 / self.steps as f64,
+        }
+    }
+}
+
+/// One delivery's part of an iteration's loss.
+#[derive(Debug)]
+pub struct LossPart {
+    pub loss: Tensor,
+    /// The success rate of a sampled rollout.
+    pub sampled_sr: Option<f64>,
+    pub trajectory: Trajectory,
+    /// V-trace's corrections (none for a record of the policy being trained).
+    pub vtrace: VtraceTally,
 }
 
 /// Seed of iteration `iter` of a run: every random draw of that iteration comes from it.
@@ -88,6 +154,8 @@ pub struct Trainer<'a> {
     pub back_translation: Option<BackTranslation<'a>>,
     /// Actor processes that run the rollouts on annotated episodes (none: in-process).
     pub remote: Option<remote::Remote>,
+    /// V-trace's corrections since the last [`Trainer::take_vtrace`].
+    vtrace: VtraceTally,
     /// Rollouts planned, by iteration, not yet trained on.
     planned: BTreeMap<u64, Vec<Job>>,
     planned_through: u64,
@@ -198,6 +266,7 @@ impl<'a> Trainer<'a> {
             replay_timings: RolloutTimings::default(),
             back_translation: None,
             remote: None,
+            vtrace: VtraceTally::default(),
             planned: BTreeMap::new(),
             planned_through: 0,
             version: 0,
@@ -310,14 +379,17 @@ impl<'a> Trainer<'a> {
         t
     }
 
+    /// V-trace's corrections since the last call.
+    pub fn take_vtrace(&mut self) -> VtraceSummary {
+        std::mem::take(&mut self.vtrace).summary()
+    }
+
     /// The loss of one delivery, λ·L_IL for a teacher-forced rollout (λ of augmented
     /// episodes for a back-translation rollout) or L_RL for a sampled one, the sampled
-    /// rollout's success rate, and the delivery's record. A record is replayed first.
-    pub fn loss(
-        &mut self,
-        delivery: Delivery,
-        weights: IlWeights,
-    ) -> Result<(Tensor, Option<f64>, Trajectory)> {
+    /// rollout's success rate, and the delivery's record. A record is replayed first; the
+    /// RL loss of a record acted by an older policy is corrected by V-trace, its ρ from
+    /// the record's behaviour log-probabilities and this policy's.
+    pub fn loss(&mut self, delivery: Delivery, weights: IlWeights) -> Result<LossPart> {
         let rollout = match delivery {
             Delivery::Live(r) => r,
             Delivery::Record(t) => {
@@ -356,7 +428,12 @@ impl<'a> Trainer<'a> {
                     weights.annotated
                 };
                 let loss = il_loss(&Graph::stack(&g.teacher_log_probs), &valid, n as i64);
-                Ok((loss * il_weight, None, t))
+                Ok(LossPart {
+                    loss: loss * il_weight,
+                    sampled_sr: None,
+                    trajectory: t,
+                    vtrace: VtraceTally::default(),
+                })
             }
             Feedback::Sample if t.policy_version < self.version => {
                 // Acted by an older policy (asynchronous actors): V-trace corrects for it.
@@ -377,11 +454,14 @@ impl<'a> Trainer<'a> {
                             .collect()
                     })
                     .collect();
+                let valid_rows = t.valid();
+                let mut tally = VtraceTally::default();
+                tally.count(&log_rho, &valid_rows);
                 let (targets, advantages) = vtrace(
                     &t.rewards(),
                     &host(&values),
                     &log_rho,
-                    &t.valid(),
+                    &valid_rows,
                     &t.bootstrap(),
                     GAMMA,
                 );
@@ -393,8 +473,13 @@ impl<'a> Trainer<'a> {
                     &actor::rollout::matrix(&advantages, n, device),
                     &valid,
                 );
-                let success_rate = t.success_rate();
-                Ok((loss, Some(success_rate), t))
+                self.vtrace.add(tally);
+                Ok(LossPart {
+                    loss,
+                    sampled_sr: Some(t.success_rate()),
+                    trajectory: t,
+                    vtrace: tally,
+                })
             }
             Feedback::Sample => {
                 let returns = discounted_returns(&t.rewards(), &t.bootstrap(), GAMMA);
@@ -406,8 +491,12 @@ impl<'a> Trainer<'a> {
                     &returns,
                     &valid,
                 );
-                let success_rate = t.success_rate();
-                Ok((loss, Some(success_rate), t))
+                Ok(LossPart {
+                    loss,
+                    sampled_sr: Some(t.success_rate()),
+                    trajectory: t,
+                    vtrace: VtraceTally::default(),
+                })
             }
             Feedback::Argmax => bail!("a greedy rollout carries no training signal"),
         }
@@ -588,7 +677,13 @@ impl Accumulated {
     }
 
     /// Counts a rollout's loss and takes its gradients.
-    fn add(&mut self, follower: &Follower, (loss, sr, t): (Tensor, Option<f64>, Trajectory)) {
+    fn add(&mut self, follower: &Follower, part: LossPart) {
+        let LossPart {
+            loss,
+            sampled_sr: sr,
+            trajectory: t,
+            ..
+        } = part;
         self.episodes += t.episodes.len();
         self.steps += t.steps();
         self.episode_steps += t.episodes.iter().map(|e| e.actions.len()).sum::<usize>();
@@ -796,10 +891,18 @@ pub fn resolve_data(
     Ok((data_dir, features, eval_splits, select_split))
 }
 
-/// Installs SIGINT/SIGTERM handlers that raise the returned flag.
+/// Exit status of a process ended by a second SIGINT or SIGTERM (128 + SIGINT, as a
+/// shell reports an interrupted program).
+pub const SECOND_SIGNAL_EXIT: i32 = 130;
+
+/// Installs SIGINT/SIGTERM handlers that raise the returned flag; a second signal while
+/// the flag is up ends the process at once with [`SECOND_SIGNAL_EXIT`].
 pub fn stop_flag() -> Result<Arc<AtomicBool>> {
     let flag = Arc::new(AtomicBool::new(false));
     for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        // Runs before the flag is raised: on the first signal it finds the flag down.
+        signal_hook::flag::register_conditional_shutdown(signal, SECOND_SIGNAL_EXIT, Arc::clone(&flag))
+            .context("installing the signal handler")?;
         signal_hook::flag::register(signal, Arc::clone(&flag)).context("installing the signal handler")?;
     }
     Ok(flag)
@@ -923,7 +1026,7 @@ fn load_inputs(record: &RunRecord, resumed: Option<&Manifest>, init: Option<&Man
 }
 
 /// Trains as `settings` say until done or `stop` is raised; returns the last evaluation.
-pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord>> {
+pub fn train(settings: &Settings, stop: &Arc<AtomicBool>) -> Result<Option<EvalRecord>> {
     tch::set_num_threads(settings.threads);
     let out = &settings.out;
     prepare_run_dir(out, settings.resume, settings.force)?;
@@ -991,7 +1094,9 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
             world: &world,
             store: &store,
         };
-        trainer.remote = Some(start_remote(d, &run, &vs)?);
+        let mut remote = start_remote(d, &run, &vs)?;
+        remote.stop_on(Arc::clone(stop));
+        trainer.remote = Some(remote);
     }
     let manifest_for = |iteration: u64| Manifest {
         format: 1,
@@ -1034,14 +1139,26 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
     let mut last_eval = metrics.last().cloned();
     let mut completed = start_iter - 1;
     for iter in start_iter..=settings.iters {
-        let report = trainer.iteration(
+        let report = match trainer.iteration(
             &mut optimizer,
             &train_split,
             mix,
             iter,
             record.seed,
             &mut backward,
-        )?;
+        ) {
+            Ok(report) => report,
+            Err(e) if e.is::<remote::Interrupted>() => {
+                // Nothing of this iteration was applied: `last/` is the one before.
+                progress.bar.suspend(|| {
+                    tracing::info!(
+                        "stopping during iteration {iter} as asked: {e}; keeping iteration {completed}"
+                    )
+                });
+                break;
+            }
+            Err(e) => return Err(e),
+        };
         completed = iter;
         let last_sr = last_eval
             .as_ref()
@@ -1055,7 +1172,7 @@ pub fn train(settings: &Settings, stop: &AtomicBool) -> Result<Option<EvalRecord
             .minutes
             .is_some_and(|m| progress.started.elapsed().as_secs_f64() >= 60.0 * m);
         if iter % record.eval_every == 0 || iter == settings.iters || out_of_time {
-            let evaluation = evaluate(&trainer, &world, &evals, env_config, iter, &progress.bar)?;
+            let evaluation = evaluate(&mut trainer, &world, &evals, env_config, iter, &progress.bar)?;
             writeln!(metrics_file, "{}", serde_json::to_string(&evaluation)?)?;
             metrics_file.flush()?;
             metrics.push(evaluation.clone());
@@ -1292,15 +1409,17 @@ fn start_remote(d: &settings::Distributed, run: &RunParts<'_>, vs: &nn::VarStore
 
 /// Evaluates the current policy on every split (greedy), logging each.
 fn evaluate(
-    trainer: &Trainer<'_>,
+    trainer: &mut Trainer<'_>,
     world: &World,
     evals: &[Split],
     env_config: EnvConfig,
     iter: u64,
     bar: &indicatif::ProgressBar,
 ) -> Result<EvalRecord> {
+    let vtrace = trainer.take_vtrace();
     let mut evaluation = EvalRecord {
         iter,
+        vtrace,
         splits: BTreeMap::new(),
     };
     for split in evals {
@@ -1372,18 +1491,169 @@ mod tests {
                 annotated: 0.2,
                 augmented: 0.6,
             };
-            let (live_loss, live_sr, t) = trainer.loss(Delivery::Live(live), weights).unwrap();
-            assert_eq!(t.episodes.len(), 8);
-            let (replayed_loss, replayed_sr, t) =
-                trainer.loss(Delivery::Record(record.clone()), weights).unwrap();
-            assert_eq!(t, record);
-            assert_eq!(live_sr, replayed_sr);
-            assert!(replayed_loss.requires_grad());
+            let live = trainer.loss(Delivery::Live(live), weights).unwrap();
+            assert_eq!(live.trajectory.episodes.len(), 8);
+            let replayed = trainer.loss(Delivery::Record(record.clone()), weights).unwrap();
+            assert_eq!(replayed.trajectory, record);
+            assert_eq!(live.sampled_sr, replayed.sampled_sr);
+            assert!(replayed.loss.requires_grad());
             assert_eq!(
-                live_loss.double_value(&[]),
-                replayed_loss.double_value(&[]),
+                live.loss.double_value(&[]),
+                replayed.loss.double_value(&[]),
                 "actor {id}"
             );
+            assert_eq!(
+                replayed.vtrace,
+                VtraceTally::default(),
+                "same policy: nothing to correct"
+            );
         }
+    }
+
+    /// A sampled record acted by policy version v − 2 and replayed at v: its behaviour
+    /// log-probabilities survive the replay, ρ = π/μ differs from 1 on its steps, and the
+    /// loss is V-trace's, worked here step by step from the replay's own tensors.
+    #[test]
+    #[allow(clippy::needless_range_loop)] // the V-trace sums read best by step index
+    fn a_stale_record_is_corrected_by_vtrace() {
+        tch::set_num_threads(1);
+        let dir = tempfile::tempdir().unwrap();
+        let config = sim::synth::SynthConfig {
+            seed: 4,
+            buildings: 1,
+            unseen_buildings: 0,
+            feature_dim: 16,
+            train_routes_per_building: 6,
+            val_seen_routes_per_building: 0,
+            val_unseen_routes_per_building: 0,
+            aug_routes_per_building: 0,
+            ..Default::default()
+        };
+        sim::synth::write_world(&config, dir.path()).unwrap();
+        let world = World::load(dir.path()).unwrap();
+        let store = FeatureStore::open(&dir.path().join("features/default.r2rf")).unwrap();
+        let split = Split::load(dir.path(), "train", &world).unwrap();
+        let vocab = Vocab::build(split.episodes.iter().map(|e| e.instruction.as_str()), 1);
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let mut follower_config = FollowerConfig::paper(vocab.len() as i64, 16);
+        (follower_config.hidden, follower_config.encoder_hidden) = (32, 16);
+        let follower = Follower::new(&vs.root(), follower_config);
+        let featurizer = Featurizer::new(&store, &world, ORIENTATION, tch::Device::Cpu).unwrap();
+        let mut trainer = Trainer::new(
+            &world,
+            featurizer,
+            follower,
+            &vocab,
+            EnvConfig::default(),
+            Mode::Rl,
+            split.episodes.len(),
+            3,
+        );
+        let mut actor = Actor::new(
+            1,
+            Feedback::Sample,
+            &world,
+            EnvConfig::default(),
+            split.episodes.len(),
+            3,
+        );
+        // Acted by version 0 ...
+        let record = actor.act(trainer.policy(), &split, 8, 0, 77).trajectory;
+        assert!(record.episodes.iter().any(|e| e.actions.len() > 1));
+        // ... trained on by version 2: other weights.
+        tch::manual_seed(5);
+        tch::no_grad(|| {
+            for (_, mut v) in vs.variables() {
+                let shift = Tensor::randn(v.size(), (tch::Kind::Float, tch::Device::Cpu)) * 0.3;
+                v += shift;
+            }
+        });
+        trainer.version = 2;
+        let weights = IlWeights {
+            annotated: 1.0,
+            augmented: 1.0,
+        };
+        let part = trainer.loss(Delivery::Record(record.clone()), weights).unwrap();
+        let behaviour: Vec<&Vec<f32>> = part.trajectory.episodes.iter().map(|e| &e.log_probs).collect();
+        let sent: Vec<&Vec<f32>> = record.episodes.iter().map(|e| &e.log_probs).collect();
+        assert_eq!(
+            behaviour, sent,
+            "the behaviour log-probabilities survive the replay"
+        );
+
+        // The same replay by hand: π's log-probabilities, the critic's values, entropies.
+        let policy = trainer.policy();
+        let mut env = BatchEnv::new(&world, EnvConfig::default());
+        let again = replay(policy, &mut env, &record, &mut RolloutTimings::default()).unwrap();
+        let rows = |steps: &[Tensor]| -> Vec<Vec<f64>> {
+            steps
+                .iter()
+                .map(|x| Vec::<f64>::try_from(x.detach().to_kind(tch::Kind::Double)).unwrap())
+                .collect()
+        };
+        let (pi, values, entropies) = (
+            rows(&again.graph.log_probs),
+            rows(&again.graph.values),
+            rows(&again.graph.entropies),
+        );
+        let t = &again.trajectory;
+        let (steps, batch) = (pi.len(), t.episodes.len());
+        let (mut rho_sum, mut counted, mut clipped, mut off) = (0.0, 0u64, 0u64, 0usize);
+        // v_s = V(x_s) + Σ_{u ≥ s} γ^{u−s} (Π_{s ≤ i < u} c_i) δ_u, with
+        // δ_u = ρ_u (r_u + γ V(x_{u+1}) − V(x_u)), ρ = c = min(1, π/μ): summed forward.
+        let (mut policy_term, mut critic_term, mut entropy_term, mut valid_steps) = (0.0, 0.0, 0.0, 0.0);
+        for b in 0..batch {
+            let e = &t.episodes[b];
+            let n = e.actions.len();
+            let rho: Vec<f64> = (0..n)
+                .map(|u| (pi[u][b] - f64::from(record.episodes[b].log_probs[u])).exp())
+                .collect();
+            for &r in &rho {
+                rho_sum += r;
+                counted += 1;
+                clipped += u64::from(r > 1.0);
+                off += usize::from((r - 1.0).abs() > 1e-4);
+            }
+            let v = |u: usize| {
+                if u < n {
+                    values[u][b]
+                } else {
+                    f64::from(e.bootstrap)
+                }
+            };
+            let gamma = f64::from(GAMMA);
+            let delta = |u: usize| rho[u].min(1.0) * (f64::from(e.rewards[u]) + gamma * v(u + 1) - v(u));
+            let target = |s: usize| {
+                let (mut sum, mut weight) = (0.0, 1.0);
+                for u in s..n {
+                    sum += weight * delta(u);
+                    weight *= gamma * rho[u].min(1.0);
+                }
+                v(s) + sum
+            };
+            for s in 0..n {
+                // A_s = ρ_s (r_s + γ v_{s+1} − V(x_s)); v_n is the bootstrap.
+                let advantage = rho[s].min(1.0) * (f64::from(e.rewards[s]) + gamma * target(s + 1) - v(s));
+                policy_term -= pi[s][b] * advantage;
+                critic_term += (target(s) - v(s)).powi(2) * model::losses::CRITIC_WEIGHT;
+                entropy_term -= entropies[s][b] * model::losses::ENTROPY_WEIGHT;
+                valid_steps += 1.0;
+            }
+        }
+        assert_eq!(steps, t.steps());
+        assert!(off > 0, "some step has ρ ≠ 1");
+        let want = (policy_term + critic_term + entropy_term) / valid_steps;
+        let got = part.loss.double_value(&[]);
+        assert!(
+            (got - want).abs() < 1e-4 * want.abs().max(1.0),
+            "loss {got} against {want} by hand"
+        );
+        assert_eq!(part.vtrace.steps, counted);
+        assert_eq!(part.vtrace.clipped, clipped);
+        assert!((part.vtrace.rho_sum - rho_sum).abs() < 1e-3 * counted as f64);
+        let summary = trainer.take_vtrace();
+        assert_eq!(summary.steps, counted);
+        assert!(summary.rho_mean != 1.0);
+        assert_eq!(trainer.take_vtrace(), VtraceSummary::default(), "taken");
     }
 }

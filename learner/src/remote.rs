@@ -146,9 +146,17 @@ struct Exported {
     remote: RemoteStats,
 }
 
+/// Waiting for records ended because the run was asked to stop (SIGINT/SIGTERM): nothing
+/// of the iteration being collected was applied.
+#[derive(Debug, thiserror::Error)]
+#[error("interrupted while waiting for actors")]
+pub struct Interrupted;
+
 /// The learner's end of distributed rollouts.
 #[derive(Debug)]
 pub struct Remote {
+    /// Raised to stop the run: a wait for records ends with [`Interrupted`].
+    stop: Arc<std::sync::atomic::AtomicBool>,
     pub intake: Arc<Intake>,
     /// The follower's variables (sharing storage with the trained ones), sorted by name.
     variables: Vec<(String, Tensor)>,
@@ -260,6 +268,7 @@ impl Remote {
             tracing::info!(actors = d.actors, "started local actors on {url}");
         }
         Ok(Remote {
+            stop: Arc::default(),
             intake,
             variables,
             server,
@@ -275,6 +284,11 @@ impl Remote {
             speaks: false,
             speaker: Children::default(),
         })
+    }
+
+    /// Waits for records end with [`Interrupted`] once `stop` is raised.
+    pub fn stop_on(&mut self, stop: Arc<std::sync::atomic::AtomicBool>) {
+        self.stop = stop;
     }
 
     /// Back translation on the actors, with the speaker service this learner started
@@ -374,6 +388,11 @@ impl Remote {
         for &id in &ids {
             loop {
                 let Some(arrival) = arrived.remove(&id) else {
+                    if self.stop.load(std::sync::atomic::Ordering::Relaxed) {
+                        // What arrived stays for a resumed run's actors to send again.
+                        self.stats.wait_seconds += clock.elapsed().as_secs_f64();
+                        return Err(Interrupted.into());
+                    }
                     match self.intake.next_arrival(Duration::from_millis(200)) {
                         Some(a) if ids.contains(&a.order.id) => {
                             arrived.insert(a.order.id, a);

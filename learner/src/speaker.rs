@@ -13,7 +13,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use actor::{EpisodeStream, derive_seed};
 use anyhow::{Context, Result, bail};
 use model::adam::Adam;
-use model::batch::{FeatureNoise, Featurizer, Noise, pad_tokens};
+use model::batch::{FeatureNoise, Featurizer, Noise, NoiseState, pad_tokens};
 use model::checkpoint::{self, SpeakerManifest};
 use model::speaker::{Decoding, RouteWalk, Speaker, SpeakerConfig};
 use model::vocab::Vocab;
@@ -137,7 +137,7 @@ pub fn evaluate(
     let device = featurizer.device();
     let episodes: Vec<&Episode> = split.episodes.iter().collect();
     for chunk in episodes.chunks(batch) {
-        let input = featurizer.route_input(world, &walks(split, chunk))?;
+        let input = featurizer.route_input(world, &walks(split, chunk), &mut NoiseState::clean())?;
         let encoded: Vec<Vec<i64>> = chunk
             .iter()
             .map(|e| vocab.encode(&e.instruction).tokens)
@@ -152,8 +152,15 @@ pub fn evaluate(
         words += n;
     }
     let routes: Vec<RouteWalk> = split.routes.iter().map(RouteWalk::from).collect();
-    let written =
-        actor::speak::write_instructions(speaker, featurizer, world, &routes, Decoding::Greedy, batch)?;
+    let written = actor::speak::write_instructions(
+        speaker,
+        featurizer,
+        world,
+        &routes,
+        &FeatureNoise::Clean,
+        Decoding::Greedy,
+        batch,
+    )?;
     let bleu = actor::speak::split_bleu(vocab, split, &written);
     Ok(SpeakerScores {
         bleu: bleu.bleu,
@@ -175,13 +182,11 @@ pub(crate) fn training_route_input(
     p: f64,
     seed: u64,
 ) -> Result<model::speaker::RouteInput> {
-    featurizer.set_noise(&FeatureNoise::Elementwise {
+    let mut noise = featurizer.noise(&FeatureNoise::Elementwise {
         seed: derive_seed(seed, 2),
         p,
     });
-    let input = featurizer.route_input(world, routes);
-    featurizer.set_noise(&FeatureNoise::Clean);
-    Ok(input?)
+    Ok(featurizer.route_input(world, routes, &mut noise)?)
 }
 
 /// One teacher-forced iteration on the next `batch` instructions; returns the loss.

@@ -77,14 +77,9 @@ pub struct Featurizer {
     orientation: usize,
     zero_row: i64,
     device: Device,
-    /// Seeded feature dropout: (generator state, keep probability), while a training
-    /// rollout runs.
-    dropout: std::cell::Cell<Option<(u64, f64)>>,
-    /// The environment of the rollout running now, when it is a dropped-out one.
-    environment: std::cell::RefCell<Option<EnvDropMask>>,
     /// An f16 host store's values as a tensor over its own memory, which the model's
     /// attention reads rows of in place ([`Rows`]).
-    half_table: Option<Tensor>,
+    half_table: Option<crate::rows::StoreTable>,
 }
 
 /// What perturbs the visual features a policy is shown.
@@ -100,6 +95,27 @@ pub enum FeatureNoise {
     /// Environmental dropout; ordinary feature dropout is off (the released code's
     /// `already_dropfeat`).
     Mask(EnvDropMask),
+}
+
+/// A [`FeatureNoise`] as it is applied: the environment mask, and the seeded feature
+/// dropout's generator where it stands (each input built under it draws from it). Made by
+/// [`Featurizer::noise`] for one rollout or one batch of routes and passed to every input
+/// built under that noise; nothing about noise is kept in the featurizer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NoiseState {
+    /// (generator state, keep probability).
+    dropout: Option<(u64, f64)>,
+    environment: Option<EnvDropMask>,
+}
+
+impl NoiseState {
+    /// No perturbation (evaluation, serving, the model's own dropout).
+    pub fn clean() -> NoiseState {
+        NoiseState {
+            dropout: None,
+            environment: None,
+        }
+    }
 }
 
 /// Environmental dropout (paper §3.3.2): one mask over the visual feature dimensions,
@@ -526,14 +542,12 @@ impl Featurizer {
             orientation,
             zero_row: count as i64,
             device,
-            dropout: std::cell::Cell::new(None),
-            environment: std::cell::RefCell::new(None),
             half_table,
         })
     }
 
-    /// How the visual features of the following steps and routes are perturbed.
-    pub fn set_noise(&self, noise: &FeatureNoise) {
+    /// `noise` as applied to this featurizer's features, its generator at the start.
+    pub fn noise(&self, noise: &FeatureNoise) -> NoiseState {
         let (dropout, environment) = match noise {
             FeatureNoise::Clean => (None, None),
             FeatureNoise::Elementwise { seed, p } => ((*p > 0.0).then_some((*seed, 1.0 - p)), None),
@@ -542,8 +556,7 @@ impl Featurizer {
                 (None, Some(mask.clone()))
             }
         };
-        self.dropout.set(dropout);
-        *self.environment.borrow_mut() = environment;
+        NoiseState { dropout, environment }
     }
 
     /// Visual feature size D.
@@ -574,9 +587,9 @@ impl Featurizer {
     /// Rows `index` of the visual table as f32, `[index.len(), D]`, with the current
     /// feature dropout (one draw from its state) and environment mask applied, and whether
     /// anything was applied (else the model draws its own feature dropout).
-    fn visual_rows(&self, index: &[i64]) -> (Tensor, bool) {
-        let dropout = self.dropout.get();
-        let environment = self.environment.borrow();
+    fn visual_rows(&self, index: &[i64], noise: &mut NoiseState) -> (Tensor, bool) {
+        let dropout = noise.dropout;
+        let environment = &noise.environment;
         let n = index.len() as i64;
         let rows = match &self.visual {
             Table::Host(host) => {
@@ -597,7 +610,7 @@ impl Featurizer {
                         out,
                     );
                 }
-                self.dropout.set(state);
+                noise.dropout = state;
                 rows.to_device(self.device)
             }
             Table::Device(table) => {
@@ -605,7 +618,7 @@ impl Featurizer {
                 let mut rows = table.index_select(0, &index).to_kind(Kind::Float);
                 if let Some((mut state, keep)) = dropout {
                     let mask = dropout_mask(&mut state, keep, index.numel() * self.dim);
-                    self.dropout.set(Some((state, keep)));
+                    noise.dropout = Some((state, keep));
                     rows *= Tensor::from_slice(&mask)
                         .view([n, self.dim as i64])
                         .to_device(self.device);
@@ -622,12 +635,12 @@ impl Featurizer {
     /// Rows `index` of an f16 host table as [`Visual::Rows`] `[index.len() / n, n, D]`,
     /// with the current feature dropout (one draw from its state) and environment mask,
     /// and whether anything was applied; `None` for other tables.
-    fn visual_rows_half(&self, index: &[i64], n: i64) -> Option<(Visual, bool)> {
+    fn visual_rows_half(&self, index: &[i64], n: i64, noise: &mut NoiseState) -> Option<(Visual, bool)> {
         let (Table::Host(host), Some(table)) = (&self.visual, &self.half_table) else {
             return None;
         };
-        let dropout = self.dropout.get();
-        let environment = self.environment.borrow();
+        let dropout = noise.dropout;
+        let environment = &noise.environment;
         let mut state = dropout;
         let bits = keep_bits(
             index.len() * self.dim,
@@ -635,7 +648,7 @@ impl Featurizer {
             state.as_mut().map(|(s, keep)| (s, *keep)),
             environment.as_ref().map(|m| m.values()),
         );
-        self.dropout.set(state);
+        noise.dropout = state;
         // The kept values' multiplier of each mask, 1/keep as `dropout_mask` writes it.
         let mut scale = 1.0f32;
         if let Some((_, keep)) = dropout {
@@ -645,8 +658,8 @@ impl Featurizer {
             scale *= (1.0 / (1.0 - mask.p)) as f32;
         }
         let offsets = Tensor::from_slice(&host.offsets(index, self.dim)).view([index.len() as i64 / n, n]);
-        let rows = Rows::new(
-            table.shallow_clone(),
+        let rows = Rows::in_store(
+            table,
             offsets,
             bits.map(|b| Tensor::from_slice(&b)),
             self.dim as i64,
@@ -664,18 +677,20 @@ impl Featurizer {
         candidate_index: &[i64],
         b: i64,
         k: i64,
+        noise: &mut NoiseState,
     ) -> (Visual, Visual, VisualDropout) {
         let d = self.dim as i64;
-        let (panorama, candidates, applied) = match self.visual_rows_half(panorama_index, VIEWS as i64) {
+        let (panorama, candidates, applied) = match self.visual_rows_half(panorama_index, VIEWS as i64, noise)
+        {
             Some((panorama, applied)) => {
                 let (candidates, _) = self
-                    .visual_rows_half(candidate_index, k)
+                    .visual_rows_half(candidate_index, k, noise)
                     .expect("the same table gives f16 rows twice");
                 (panorama, candidates, applied)
             }
             None => {
-                let (panorama, applied) = self.visual_rows(panorama_index);
-                let (candidates, _) = self.visual_rows(candidate_index);
+                let (panorama, applied) = self.visual_rows(panorama_index, noise);
+                let (candidates, _) = self.visual_rows(candidate_index, noise);
                 (
                     Visual::Dense(panorama.view([b, VIEWS as i64, d])),
                     Visual::Dense(candidates.view([b, k, d])),
@@ -695,8 +710,14 @@ impl Featurizer {
     /// around the agent (orientation relative to the view it faces) and the candidate it
     /// takes to the next viewpoint of the path, then a last step that takes the all-zero
     /// stop candidate at the goal (as the released code builds routes). A path whose next
-    /// viewpoint is not a candidate of the current one is refused by name.
-    pub fn route_input(&self, world: &World, routes: &[RouteWalk]) -> Result<RouteInput, RouteError> {
+    /// viewpoint is not a candidate of the current one is refused by name. The features
+    /// are perturbed by `noise` (its generator advances).
+    pub fn route_input(
+        &self,
+        world: &World,
+        routes: &[RouteWalk],
+        noise: &mut NoiseState,
+    ) -> Result<RouteInput, RouteError> {
         let b = routes.len();
         let lengths: Vec<i64> = routes.iter().map(|r| r.path.len() as i64).collect();
         let t = lengths.iter().copied().max().unwrap_or(0) as usize;
@@ -746,14 +767,14 @@ impl Featurizer {
             }
         }
         let (bt, tt, d, ot) = (b as i64, t as i64, self.dim as i64, o as i64);
-        let (panorama, applied) = match self.visual_rows_half(&panorama_index, VIEWS as i64) {
+        let (panorama, applied) = match self.visual_rows_half(&panorama_index, VIEWS as i64, noise) {
             Some(half) => half,
             None => {
-                let (panorama, applied) = self.visual_rows(&panorama_index);
+                let (panorama, applied) = self.visual_rows(&panorama_index, noise);
                 (Visual::Dense(panorama.view([bt * tt, VIEWS as i64, d])), applied)
             }
         };
-        let (actions, _) = self.visual_rows(&action_index);
+        let (actions, _) = self.visual_rows(&action_index, noise);
         let views = Tensor::from_slice(&views).to_device(self.device);
         Ok(RouteInput {
             actions: (
@@ -773,9 +794,10 @@ impl Featurizer {
         })
     }
 
-    /// The step input for the episodes `alive` (indices into the environment's batch) and
-    /// their teacher targets.
-    pub fn step_input(&self, env: &BatchEnv, alive: &[usize]) -> (StepInput, Tensor) {
+    /// The step input for the episodes `alive` (indices into the environment's batch),
+    /// its features perturbed by `noise` (its generator advances), and their teacher
+    /// targets.
+    pub fn step_input(&self, env: &BatchEnv, alive: &[usize], noise: &mut NoiseState) -> (StepInput, Tensor) {
         let observations = env.observations();
         let b = alive.len();
         let k = alive
@@ -817,7 +839,7 @@ impl Featurizer {
         let (bt, kt, o) = (b as i64, k as i64, self.orientation as i64);
         let views = Tensor::from_slice(&views).to_device(self.device);
         let (panorama_visual, candidate_visual, visual_dropout) =
-            self.visual_inputs(&panorama_index, &candidate_index, bt, kt);
+            self.visual_inputs(&panorama_index, &candidate_index, bt, kt, noise);
         let panorama = (panorama_visual, self.orientation_table.index_select(0, &views));
         let candidates = (
             candidate_visual,
@@ -894,8 +916,8 @@ mod tests {
                 let bits = keep_bits(index.len() * dim, dim, Some((&mut c, 0.7)), None).unwrap();
                 assert_eq!(c, b, "one draw from the state");
                 let offsets = Tensor::from_slice(&table.offsets(&index, dim)).view([-1, 1]);
-                let rows = Rows::new(
-                    values,
+                let rows = Rows::in_store(
+                    &values,
                     offsets,
                     Some(Tensor::from_slice(&bits)),
                     dim as i64,

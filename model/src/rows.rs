@@ -46,6 +46,12 @@ impl Rows {
         }
     }
 
+    /// Rows of a store's own values (a [`StoreTable`]): read only, through the products
+    /// and [`Rows::dense`]'s copy.
+    pub fn in_store(table: &StoreTable, offsets: Tensor, mask: Option<Tensor>, dim: i64, scale: f64) -> Rows {
+        Rows::new(table.0.shallow_clone(), offsets, mask, dim, scale)
+    }
+
     /// The rows of an f16 tensor `[B, N, D]`, every value kept.
     pub fn of_values(values: &Tensor, scale: f64) -> Rows {
         let (b, n, d) = values.size3().expect("[B, N, D] values");
@@ -175,11 +181,33 @@ mod ffi {
     }
 }
 
-/// The values of an f16 store as a 1-d f16 tensor over the store's own memory (no copy),
-/// which keeps the store alive while any tensor or autograd node refers to it; `None`
-/// for an f32 store.
+/// An f16 store's values as a 1-d tensor over the store's own memory, which may be a
+/// read-only mapping of its file. The tensor never leaves this type: safe code reads it
+/// only through [`Rows::in_store`] (the C++ products and [`Rows::dense`]'s copy), so no
+/// in-place operation can write into the mapping.
+#[derive(Debug)]
+pub struct StoreTable(Tensor);
+
+impl StoreTable {
+    pub fn shallow_clone(&self) -> StoreTable {
+        StoreTable(self.0.shallow_clone())
+    }
+
+    /// Values in the table.
+    pub fn len(&self) -> i64 {
+        self.0.numel() as i64
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// The values of an f16 store as a table over the store's own memory (no copy), which
+/// keeps the store alive while any tensor or autograd node refers to it; `None` for an
+/// f32 store.
 #[allow(unsafe_code)]
-pub fn store_table(store: &sim::features::FeatureStore) -> Option<Tensor> {
+pub fn store_table(store: &sim::features::FeatureStore) -> Option<StoreTable> {
     let values = store.as_f16()?;
     let (data, len) = (values.as_ptr().cast_mut().cast(), values.len() as i64);
     let keep = Box::into_raw(Box::new(store.clone())).cast();
@@ -187,7 +215,7 @@ pub fn store_table(store: &sim::features::FeatureStore) -> Option<Tensor> {
     // the leaked clone `keep` holds until the tensor's deleter releases it; libtorch only
     // reads through the tensor.
     let ptr = unsafe { ffi::envdrop_table(data, len, keep, ffi::release_store) };
-    Some(ffi::result(ptr, "store_table"))
+    Some(StoreTable(ffi::result(ptr, "store_table")))
 }
 
 /// `[B, N]` = `scale · rows[b] · x[b]` for f32 `x` `[B, D]`; differentiable in `x`.
@@ -293,8 +321,9 @@ mod tests {
         let values: Vec<half::f16> = (0..36 * 4).map(|i| half::f16::from_f32(i as f32 / 8.0)).collect();
         let store = sim::features::FeatureStore::from_f16(keys, 4, values).unwrap();
         let table = store_table(&store).unwrap();
+        assert_eq!(table.len(), 36 * 4);
         drop(store); // the table keeps the store alive
-        let rows = Rows::new(table, Tensor::from_slice2(&[[8i64, -1]]), None, 4, 2.0);
+        let rows = Rows::in_store(&table, Tensor::from_slice2(&[[8i64, -1]]), None, 4, 2.0);
         let dense = Vec::<f32>::try_from(rows.dense().view([-1])).unwrap();
         assert_eq!(dense, vec![2.0, 2.25, 2.5, 2.75, 0.0, 0.0, 0.0, 0.0]);
     }

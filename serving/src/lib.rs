@@ -4,11 +4,13 @@
 //! metrics (by status, batch sizes, queue depth, latency) in Prometheus text on a scrape
 //! endpoint; and the model's version string.
 //!
-//! The model itself lives on one thread per service (tch tensors are not `Sync`); the
-//! services talk to it through channels. This crate knows nothing of models, the world or
-//! the wire's messages: it must not depend on `sim`, `model` or `proto`.
+//! The model itself lives on its own threads (tch tensors are not `Sync`), tied to the
+//! service's health by [`worker`]; the services talk to it through [`worker::Admission`].
+//! This crate knows nothing of models, the world or the wire's messages: it must not
+//! depend on `sim`, `model` or `proto`.
 
 pub mod exporter;
+pub mod worker;
 
 use std::net::SocketAddr;
 use std::path::Path;
@@ -23,6 +25,47 @@ use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
 use prometheus_client::registry::Registry;
+
+/// The flags both model services take (flattened into `evaluator serve` and
+/// `speaker-service`).
+#[derive(Debug, Clone, clap::Args)]
+pub struct ServiceArgs {
+    /// Feature store (default: the folder's own).
+    #[arg(long, value_name = "FILE")]
+    pub features: Option<std::path::PathBuf>,
+    /// Most rows (episodes or routes) in one batched model step.
+    #[arg(long, default_value_t = 64)]
+    pub max_batch: usize,
+    /// How long a request arriving at an idle model waits for others, milliseconds.
+    #[arg(long, default_value_t = 5)]
+    pub max_wait_ms: u64,
+    /// Most requests waiting for the model [default: 4 × --max-batch]; beyond it,
+    /// RESOURCE_EXHAUSTED.
+    #[arg(long)]
+    pub queue: Option<usize>,
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// libtorch threads.
+    #[arg(long, default_value_t = 2)]
+    pub threads: i32,
+    /// Prometheus metrics at http://ADDR/metrics.
+    #[arg(long, value_name = "ADDR")]
+    pub metrics_addr: Option<SocketAddr>,
+    /// Test hook: the model thread panics once it has answered this many requests.
+    #[arg(long, hide = true, value_name = "N")]
+    pub test_kill_model_after: Option<u64>,
+}
+
+impl ServiceArgs {
+    /// The queue's length: `--queue`, or 4 × `--max-batch`.
+    pub fn queue(&self) -> usize {
+        self.queue.unwrap_or(4 * self.max_batch)
+    }
+
+    pub fn max_wait(&self) -> std::time::Duration {
+        std::time::Duration::from_millis(self.max_wait_ms)
+    }
+}
 
 /// Largest message a service takes or sends (tonic's default is 4 MB).
 pub const MAX_MESSAGE: usize = 16 << 20;
@@ -197,16 +240,19 @@ pub async fn bind(addr: SocketAddr, what: &str) -> anyhow::Result<Listening> {
 }
 
 /// Serves `routes` (one model service, its message limits set) on `listen`, with
-/// `grpc.health.v1.Health` reporting `name` as serving, on a runtime of its own, until
-/// SIGTERM/SIGINT (or, with `with_parent`, the parent process gone): then health turns
-/// NOT_SERVING, no connection is taken and in-flight requests finish. `what` names the
-/// service in the log line `<what> listening on ADDR`.
+/// `grpc.health.v1.Health` reporting `name` as serving while the model's `life` lasts, on
+/// a runtime of its own, until SIGTERM/SIGINT (or, with `with_parent`, the parent process
+/// gone): then health turns NOT_SERVING, no connection is taken and in-flight requests
+/// finish. A model that dies turns health NOT_SERVING at once (the server stays up, so
+/// probes and callers learn it). `what` names the service in the log line `<what>
+/// listening on ADDR`.
 pub fn serve(
     listen: SocketAddr,
     what: &str,
     name: &'static str,
     routes: tonic::service::Routes,
     with_parent: bool,
+    life: &Arc<worker::Life>,
 ) -> anyhow::Result<()> {
     use tonic_health::ServingStatus;
     let runtime = tokio::runtime::Builder::new_multi_thread()
@@ -217,6 +263,13 @@ pub fn serve(
         let listening = bind(listen, what).await?;
         let (reporter, health) = tonic_health::server::health_reporter();
         reporter.set_service_status(name, ServingStatus::Serving).await;
+        let watcher = reporter.clone();
+        let life = Arc::clone(life);
+        tokio::spawn(async move {
+            life.ended().await;
+            watcher.set_service_status(name, ServingStatus::NotServing).await;
+            watcher.set_service_status("", ServingStatus::NotServing).await;
+        });
         tonic::transport::Server::builder()
             .add_routes(routes.add_service(health))
             .serve_with_incoming_shutdown(listening.incoming, async move {

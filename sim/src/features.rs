@@ -88,6 +88,13 @@ pub enum StoreError {
     BadDtype { path: PathBuf, code: u32 },
     #[error("{path}: header says {views} views per viewpoint, expected 36")]
     BadViews { path: PathBuf, views: u32 },
+    #[error("{path}: header field {field} = {value}: {reason}")]
+    BadHeader {
+        path: PathBuf,
+        field: &'static str,
+        value: u64,
+        reason: &'static str,
+    },
     #[error("{path}: file is {actual} bytes, header implies {expected}")]
     Truncated {
         path: PathBuf,
@@ -332,16 +339,53 @@ impl FeatureStore {
         let keys_len = u64_at(32);
         let data_offset = u64_at(40);
         let (keys_sum, data_sum) = (u64_at(48), u64_at(56));
-        let data_len = count * VIEWS as u64 * dim as u64 * dtype.size() as u64;
+        // Every size is checked against the file before anything is sliced or allocated:
+        // a crafted header gives an error naming the field, never a panic or an abort.
+        let bad = |field: &'static str, value: u64, reason: &'static str| StoreError::BadHeader {
+            path: path.to_owned(),
+            field,
+            value,
+            reason,
+        };
+        if dim == 0 {
+            return Err(bad("dim", 0, "a feature has at least one value"));
+        }
+        // Each key holds at least its tab: a count the key table cannot hold is refused
+        // before the table is read.
+        if count > keys_len {
+            return Err(bad("count", count, "more viewpoints than the key table can name"));
+        }
+        let data_len = count
+            .checked_mul(VIEWS as u64)
+            .and_then(|n| n.checked_mul(dim as u64))
+            .and_then(|n| n.checked_mul(dtype.size() as u64))
+            .ok_or_else(|| bad("count", count, "count × 36 × dim values overflow"))?;
+        let keys_end = (HEADER_LEN as u64)
+            .checked_add(keys_len)
+            .filter(|&end| end <= file_len)
+            .ok_or_else(|| {
+                bad(
+                    "keys_len",
+                    keys_len,
+                    "the key table runs past the end of the file",
+                )
+            })?;
+        if data_offset % 64 != 0 || data_offset < keys_end {
+            return Err(bad(
+                "data_offset",
+                data_offset,
+                "must be a multiple of 64 after the key table",
+            ));
+        }
         let expected = data_offset.saturating_add(data_len);
-        if data_offset % 64 != 0 || data_offset < HEADER_LEN as u64 + keys_len || expected != file_len {
+        if expected != file_len {
             return Err(StoreError::Truncated {
                 path: path.to_owned(),
                 expected,
                 actual: file_len,
             });
         }
-        let table = &map[HEADER_LEN..HEADER_LEN + keys_len as usize];
+        let table = &map[HEADER_LEN..keys_end as usize];
         let computed = xxhash_rust::xxh3::xxh3_64(table);
         if computed != keys_sum {
             return Err(StoreError::Checksum {
@@ -367,6 +411,7 @@ impl FeatureStore {
             line: 1 + table[..e.valid_up_to()].iter().filter(|&&b| b == b'\n').count(),
             reason: "not UTF-8".into(),
         })?;
+        // `count` is bounded by the file's length: its data section holds them all.
         let mut keys = Vec::with_capacity(count as usize);
         for (i, line) in text.lines().enumerate() {
             let (scan, vp) = line.split_once('\t').ok_or_else(|| StoreError::BadKey {

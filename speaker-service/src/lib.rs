@@ -32,6 +32,7 @@ use model::speaker::{Decoding, RouteWalk, Written};
 use proto::v1;
 use proto::v1::speaker_server::{Speaker, SpeakerServer};
 use serving::ServiceMetrics;
+use serving::worker::{Admission, Life};
 use sim::World;
 use sim::features::FeatureStore;
 use tch::Device;
@@ -61,6 +62,8 @@ pub struct ServeSettings {
     pub metrics_addr: Option<SocketAddr>,
     /// Stop (draining) when the process that started this one is gone.
     pub exit_with_parent: bool,
+    /// Test hook: the model thread panics once it has answered this many requests.
+    pub kill_model_after: Option<u64>,
 }
 
 /// A checked request.
@@ -105,7 +108,7 @@ pub struct SpeakerService {
     vocab: Arc<Vocab>,
     max_batch: usize,
     version: String,
-    queue: channel::SyncSender<Job>,
+    queue: Admission<Job>,
     metrics: Arc<ServiceMetrics>,
 }
 
@@ -231,23 +234,7 @@ impl SpeakerService {
             decoding,
             reply,
         };
-        // Counted before it can be taken, so the gauge never goes below zero.
-        self.metrics.queue_depth.inc();
-        let sent = self.queue.try_send(job);
-        if sent.is_err() {
-            self.metrics.queue_depth.dec();
-        }
-        match sent {
-            Ok(()) => {}
-            Err(channel::TrySendError::Full(_)) => {
-                return Err(Status::resource_exhausted(
-                    "the speaker's queue is full: retry later",
-                ));
-            }
-            Err(channel::TrySendError::Disconnected(_)) => {
-                return Err(Status::unavailable("the speaker is shutting down"));
-            }
-        }
+        self.queue.admit(job)?;
         let written = written
             .await
             .map_err(|_| Status::internal("the speaker failed on this request (see its log)"))?;
@@ -305,17 +292,16 @@ fn decode_group(model: &Model, world: &World, group: Vec<Job>, max_batch: usize,
     for chunk in routes.chunks(max_batch) {
         metrics.batch_size.observe(chunk.len() as f64);
     }
-    model.featurizer.set_noise(&noise);
     let clock = Instant::now();
     let written = actor::speak::write_instructions(
         &model.speaker.speaker,
         &model.featurizer,
         world,
         &routes,
+        &noise,
         decoding,
         max_batch,
     );
-    model.featurizer.set_noise(&FeatureNoise::Clean);
     metrics.step.observe(clock.elapsed().as_secs_f64());
     let mut written = match written {
         Ok(w) => w.into_iter(),
@@ -338,6 +324,7 @@ fn run_model(
     settings: &ServeSettings,
     metrics: &ServiceMetrics,
 ) {
+    let mut answered = 0u64;
     while let Ok(first) = jobs.recv() {
         let mut arrived = vec![first];
         let mut routes = arrived[0].routes.len();
@@ -364,7 +351,11 @@ fn run_model(
             }
         }
         for (_, group) in groups {
+            answered += group.len() as u64;
             decode_group(&model, world, group, settings.max_batch, metrics);
+        }
+        if settings.kill_model_after.is_some_and(|n| answered >= n) {
+            panic!("test hook: the model thread is killed after {answered} requests");
         }
     }
 }
@@ -386,7 +377,8 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
     if let Some(addr) = settings.metrics_addr {
         metrics.export(addr)?;
     }
-    let (queue, jobs) = channel::sync_channel(settings.queue.max(1));
+    let life = Life::new();
+    let (queue, jobs) = Admission::new(settings.queue, metrics.clone(), Arc::clone(&life), "speaker");
     let service = SpeakerService {
         world: world.clone(),
         vocab: Arc::new(speaker.manifest.vocab.clone()),
@@ -401,11 +393,9 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
         let model_settings = settings.clone();
         let model_world = world.clone();
         let model_metrics = metrics.clone();
-        let model_thread = std::thread::Builder::new()
-            .name("speaker-model".into())
-            .spawn_scoped(scope, move || {
-                run_model(model, &model_world, jobs, &model_settings, &model_metrics)
-            })?;
+        let model_thread = serving::worker::spawn(scope, "speaker-model", &life, move || {
+            run_model(model, &model_world, jobs, &model_settings, &model_metrics)
+        })?;
         let speaker = SpeakerServer::new(service)
             .max_decoding_message_size(serving::MAX_MESSAGE)
             .max_encoding_message_size(serving::MAX_MESSAGE);
@@ -415,6 +405,7 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
             "vln.v1.Speaker",
             tonic::service::Routes::new(speaker),
             settings.exit_with_parent,
+            &life,
         );
         model_thread
             .join()

@@ -49,10 +49,19 @@ fn in_process(
         tch::Device::Cpu,
     )
     .unwrap();
-    if let Some(d) = draw {
-        featurizer.set_noise(&d.speaker_noise(store.dim()));
-    }
-    actor::speak::write_instructions(&loaded.speaker, &featurizer, &world, routes, decoding, batch).unwrap()
+    let noise = draw.map_or(model::batch::FeatureNoise::Clean, |d| {
+        d.speaker_noise(store.dim())
+    });
+    actor::speak::write_instructions(
+        &loaded.speaker,
+        &featurizer,
+        &world,
+        routes,
+        &noise,
+        decoding,
+        batch,
+    )
+    .unwrap()
 }
 
 #[test]
@@ -518,4 +527,43 @@ fn the_client_writes_the_file_evaluator_speak_writes() {
     assert_eq!(std::fs::read(&remote).unwrap(), std::fs::read(&local).unwrap());
     let parse = |o: &std::process::Output| serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap();
     assert_eq!(parse(&through), parse(&here));
+}
+
+/// A model thread that dies (killed through the test hook after one request) turns health
+/// NOT_SERVING, and a new request gets UNAVAILABLE instead of waiting forever.
+#[test]
+fn a_dead_model_thread_is_not_serving_and_new_requests_are_unavailable() {
+    use tonic_health::pb::health_check_response::ServingStatus;
+    let dir = tempfile::tempdir().unwrap();
+    let data = e2e::tiny_world(dir.path(), "5");
+    let checkpoint = train("speaker", &data, &dir.path().join("spk"), 4);
+    let args = [
+        "--checkpoint".to_owned(),
+        s(&checkpoint),
+        "--data-dir".into(),
+        s(&data),
+        "--test-kill-model-after".into(),
+        "1".into(),
+    ];
+    let (_guard, _lines, url) = start_service("speaker-service", &args);
+    let world = World::load(&data).unwrap();
+    let split = Split::load(&data, "train", &world).unwrap();
+    let request = v1::SpeakRequest {
+        routes: vec![speaker_service::client::route(&world, &split.routes[0])],
+        ..Default::default()
+    };
+    let rt = runtime();
+    rt.block_on(async {
+        assert_eq!(
+            e2e::health(&url, "vln.v1.Speaker").await,
+            ServingStatus::Serving as i32
+        );
+        let mut c = SpeakerClient::connect(url.clone()).await.unwrap();
+        c.speak(request.clone())
+            .await
+            .expect("answered before the thread dies");
+        e2e::wait_not_serving(&url, "vln.v1.Speaker").await;
+        let refused = c.speak(request).await.unwrap_err();
+        assert_eq!(refused.code(), tonic::Code::Unavailable, "{refused}");
+    });
 }

@@ -72,10 +72,9 @@ impl Rollout for RolloutService {
         request: Request<v1::SnapshotRequest>,
     ) -> Result<Response<ChunkStream>, Status> {
         let r = request.into_inner();
-        let run = self.intake.info().run.clone();
         let snapshot = self
             .intake
-            .snapshot(r.actor_id, &run, r.min_version)
+            .snapshot(r.actor_id, &r.run, r.min_version)
             .map_err(status)?
             .ok_or_else(|| Status::unavailable(format!("no snapshot at version {} yet", r.min_version)))?;
         let total = snapshot.len();
@@ -250,13 +249,14 @@ impl ActorLink for GrpcLink {
     }
 
     fn snapshot(&mut self, min_version: u64) -> Result<Option<SnapshotView<'_>>, LinkError> {
-        let (actor_id, _) = self.session()?;
+        let (actor_id, run) = self.session()?;
         let mut client = self.client.clone();
         let result = self.runtime.block_on(async move {
             let mut stream = client
                 .get_snapshot(v1::SnapshotRequest {
                     actor_id,
                     min_version,
+                    run,
                 })
                 .await?
                 .into_inner();

@@ -335,8 +335,7 @@ fn pump(node: &Node<ipc::Service>, intake: &Intake, ports: &Ports, stop: &Atomic
                         fail(token, &LinkError::Invalid("SnapshotRequest".into()))?;
                         continue;
                     };
-                    let run = intake.info().run.clone();
-                    match intake.snapshot(r.actor_id, &run, r.min_version) {
+                    match intake.snapshot(r.actor_id, &r.run, r.min_version) {
                         Ok(Some(s)) => {
                             if published != Some(s.version) {
                                 publish(snapshots, &s)?;
@@ -480,10 +479,11 @@ impl ActorLink for IoxLink {
     }
 
     fn snapshot(&mut self, min_version: u64) -> Result<Option<SnapshotView<'_>>, LinkError> {
-        let (actor_id, _) = self.session()?;
+        let (actor_id, run) = self.session()?;
         let body = v1::SnapshotRequest {
             actor_id,
             min_version,
+            run,
         }
         .encode_to_vec();
         let version = match self.call(kind::SNAPSHOT, &body, Duration::ZERO) {

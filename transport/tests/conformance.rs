@@ -274,3 +274,48 @@ fn an_unreachable_learner_is_unavailable_not_fatal() {
         Err(LinkError::Unavailable(_))
     ));
 }
+
+/// A snapshot request names the run its actor registered with: over the wire, another
+/// run's (a restarted learner's, or none) is NOT_FOUND, the registered one is served.
+#[test]
+fn a_snapshot_request_from_another_run_is_refused() {
+    use proto::v1;
+    let intake = Arc::new(Intake::new(info(), Duration::from_secs(30)));
+    let server = transport::grpc::serve(Arc::clone(&intake), "127.0.0.1:0".parse().unwrap()).unwrap();
+    let vs = nn::VarStore::new(Device::Cpu);
+    let _ = vs.root().var("w", &[3], nn::Init::Const(1.0));
+    intake.publish(Snapshot::of(&vs, 0));
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    runtime.block_on(async {
+        let mut client = v1::rollout_client::RolloutClient::connect(format!("http://{}", server.addr))
+            .await
+            .unwrap();
+        let welcome = client
+            .register(v1::RegisterRequest::from(&hello("d1")))
+            .await
+            .unwrap()
+            .into_inner();
+        for run in ["", "run-0"] {
+            let request = v1::SnapshotRequest {
+                actor_id: welcome.actor_id,
+                min_version: 0,
+                run: run.into(),
+            };
+            let Err(status) = client.get_snapshot(request).await else {
+                panic!("run {run:?}: served");
+            };
+            assert_eq!(status.code(), tonic::Code::NotFound, "run {run:?}: {status}");
+        }
+        let request = v1::SnapshotRequest {
+            actor_id: welcome.actor_id,
+            min_version: 0,
+            run: welcome.run.clone(),
+        };
+        let mut stream = client.get_snapshot(request).await.unwrap().into_inner();
+        let chunk = stream.message().await.unwrap().expect("a chunk");
+        assert_eq!(chunk.version, 0);
+    });
+}

@@ -36,32 +36,14 @@ struct ServeArgs {
     checkpoint: PathBuf,
     #[arg(long, value_name = "DIR")]
     data_dir: PathBuf,
-    /// Feature store (default: the folder's own).
-    #[arg(long, value_name = "FILE")]
-    features: Option<PathBuf>,
     /// Address to serve on (loopback unless another is given; port 0 picks one).
     #[arg(long, default_value = "127.0.0.1:50051")]
     listen: std::net::SocketAddr,
-    /// Most episodes in one model step.
-    #[arg(long, default_value_t = 64)]
-    max_batch: usize,
-    /// How long a request arriving at an idle server waits for others, milliseconds.
-    #[arg(long, default_value_t = 5)]
-    max_wait_ms: u64,
-    /// Most requests waiting for the model [default: 4 × --max-batch]; beyond it,
-    /// RESOURCE_EXHAUSTED.
-    #[arg(long)]
-    queue: Option<usize>,
+    #[command(flatten)]
+    service: serving::ServiceArgs,
     /// Largest max_steps a request may ask for.
     #[arg(long, default_value_t = 100)]
     max_steps_cap: u16,
-    #[arg(long, default_value = "cpu")]
-    device: String,
-    #[arg(long, default_value_t = 2)]
-    threads: i32,
-    /// Prometheus metrics at http://ADDR/metrics.
-    #[arg(long, value_name = "ADDR")]
-    metrics_addr: Option<std::net::SocketAddr>,
     /// Speaker checkpoint that rescores beam-search requests.
     #[arg(long, value_name = "DIR")]
     speaker: Option<PathBuf>,
@@ -231,8 +213,9 @@ fn load(a: LoadArgs) -> Result<()> {
 }
 
 fn serve(a: ServeArgs) -> Result<()> {
-    tch::set_num_threads(a.threads);
-    anyhow::ensure!(a.max_batch >= 1, "--max-batch must be at least 1");
+    let service = a.service;
+    tch::set_num_threads(service.threads);
+    anyhow::ensure!(service.max_batch >= 1, "--max-batch must be at least 1");
     if let Some(w) = a.speaker_weight {
         anyhow::ensure!(
             (0.0..=1.0).contains(&w),
@@ -242,14 +225,15 @@ fn serve(a: ServeArgs) -> Result<()> {
     evaluator::serve(evaluator::ServeSettings {
         checkpoint: a.checkpoint,
         data_dir: a.data_dir,
-        features: a.features,
+        features: service.features.clone(),
         listen: a.listen,
-        max_batch: a.max_batch,
-        max_wait: std::time::Duration::from_millis(a.max_wait_ms),
-        queue: a.queue.unwrap_or(4 * a.max_batch),
+        max_batch: service.max_batch,
+        max_wait: service.max_wait(),
+        queue: service.queue(),
         max_steps_cap: a.max_steps_cap,
-        device: model::parse_device(&a.device).map_err(anyhow::Error::msg)?,
-        metrics_addr: a.metrics_addr,
+        device: model::parse_device(&service.device).map_err(anyhow::Error::msg)?,
+        metrics_addr: service.metrics_addr,
+        kill_model_after: service.test_kill_model_after,
         speaker_weight: a
             .speaker_weight
             .unwrap_or(if a.speaker.is_some() { 0.5 } else { 0.0 }),

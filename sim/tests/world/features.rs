@@ -123,3 +123,111 @@ fn geometry_features_by_hand() {
     assert!(out[BASE_DIM..].iter().all(|x| x.abs() <= 1.0));
     assert_eq!(sim::features::default_store_path(dir.path()), Some(path));
 }
+
+mod crafted_headers {
+    use proptest::prelude::*;
+    use sim::features::{Dtype, FeatureStore};
+
+    /// A real store's bytes (3 viewpoints × 36 × 5, f16) and the folder it can be written in.
+    fn real_store() -> (tempfile::TempDir, Vec<u8>) {
+        let dir = tempfile::tempdir().unwrap();
+        let store = FeatureStore::from_f32(super::keys(3), 5, super::ramp(3, 5)).unwrap();
+        let path = dir.path().join("real.r2rf");
+        store.write(&path, Dtype::F16).unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        (dir, bytes)
+    }
+
+    /// Opening `bytes` as a store either gives the original's contents (only the padding
+    /// before the data, which no reader looks at, may differ) or a `StoreError` naming the
+    /// file: never a panic, never an abort.
+    fn open_crafted(dir: &tempfile::TempDir, original: &[u8], bytes: &[u8]) -> Result<(), TestCaseError> {
+        let path = dir.path().join("crafted.r2rf");
+        std::fs::write(&path, bytes).unwrap();
+        std::fs::write(dir.path().join("original.r2rf"), original).unwrap();
+        let reference = FeatureStore::open(&dir.path().join("original.r2rf")).unwrap();
+        match FeatureStore::open(&path) {
+            Ok(store) => {
+                prop_assert_eq!(store.keys(), reference.keys());
+                prop_assert_eq!((store.dim(), store.dtype()), (reference.dim(), reference.dtype()));
+                prop_assert_eq!(store.as_f16(), reference.as_f16());
+            }
+            Err(e) => prop_assert!(
+                e.to_string().contains(&path.display().to_string()),
+                "the error names the file: {}",
+                e
+            ),
+        }
+        Ok(())
+    }
+
+    /// Little-endian u64 and u32 fields of the 64-byte header: offset and width.
+    const FIELDS: [(usize, usize); 9] = [
+        (8, 4),  // version
+        (12, 4), // dtype
+        (16, 4), // views
+        (20, 4), // dim
+        (24, 8), // count
+        (32, 8), // keys_len
+        (40, 8), // data_offset
+        (48, 8), // key table checksum
+        (56, 8), // data checksum
+    ];
+
+    fn extreme() -> impl Strategy<Value = u64> {
+        prop_oneof![
+            Just(0u64),
+            Just(1),
+            Just(36),
+            Just(64),
+            Just(u64::from(u32::MAX)),
+            Just(u64::MAX),
+            Just(u64::MAX / 36),
+            Just(1 << 62),
+            any::<u64>(),
+        ]
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(400))]
+
+        #[test]
+        fn a_header_field_set_to_anything_is_refused_by_name(field in 0..FIELDS.len(), value in extreme()) {
+            let (dir, original) = real_store();
+            let mut bytes = original.clone();
+            let (at, width) = FIELDS[field];
+            bytes[at..at + width].copy_from_slice(&value.to_le_bytes()[..width]);
+            open_crafted(&dir, &original, &bytes)?;
+        }
+
+        #[test]
+        fn random_header_bytes_are_refused_by_name(
+            header in proptest::collection::vec(any::<u8>(), 64),
+            keep_magic in any::<bool>(),
+        ) {
+            let (dir, original) = real_store();
+            let mut bytes = original.clone();
+            let from = if keep_magic { 8 } else { 0 };
+            bytes[from..64].copy_from_slice(&header[from..]);
+            open_crafted(&dir, &original, &bytes)?;
+        }
+
+        #[test]
+        fn mutated_or_truncated_stores_are_refused_by_name(
+            flips in proptest::collection::vec((any::<prop::sample::Index>(), 1u8..=255), 0..4),
+            cut in any::<prop::sample::Index>(),
+            truncate in any::<bool>(),
+        ) {
+            let (dir, original) = real_store();
+            let mut bytes = original.clone();
+            for (at, x) in &flips {
+                let i = at.index(bytes.len());
+                bytes[i] ^= x;
+            }
+            if truncate {
+                bytes.truncate(cut.index(original.len()));
+            }
+            open_crafted(&dir, &original, &bytes)?;
+        }
+    }
+}

@@ -1,5 +1,5 @@
 //! Integration tests of the R2R world: one binary, one module per capability. None of
-//! them needs `../shared` except `real_data`, which says so and passes when it is absent.
+//! them needs `../shared` except `real_data`, which says why it skips when it is absent (a failure under `CI=true`).
 
 mod candidates;
 

@@ -1,5 +1,6 @@
 //! Opt-in tests on the real dataset folder (`../shared/data` beside the workspace, or
-//! `$ENVDROP_SHARED/data`). Each test says so and passes when the folder is absent.
+//! `$ENVDROP_SHARED/data`). Where the folder is absent each test says why it skips; under
+//! `CI=true` (CI always has the folder) that is a failure.
 
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -14,14 +15,15 @@ fn shared_data() -> Option<PathBuf> {
         .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"));
     let data = shared.join("data");
     if data.join("connectivity").is_dir() {
-        Some(data)
-    } else {
-        eprintln!(
-            "SKIPPED: real-data test: {} is absent (set ENVDROP_SHARED)",
-            data.display()
-        );
-        None
+        return Some(data);
     }
+    let why = format!(
+        "real-data test: {} is absent (set ENVDROP_SHARED)",
+        data.display()
+    );
+    assert!(std::env::var("CI").as_deref() != Ok("true"), "CI=true: {why}");
+    eprintln!("SKIPPED: {why}");
+    None
 }
 
 #[derive(serde::Deserialize)]

@@ -30,29 +30,11 @@ struct ServeArgs {
     checkpoint: Option<PathBuf>,
     #[arg(long, value_name = "DIR", required = true)]
     data_dir: Option<PathBuf>,
-    /// Feature store (default: the folder's own).
-    #[arg(long, value_name = "FILE")]
-    features: Option<PathBuf>,
     /// Address to serve on (loopback unless another is given; port 0 picks one).
     #[arg(long, default_value = "127.0.0.1:50052")]
     listen: SocketAddr,
-    /// Most routes in one decode; a request may carry at most 4× as many.
-    #[arg(long, default_value_t = 64)]
-    max_batch: usize,
-    /// How long the first request of a batch waits for others, milliseconds.
-    #[arg(long, default_value_t = 5)]
-    max_wait_ms: u64,
-    /// Most requests waiting for the model [default: 4 × --max-batch]; beyond it,
-    /// RESOURCE_EXHAUSTED.
-    #[arg(long)]
-    queue: Option<usize>,
-    #[arg(long, default_value = "cpu")]
-    device: String,
-    #[arg(long, default_value_t = 2)]
-    threads: i32,
-    /// Prometheus metrics at http://ADDR/metrics.
-    #[arg(long, value_name = "ADDR")]
-    metrics_addr: Option<SocketAddr>,
+    #[command(flatten)]
+    service: serving::ServiceArgs,
     /// Stop when the process that started this one is gone (a learner's own service).
     #[arg(long, hide = true)]
     exit_with_parent: bool,
@@ -120,19 +102,21 @@ fn run(cli: Cli) -> Result<()> {
 }
 
 fn serve(a: ServeArgs) -> Result<()> {
-    tch::set_num_threads(a.threads);
-    anyhow::ensure!(a.max_batch >= 1, "--max-batch must be at least 1");
+    let service = a.service;
+    tch::set_num_threads(service.threads);
+    anyhow::ensure!(service.max_batch >= 1, "--max-batch must be at least 1");
     speaker_service::serve(speaker_service::ServeSettings {
         checkpoint: a.checkpoint.expect("required"),
         data_dir: a.data_dir.expect("required"),
-        features: a.features,
+        features: service.features.clone(),
         listen: a.listen,
-        max_batch: a.max_batch,
-        max_wait: std::time::Duration::from_millis(a.max_wait_ms),
-        queue: a.queue.unwrap_or(4 * a.max_batch),
-        device: model::parse_device(&a.device).map_err(anyhow::Error::msg)?,
-        metrics_addr: a.metrics_addr,
+        max_batch: service.max_batch,
+        max_wait: service.max_wait(),
+        queue: service.queue(),
+        device: model::parse_device(&service.device).map_err(anyhow::Error::msg)?,
+        metrics_addr: service.metrics_addr,
         exit_with_parent: a.exit_with_parent,
+        kill_model_after: service.test_kill_model_after,
     })
 }
 
