@@ -1,13 +1,15 @@
 //! Rollout actors: batched episodes of the `sim` batch environment driven by a policy,
-//! producing [`Trajectory`] records (the record that goes on the wire between processes)
-//! together with the forward pass's tensors. Also the greedy evaluation built on the same
-//! rollout, and [`replay`] of a record with gradients.
+//! producing [`Trajectory`] records (the record that goes on the wire between processes,
+//! defined in `records`) together with the forward pass's tensors. Also the greedy
+//! evaluation built on the same rollout, [`replay`] of a record with gradients, and the
+//! speaker's writing of instructions ([`speak`]).
 //!
-//! The model's step function is called from one place, [`rollout`]'s loop, for training
-//! rollouts, replays, evaluation and (later) serving.
+//! A training, replayed or evaluated rollout steps the model in one place, [`rollout`]'s
+//! loop; beam search (the evaluator's) and the navigator's continuous batching step it on
+//! their own terms.
 //!
-//! Depends on `sim` and `model` (libtorch through tch); must not depend on tokio, gRPC or
-//! shared memory: transports carry [`Trajectory`] values and live elsewhere.
+//! Depends on `sim`, `records` and `model` (libtorch through tch); must not depend on
+//! tokio, gRPC or shared memory: transports carry [`Trajectory`] values and live elsewhere.
 
 pub mod eval;
 pub mod rollout;
@@ -20,15 +22,11 @@ use sim::dataset::Split;
 use sim::env::EnvConfig;
 use sim::{BatchEnv, World};
 
-pub use rollout::{EpisodeInput, Graph, Policy, Rollout, RolloutSpec, RolloutTimings, replay, rollout};
-pub use trajectory::{
-    EnvDropKind, EnvironmentDraw, EpisodeRecord, Feedback, RecordError, RolloutSeeds, Trajectory,
+pub use records::{
+    EnvDropKind, EnvironmentDraw, EpisodeRecord, Feedback, RecordError, RolloutSeeds, Trajectory, derive_seed,
 };
-
-/// A seed derived from a run seed and a counter (an iteration, an epoch, an actor).
-pub fn derive_seed(seed: u64, counter: u64) -> u64 {
-    xxhash_rust::xxh3::xxh3_64(&[seed.to_le_bytes(), counter.to_le_bytes()].concat())
-}
+pub use rollout::{EpisodeInput, Graph, Policy, Rollout, RolloutSpec, RolloutTimings, replay, rollout};
+pub use trajectory::DrawNoise;
 
 /// An endless, seeded stream of episode indices: a fresh permutation per epoch. Its
 /// position after n batches depends only on (seed, batch size, n), so a resumed run

@@ -17,7 +17,8 @@ use sim::dataset::Episode;
 use sim::env::{Action, EpisodeStart};
 use tch::{Device, Kind, Tensor};
 
-use crate::trajectory::{EnvironmentDraw, EpisodeRecord, Feedback, RecordError, RolloutSeeds, Trajectory};
+use crate::trajectory::DrawNoise;
+use records::{EnvironmentDraw, EpisodeIds, EpisodeRecord, Feedback, RecordError, RolloutSeeds, Trajectory};
 
 /// What acts: the follower, the features it reads and its vocabulary.
 #[derive(Debug, Clone, Copy)]
@@ -262,12 +263,12 @@ fn run(
     let mut records: Vec<EpisodeRecord> = episodes
         .iter()
         .map(|e| {
-            let scan = env.world().scan(e.start.scan);
+            let EpisodeIds { scan, start, goal } = EpisodeIds::of(env.world(), &e.start);
             EpisodeRecord {
                 instr_id: e.instr_id.clone(),
-                scan: scan.name().to_owned(),
-                start: scan.viewpoint_id(e.start.start).to_owned(),
-                goal: scan.viewpoint_id(e.start.goal).to_owned(),
+                scan,
+                start,
+                goal,
                 heading: e.start.heading,
                 tokens: e.tokens.clone(),
                 actions: Vec::new(),

@@ -11,7 +11,8 @@ use sim::dataset::Split;
 use sim::env::EpisodeStart;
 
 use crate::rollout::EpisodeInput;
-use crate::trajectory::EnvironmentDraw;
+use crate::trajectory::DrawNoise;
+use records::EnvironmentDraw;
 
 /// Writes one instruction per route, `batch` routes per decode, the routes' features
 /// perturbed by `noise` (one draw across the chunks).

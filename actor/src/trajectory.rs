@@ -1,80 +1,21 @@
-//! The trajectory record: what an actor sends a learner for one batched rollout. It names
-//! every episode by scan and viewpoint ids (not by a split's indices), carries the
-//! instruction tokens it was given, the actions chosen, the rewards, and the seeds of
-//! every random draw the rollout made, so that a learner in another process holding the
-//! same weights replays it and gets the same log-probabilities.
+//! What an environment draw shows the models: the feature noise of the follower's and the
+//! speaker's side of a back-translation rollout. The records themselves (trajectory,
+//! draw, seeds) live in `records`, below the wire and without torch.
 
 use model::batch::{EnvDropMask, FeatureNoise};
-use serde::{Deserialize, Serialize};
-use sim::World;
-use sim::env::EpisodeStart;
+use records::{EnvDropKind, EnvironmentDraw};
 
-/// How actions are chosen.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Feedback {
-    /// Follow the teacher (imitation learning).
-    Teacher,
-    /// Sample from the policy (reinforcement learning).
-    Sample,
-    /// Take the most likely action (evaluation).
-    Argmax,
-}
-
-/// Seeds of a rollout's random draws, all made on the host: `model` seeds dropout inside
-/// the model, `features` the feature-dropout masks, `sampling` the choice of actions.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-pub struct RolloutSeeds {
-    pub model: u64,
-    pub features: u64,
-    pub sampling: u64,
-}
-
-impl RolloutSeeds {
-    /// Three independent seeds derived from one.
-    pub fn derive(seed: u64) -> RolloutSeeds {
-        let h = |k: u64| xxhash_rust::xxh3::xxh3_64(&[seed.to_le_bytes(), k.to_le_bytes()].concat());
-        RolloutSeeds {
-            model: h(1),
-            features: h(2),
-            sampling: h(3),
-        }
-    }
-}
-
-/// The ablation's kinds of perturbed environments for back translation (paper Table 3).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum EnvDropKind {
-    /// The speaker writes under mask m and the follower trains under the same m (the
-    /// paper's method).
-    Tied,
-    /// Speaker and follower draw independent masks.
-    Untied,
-    /// Ordinary feature dropout at the same rate, independent per value, for both.
-    Feat,
-    /// No perturbation beyond the follower's usual feature dropout.
-    None,
-}
-
-/// The environment of a back-translation rollout: its kind, seed and rate, from which
-/// every process rebuilds what the speaker and the follower were shown.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct EnvironmentDraw {
-    pub kind: EnvDropKind,
-    pub seed: u64,
-    pub p: f64,
-}
-
-impl EnvironmentDraw {
-    /// The speaker's own draw where it differs from the follower's.
-    fn speaker_seed(&self) -> u64 {
-        crate::derive_seed(self.seed, 0x5eed)
-    }
-
+/// The feature noise each side of an [`EnvironmentDraw`] is shown.
+pub trait DrawNoise {
     /// What the follower is shown in a training rollout whose feature-dropout seed is
     /// `features_seed` and whose usual rate is `feature_dropout`.
-    pub fn follower_noise(&self, features_seed: u64, feature_dropout: f64, dim: usize) -> FeatureNoise {
+    fn follower_noise(&self, features_seed: u64, feature_dropout: f64, dim: usize) -> FeatureNoise;
+    /// What the speaker is shown when it writes the instructions.
+    fn speaker_noise(&self, dim: usize) -> FeatureNoise;
+}
+
+impl DrawNoise for EnvironmentDraw {
+    fn follower_noise(&self, features_seed: u64, feature_dropout: f64, dim: usize) -> FeatureNoise {
         match self.kind {
             EnvDropKind::Tied | EnvDropKind::Untied => {
                 FeatureNoise::Mask(EnvDropMask::new(self.seed, self.p, dim))
@@ -90,8 +31,7 @@ impl EnvironmentDraw {
         }
     }
 
-    /// What the speaker is shown when it writes the instructions.
-    pub fn speaker_noise(&self, dim: usize) -> FeatureNoise {
+    fn speaker_noise(&self, dim: usize) -> FeatureNoise {
         match self.kind {
             EnvDropKind::Tied => FeatureNoise::Mask(EnvDropMask::new(self.seed, self.p, dim)),
             EnvDropKind::Untied => FeatureNoise::Mask(EnvDropMask::new(self.speaker_seed(), self.p, dim)),
@@ -101,213 +41,5 @@ impl EnvironmentDraw {
             },
             EnvDropKind::None => FeatureNoise::Clean,
         }
-    }
-}
-
-/// One episode of a rollout.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct EpisodeRecord {
-    pub instr_id: String,
-    pub scan: String,
-    pub start: String,
-    pub goal: String,
-    /// Starting heading, radians.
-    pub heading: f64,
-    /// Instruction tokens as the policy read them (vocabulary indices, `<BOS>`…`<EOS>`).
-    pub tokens: Vec<i64>,
-    /// Per step, the index of the chosen candidate among the step's candidates; the stop
-    /// candidate is the last real one. Its length is the number of steps acted.
-    pub actions: Vec<u16>,
-    /// Per step, the behaviour policy's log-probability of its action.
-    pub log_probs: Vec<f32>,
-    /// Per step, the environment's reward.
-    pub rewards: Vec<f32>,
-    /// Critic value used to bootstrap an episode cut at the step limit (0 otherwise).
-    pub bootstrap: f32,
-    /// Stopped within the success radius of the goal.
-    pub success: bool,
-}
-
-/// One batched rollout.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Trajectory {
-    /// Which actor produced it.
-    pub actor: u32,
-    /// The learner iteration whose weights acted.
-    pub policy_version: u64,
-    pub feedback: Feedback,
-    /// Whether the policy ran in training mode (dropout on).
-    pub train: bool,
-    pub seeds: RolloutSeeds,
-    /// The environment draw of a back-translation rollout (its instructions are the
-    /// speaker's, written under it); none for rollouts on annotated episodes.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub environment: Option<EnvironmentDraw>,
-    pub episodes: Vec<EpisodeRecord>,
-}
-
-/// A record that does not fit the world it is replayed in.
-#[derive(Debug, thiserror::Error, PartialEq)]
-pub enum RecordError {
-    #[error("trajectory episode {instr_id}: unknown scan {scan}")]
-    UnknownScan { instr_id: String, scan: String },
-    #[error("trajectory episode {instr_id}: viewpoint {viewpoint} is not in scan {scan}")]
-    UnknownViewpoint {
-        instr_id: String,
-        scan: String,
-        viewpoint: String,
-    },
-    #[error("trajectory episode {instr_id}: {field} has {got} entries for {steps} steps")]
-    Length {
-        instr_id: String,
-        field: &'static str,
-        got: usize,
-        steps: usize,
-    },
-    #[error("trajectory episode {instr_id}: no instruction tokens")]
-    NoTokens { instr_id: String },
-    #[error("trajectory: environmental dropout rate {p} outside [0, 1)")]
-    BadRate { p: f64 },
-    #[error("trajectory episode {instr_id}: {field} at step {step} is not finite")]
-    NotFinite {
-        instr_id: String,
-        field: &'static str,
-        step: usize,
-    },
-    #[error(
-        "trajectory episode {instr_id}: action {action} at step {step}, but the step has {candidates} candidates"
-    )]
-    Action {
-        instr_id: String,
-        step: usize,
-        action: u16,
-        candidates: usize,
-    },
-    #[error(
-        "trajectory episode {instr_id}: the record ends after {steps} steps on a move (no stop, not at the step limit)"
-    )]
-    EndsOnMove { instr_id: String, steps: usize },
-}
-
-impl EpisodeRecord {
-    /// The episode's start in `world`, with its ids checked.
-    pub fn start_in(&self, world: &World) -> Result<EpisodeStart, RecordError> {
-        let scan = world
-            .scan_index(&self.scan)
-            .ok_or_else(|| RecordError::UnknownScan {
-                instr_id: self.instr_id.clone(),
-                scan: self.scan.clone(),
-            })?;
-        let local = |viewpoint: &str| {
-            world
-                .scan(scan)
-                .index_of(viewpoint)
-                .ok_or_else(|| RecordError::UnknownViewpoint {
-                    instr_id: self.instr_id.clone(),
-                    scan: self.scan.clone(),
-                    viewpoint: viewpoint.to_owned(),
-                })
-        };
-        Ok(EpisodeStart {
-            scan,
-            start: local(&self.start)?,
-            goal: local(&self.goal)?,
-            heading: self.heading,
-        })
-    }
-
-    fn check(&self) -> Result<(), RecordError> {
-        if self.tokens.is_empty() {
-            return Err(RecordError::NoTokens {
-                instr_id: self.instr_id.clone(),
-            });
-        }
-        let steps = self.actions.len();
-        for (field, got) in [
-            ("log_probs", self.log_probs.len()),
-            ("rewards", self.rewards.len()),
-        ] {
-            if got != steps {
-                return Err(RecordError::Length {
-                    instr_id: self.instr_id.clone(),
-                    field,
-                    got,
-                    steps,
-                });
-            }
-        }
-        for (field, values) in [("log_probs", &self.log_probs), ("rewards", &self.rewards)] {
-            if let Some(step) = values.iter().position(|v| !v.is_finite()) {
-                return Err(RecordError::NotFinite {
-                    instr_id: self.instr_id.clone(),
-                    field,
-                    step,
-                });
-            }
-        }
-        if !self.bootstrap.is_finite() {
-            return Err(RecordError::NotFinite {
-                instr_id: self.instr_id.clone(),
-                field: "bootstrap",
-                step: self.actions.len(),
-            });
-        }
-        Ok(())
-    }
-}
-
-impl Trajectory {
-    /// Checks every episode against `world` and returns their starts.
-    pub fn starts_in(&self, world: &World) -> Result<Vec<EpisodeStart>, RecordError> {
-        if let Some(draw) = &self.environment
-            && !(0.0..1.0).contains(&draw.p)
-        {
-            return Err(RecordError::BadRate { p: draw.p });
-        }
-        self.episodes
-            .iter()
-            .map(|e| {
-                e.check()?;
-                e.start_in(world)
-            })
-            .collect()
-    }
-
-    /// The longest episode's number of steps.
-    pub fn steps(&self) -> usize {
-        self.episodes.iter().map(|e| e.actions.len()).max().unwrap_or(0)
-    }
-
-    /// `[T][B]`: 1 where episode b acted at step t.
-    pub fn valid(&self) -> Vec<Vec<f32>> {
-        (0..self.steps())
-            .map(|t| {
-                self.episodes
-                    .iter()
-                    .map(|e| f32::from(u8::from(t < e.actions.len())))
-                    .collect()
-            })
-            .collect()
-    }
-
-    /// `[T][B]` rewards, 0 after an episode ends.
-    pub fn rewards(&self) -> Vec<Vec<f32>> {
-        (0..self.steps())
-            .map(|t| {
-                self.episodes
-                    .iter()
-                    .map(|e| e.rewards.get(t).copied().unwrap_or(0.0))
-                    .collect()
-            })
-            .collect()
-    }
-
-    pub fn bootstrap(&self) -> Vec<f32> {
-        self.episodes.iter().map(|e| e.bootstrap).collect()
-    }
-
-    pub fn success_rate(&self) -> f64 {
-        let n = self.episodes.len().max(1);
-        self.episodes.iter().filter(|e| e.success).count() as f64 / n as f64
     }
 }

@@ -1,5 +1,6 @@
 //! The speaker and environmental dropout on tiny synthetic worlds, one libtorch thread.
 
+use actor::DrawNoise;
 use actor::speak::{back_translate, split_bleu, write_instructions};
 use actor::{
     EnvDropKind, EnvironmentDraw, Feedback, Graph, Policy, RolloutSeeds, RolloutSpec, RolloutTimings,

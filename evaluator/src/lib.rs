@@ -181,20 +181,11 @@ pub fn run(settings: &RunSettings) -> Result<Vec<(String, Summary, PathBuf)>> {
         settings.speaker.is_none() || settings.beam.is_some(),
         "--speaker rescores a beam: give --beam K too"
     );
-    let rescorer = match &settings.speaker {
-        Some(dir) => {
-            let loaded = model::checkpoint::load_speaker(
-                dir,
-                store.dim() as i64,
-                settings.device,
-                Some(agent.vocab()),
-            )
-            .with_context(|| format!("--speaker {}", dir.display()))?;
-            let featurizer = loaded.featurizer(&store, &world, settings.device)?;
-            Some((loaded, featurizer))
-        }
-        None => None,
-    };
+    let rescorer = settings
+        .speaker
+        .as_deref()
+        .map(|dir| load_rescorer(dir, &store, &world, settings.device, agent.vocab()))
+        .transpose()?;
     let mut out = Vec::new();
     for name in &settings.splits {
         let split = Split::load(&settings.data_dir, name, &world)?;
@@ -263,6 +254,21 @@ pub(crate) fn world_of(data_dir: &Path, splits: &[String]) -> Result<World> {
     scans.sort();
     scans.dedup();
     Ok(World::load_scans(data_dir, &scans)?)
+}
+
+/// The speaker checkpoint in `dir` that rescores a follower's beam searches (`--speaker`),
+/// with its features; its vocabulary must be the follower's `vocab`.
+pub fn load_rescorer(
+    dir: &Path,
+    store: &FeatureStore,
+    world: &World,
+    device: Device,
+    vocab: &Vocab,
+) -> Result<(model::checkpoint::LoadedSpeaker, Featurizer)> {
+    let loaded = model::checkpoint::load_speaker(dir, store.dim() as i64, device, Some(vocab))
+        .with_context(|| format!("--speaker {}", dir.display()))?;
+    let featurizer = loaded.featurizer(store, world, device)?;
+    Ok((loaded, featurizer))
 }
 
 /// Writes one instruction per path of every split with the speaker of

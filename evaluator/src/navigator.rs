@@ -664,14 +664,8 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
     let search_featurizer = Featurizer::new(&store, &world, orientation, settings.device)?;
     let speaker = match &settings.speaker {
         Some(dir) => {
-            let loaded = model::checkpoint::load_speaker(
-                dir,
-                store.dim() as i64,
-                settings.device,
-                Some(agent.vocab()),
-            )
-            .with_context(|| format!("--speaker {}", dir.display()))?;
-            let featurizer = loaded.featurizer(&store, &world, settings.device)?;
+            let (loaded, featurizer) =
+                crate::load_rescorer(dir, &store, &world, settings.device, agent.vocab())?;
             Some((loaded, featurizer, settings.speaker_weight))
         }
         None => None,

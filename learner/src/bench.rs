@@ -319,11 +319,11 @@ fn follower_iterations(
             iox_name: None,
             speaker_endpoint: None,
         };
-        trainer.remote = Some(crate::remote::Remote::start(
+        trainer.use_remote(crate::remote::Remote::start(
             &d, info, variables, data_dir, features,
         )?);
     }
-    let transport_seconds = |t: &Trainer| t.remote.as_ref().map_or(0.0, |r| r.stats.snapshot_seconds);
+    let transport_seconds = |t: &Trainer| t.remote().map_or(0.0, |r| r.stats.snapshot_seconds);
     let mut transport_at_start = 0.0;
     let mut episode_steps = 0usize;
     let speak_seconds = |t: &Trainer| t.back_translation.as_ref().map_or(0.0, |b| b.speak_seconds);
@@ -356,7 +356,7 @@ fn follower_iterations(
         }
     }
     let transport = transport_seconds(&trainer) - transport_at_start;
-    let (snapshot_ms, snapshot_build_ms, snapshot_bytes) = match &mut trainer.remote {
+    let (snapshot_ms, snapshot_build_ms, snapshot_bytes) = match trainer.remote_mut() {
         Some(r) => snapshot_to_all(r, actors.actors)?,
         None => (0.0, 0.0, 0),
     };

@@ -443,6 +443,56 @@ impl Remote {
     }
 }
 
+impl<'a> crate::source::RolloutSource<'a> for Remote {
+    /// Publishes the policy, sends out the orders of this iteration and of the planned
+    /// later ones not yet out, and hands on this iteration's records in slot order as
+    /// they arrive (each checked against its order, then replayed by the learner).
+    fn deliver(
+        &mut self,
+        learning: &mut crate::trainer::Learning<'a>,
+        iter: u64,
+        jobs: &[crate::trainer::Job],
+        ahead: &std::collections::BTreeMap<u64, Vec<crate::trainer::Job>>,
+        learn: &mut dyn FnMut(&mut crate::trainer::Learning<'a>, actor::Delivery) -> Result<()>,
+    ) -> Result<()> {
+        let version = iter - 1;
+        let world = learning.world();
+        self.publish(version);
+        let later = ahead.range(iter + 1..).map(|(&it, jobs)| (it, &jobs[..]));
+        for (it, jobs) in std::iter::once((iter, jobs)).chain(later) {
+            if it <= self.dispatched_through {
+                continue;
+            }
+            self.dispatch(jobs.iter().map(|j| j.order(world, it, version)).collect());
+            self.dispatched_through = it;
+        }
+        let ids = jobs
+            .iter()
+            .map(|j| crate::trainer::order_id(iter, j.slot))
+            .collect();
+        self.collect(ids, version, |arrival| {
+            learn(learning, actor::Delivery::Record(arrival.trajectory))
+        })?;
+        Ok(())
+    }
+
+    fn ahead(&self) -> u64 {
+        self.max_lag.unwrap_or(0)
+    }
+
+    fn speaks(&self) -> bool {
+        self.speaks
+    }
+
+    fn remote(&self) -> Option<&Remote> {
+        Some(self)
+    }
+
+    fn remote_mut(&mut self) -> Option<&mut Remote> {
+        Some(self)
+    }
+}
+
 /// Whether `t` answers `order`, acted with a policy no newer than `version`; the error
 /// names the field that does not.
 /// Synchronous (`max_lag` none): exactly the order's version; asynchronous: any version

@@ -23,10 +23,8 @@ use sim::dataset::{Episode, Split};
 use sim::features::FeatureStore;
 use tch::nn;
 
-use crate::{
-    Checkpoints, ORIENTATION, dataset_hash, iteration_seed, prepare_run_dir, progress_bar, read_metrics,
-    resolve_data, rewrite_metrics,
-};
+use crate::run::{Checkpoints, prepare_run_dir, progress_bar, read_metrics, resolve_data, rewrite_metrics};
+use crate::{ORIENTATION, dataset_hash, iteration_seed};
 
 /// Gradient norm limit of the encoder and of the decoder.
 pub const SPEAKER_CLIP: f64 = 40.0;

@@ -122,10 +122,10 @@ fn bad_records_are_dropped_counted_and_their_orders_redone() {
         feature_hash: transport::fingerprint::store_hash(&store),
         config_json: "{}".into(),
     };
-    remote.remote = Some(learner::remote::Remote::start(&d, info, variables, dir.path(), &features).unwrap());
+    remote.use_remote(learner::remote::Remote::start(&d, info, variables, dir.path(), &features).unwrap());
     let url = format!(
         "grpc://{}",
-        remote.remote.as_ref().unwrap().server.as_ref().unwrap().addr
+        remote.remote().unwrap().server.as_ref().unwrap().addr
     );
     let mut opt = RmsProp::new(vs.variables(), 1e-4);
     let bad = mutations();
@@ -190,7 +190,7 @@ fn bad_records_are_dropped_counted_and_their_orders_redone() {
         let report = remote.iteration(&mut opt, &split, mix, 1, 0, &mut 0.0).unwrap();
         (report, actor.join().unwrap())
     });
-    let stats = remote.remote.as_ref().unwrap().stats;
+    let stats = remote.remote().unwrap().stats;
     assert_eq!(
         stats.rejected,
         bad.len() as u64,

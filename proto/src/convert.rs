@@ -1,6 +1,8 @@
-//! Conversions between `vln.v1` messages and the domain types.
+//! Conversions between `vln.v1` messages and the records.
 
-use actor::{EnvDropKind, EnvironmentDraw, EpisodeRecord, Feedback, RolloutSeeds, Trajectory};
+use records::{
+    EnvDropKind, EnvironmentDraw, EpisodeRecord, Feedback, OrderEpisode, RolloutSeeds, Trajectory, WorkOrder,
+};
 
 use crate::v1;
 
@@ -13,35 +15,6 @@ pub enum WireError {
     BadEnum { field: &'static str, value: i32 },
     #[error("{field}: {value} does not fit")]
     OutOfRange { field: &'static str, value: u64 },
-}
-
-/// One episode of a work order, by ids.
-#[derive(Debug, Clone, PartialEq)]
-pub struct OrderEpisode {
-    pub instr_id: String,
-    pub scan: String,
-    pub start: String,
-    pub goal: String,
-    pub heading: f64,
-    pub tokens: Vec<i64>,
-    /// A back-translation episode's route (viewpoint ids), whose instruction the actor
-    /// asks the speaker for; empty otherwise.
-    pub path: Vec<String>,
-}
-
-/// What the learner asks an actor to run: one batched rollout.
-#[derive(Debug, Clone, PartialEq)]
-pub struct WorkOrder {
-    pub id: u64,
-    pub policy_version: u64,
-    pub feedback: Feedback,
-    /// The record's `actor` field.
-    pub slot: u32,
-    pub seed: u64,
-    pub environment: Option<EnvironmentDraw>,
-    pub episodes: Vec<OrderEpisode>,
-    /// Back translation: the episodes' instructions come from the speaker service.
-    pub speak: bool,
 }
 
 pub fn feedback_to_wire(f: Feedback) -> v1::Feedback {

@@ -67,6 +67,15 @@ impl ServiceArgs {
     }
 }
 
+/// How a speaker decodes, as a flag (`--decoding greedy|sample|beam`) of the commands
+/// that write instructions, locally or through a service.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum DecodingKind {
+    Greedy,
+    Sample,
+    Beam,
+}
+
 /// Largest message a service takes or sends (tonic's default is 4 MB).
 pub const MAX_MESSAGE: usize = 16 << 20;
 

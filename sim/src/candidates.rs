@@ -149,11 +149,4 @@ impl CandidateTable {
     pub fn all(&self) -> &[Candidate] {
         &self.candidates
     }
-    pub fn max_candidates(&self) -> usize {
-        self.offsets
-            .windows(2)
-            .map(|w| (w[1] - w[0]) as usize)
-            .max()
-            .unwrap_or(0)
-    }
 }

@@ -143,10 +143,6 @@ impl World {
     pub fn global(&self, scan: u32, local: u32) -> u32 {
         self.offsets[scan as usize] + local
     }
-    /// Global numbers of `scan`'s viewpoints.
-    pub fn global_range(&self, scan: u32) -> std::ops::Range<u32> {
-        self.offsets[scan as usize]..self.offsets[scan as usize + 1]
-    }
     pub fn total_viewpoints(&self) -> usize {
         *self.offsets.last().unwrap_or(&0) as usize
     }

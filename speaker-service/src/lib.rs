@@ -24,7 +24,7 @@ use std::sync::Arc;
 use std::sync::mpsc as channel;
 use std::time::{Duration, Instant};
 
-use actor::{EnvDropKind, EnvironmentDraw};
+use actor::{DrawNoise, EnvDropKind, EnvironmentDraw};
 use anyhow::{Context as _, Result};
 use model::Vocab;
 use model::batch::{FeatureNoise, Featurizer};

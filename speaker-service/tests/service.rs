@@ -5,6 +5,7 @@
 
 use std::path::Path;
 
+use actor::DrawNoise;
 use e2e::{start_service, train};
 use model::speaker::{Decoding, RouteWalk};
 use proto::v1;

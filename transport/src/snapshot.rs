@@ -150,14 +150,6 @@ impl<'a> SnapshotView<'a> {
         self.bytes.is_empty()
     }
 
-    /// An owned copy.
-    pub fn to_snapshot(&self) -> Snapshot {
-        Snapshot {
-            version: self.version,
-            blob: Arc::new(self.bytes.to_vec()),
-        }
-    }
-
     /// Copies the values into the variables of `vs`: every variable must be there with
     /// its shape. Each tensor is read straight from the blob.
     pub fn load_into(&self, vs: &nn::VarStore) -> Result<(), SnapshotError> {

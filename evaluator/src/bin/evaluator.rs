@@ -128,12 +128,7 @@ struct LoadArgs {
     json: bool,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-enum DecodingKind {
-    Greedy,
-    Sample,
-    Beam,
-}
+use serving::DecodingKind;
 
 #[derive(Debug, Args)]
 struct SpeakArgs {

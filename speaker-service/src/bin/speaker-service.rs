@@ -5,7 +5,7 @@ use std::net::SocketAddr;
 use std::path::PathBuf;
 
 use anyhow::Result;
-use clap::{Args, Parser, Subcommand, ValueEnum};
+use clap::{Args, Parser, Subcommand};
 use proto::v1;
 
 #[derive(Debug, Parser)]
@@ -47,12 +47,7 @@ enum Client {
     Speak(SpeakArgs),
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-enum DecodingKind {
-    Greedy,
-    Sample,
-    Beam,
-}
+use serving::DecodingKind;
 
 #[derive(Debug, Args)]
 struct SpeakArgs {
