@@ -22,6 +22,18 @@ if [ ! -f "$STAMP" ]; then
   [ -f "$TORCH_DIR/lib/libtorch_cpu.so" ] || { echo "setup: libtorch_cpu.so missing under $TORCH_DIR/lib" >&2; return 1; }
   touch "$STAMP"
 fi
+# A GPU user asks for the CUDA libraries too: `ENVDROP_TORCH=cuda bash scripts/run.sh`
+# installs the same torch wheel with its dependencies (the nvidia-* CUDA 13 wheels, a few
+# GB), so `--device cuda` finds cuBLAS, cuDNN and the rest. Same libtorch, so nothing is
+# rebuilt; the CPU path keeps working.
+if [ "${ENVDROP_TORCH:-cpu}" = cuda ] && [ ! -f "$STAMP-cuda" ]; then
+  echo "setup: installing torch $TORCH_VERSION with its CUDA dependencies into .venv (once)" >&2
+  "$VENV/bin/pip" install --quiet --disable-pip-version-check "torch==$TORCH_VERSION" || return 1
+  touch "$STAMP-cuda"
+elif [ "${ENVDROP_TORCH:-cpu}" != cpu ] && [ "${ENVDROP_TORCH:-cpu}" != cuda ]; then
+  echo "setup: ENVDROP_TORCH=$ENVDROP_TORCH: expected cpu or cuda" >&2
+  return 1
+fi
 export LIBTORCH="$TORCH_DIR"
 nvidia_libs=$(find "$VENV/lib/python3.11/site-packages/nvidia" -maxdepth 3 -type d -name lib 2>/dev/null | tr '\n' ':')
 export LD_LIBRARY_PATH="$TORCH_DIR/lib:${nvidia_libs}${LD_LIBRARY_PATH:-}"

@@ -474,10 +474,10 @@ fn a_crafted_feature_store_is_refused_by_every_binary() {
     for (field, at, value) in crafted {
         let mut bytes = good.clone();
         bytes[at..at + 8].copy_from_slice(&value.to_le_bytes());
-        let bad = dir.path().join(format!("crafted-{field}.r2rf"));
+        let bad = dir.path().join(format!("crafted-{at}.r2rf"));
         std::fs::write(&bad, &bytes).unwrap();
         let bad = s(&bad);
-        let out_dir = s(&dir.path().join(format!("out-{field}")));
+        let out_dir = s(&dir.path().join(format!("out-{at}")));
         let checkpoint = s(&r.join("last"));
         let calls: [(&str, Vec<&str>); 5] = [
             ("r2r", vec!["features", "info", "--store", &bad]),
@@ -539,7 +539,62 @@ fn a_crafted_feature_store_is_refused_by_every_binary() {
             let err = String::from_utf8_lossy(&out.stderr);
             assert_eq!(out.status.code(), Some(1), "{name} {field}: {err}");
             assert!(err.contains(&bad), "{name} names the file: {err}");
-            assert!(err.contains(field), "{name} names the field {field}: {err}");
+            assert!(
+                err.contains(&format!("header field {field} = {value}")),
+                "{name} names the field {field}: {err}"
+            );
         }
     }
+}
+
+/// `evaluator bench --json`: the split's mean greedy decoder steps (as `evaluator run`'s
+/// NL-side count, between 1 and the step limit) and a time per step for each batch size
+/// asked, each repeat listed.
+#[test]
+fn evaluator_bench_reports_steps_and_step_times_per_batch() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = world(dir.path());
+    let r = dir.path().join("run");
+    ok(learner(&w, &r, "1", &["--mode", "il"]));
+    let checkpoint = s(&r.join("last"));
+    let args = [
+        "bench",
+        "--checkpoint",
+        &checkpoint,
+        "--data-dir",
+        &w,
+        "--split",
+        "val_seen",
+        "--batch",
+        "1,4",
+        "--repeats",
+        "2",
+        "--threads",
+        "1",
+        "--json",
+    ];
+    let out = ok(run("evaluator", &args));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON document");
+    let mean_steps = report["mean_steps"].as_f64().unwrap();
+    assert!((1.0..=35.0).contains(&mean_steps), "{report}");
+    for b in ["1", "4"] {
+        assert!(report["step_ms"][b].as_f64().unwrap() > 0.0, "{report}");
+        assert_eq!(report["step_ms_all"][b].as_array().unwrap().len(), 2, "{report}");
+    }
+    assert_eq!(report["episodes"], 18);
+    let out = run(
+        "evaluator",
+        &[
+            "bench",
+            "--checkpoint",
+            &checkpoint,
+            "--data-dir",
+            &w,
+            "--split",
+            "val_seen",
+            "--batch",
+            "0",
+        ],
+    );
+    assert_eq!(out.status.code(), Some(1), "batch 0 refused");
 }

@@ -23,6 +23,7 @@ use sim::metrics::Summary;
 use tch::{Device, nn};
 
 pub mod beam;
+pub mod bench;
 pub mod client;
 mod navigator;
 

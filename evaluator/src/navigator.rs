@@ -63,6 +63,8 @@ pub struct ServeSettings {
     pub speaker_weight: f64,
     /// Test hook: the stepping thread panics once this many episodes have ended.
     pub kill_model_after: Option<u64>,
+    /// Test hook: each beam search first waits this long (a long search that holds no core).
+    pub search_pause: Option<Duration>,
 }
 
 /// One admitted episode, checked: indices into the world and the vocabulary.
@@ -85,7 +87,10 @@ pub struct NavigatorService {
     vocab: Arc<Vocab>,
     default_max_steps: u16,
     max_steps_cap: u16,
+    /// Greedy requests, to the encoding thread.
     queue: Admission<Job>,
+    /// Beam-search requests, to the search thread: their own lane from admission on.
+    searches: Admission<Job>,
     metrics: Arc<ServiceMetrics>,
 }
 
@@ -175,7 +180,10 @@ impl NavigatorService {
             request_id: r.request_id.clone(),
             events,
         };
-        self.queue.admit(job)?;
+        match job.beam {
+            Some(_) => self.searches.admit(job)?,
+            None => self.queue.admit(job)?,
+        }
         Ok(receiver)
     }
 }
@@ -279,9 +287,16 @@ struct Searcher {
     speaker: Option<(model::checkpoint::LoadedSpeaker, Featurizer, f64)>,
 }
 
-/// The search thread: each batch of beam-search requests the encoder hands on, searched
-/// together, until the encoder is gone.
-fn run_searches(searcher: Searcher, world: &World, beams: channel::Receiver<Vec<Job>>) {
+/// The search thread: the beam-search requests queued so far (at most `--max-batch`),
+/// searched together, until the service is gone.
+fn run_searches(
+    searcher: Searcher,
+    world: &World,
+    jobs: channel::Receiver<Job>,
+    max_batch: usize,
+    pause: Option<Duration>,
+    metrics: &ServiceMetrics,
+) {
     let rescorer = searcher
         .speaker
         .as_ref()
@@ -290,13 +305,26 @@ fn run_searches(searcher: Searcher, world: &World, beams: channel::Receiver<Vec<
             featurizer: f,
             weight: *weight,
         });
-    while let Ok(jobs) = beams.recv() {
+    while let Ok(first) = jobs.recv() {
+        let mut batch = vec![first];
+        while batch.len() < max_batch {
+            match jobs.try_recv() {
+                Ok(j) => batch.push(j),
+                Err(_) => break,
+            }
+        }
+        metrics.queue_depth.dec_by(batch.len() as i64);
+        // Callers gone while queued are not searched.
+        batch.retain(|j| !j.events.is_closed());
+        if let Some(pause) = pause {
+            std::thread::sleep(pause);
+        }
         search(
             &searcher.agent,
             &searcher.featurizer,
             rescorer.as_ref(),
             world,
-            &jobs,
+            &batch,
             &searcher.version,
         );
     }
@@ -406,7 +434,6 @@ fn run_encoder(
     agent: crate::Agent,
     jobs: channel::Receiver<Job>,
     encoded: channel::SyncSender<Encoded>,
-    beams: channel::SyncSender<Vec<Job>>,
     settings: &ServeSettings,
     running: &AtomicI64,
     metrics: &ServiceMetrics,
@@ -425,10 +452,6 @@ fn run_encoder(
         metrics.queue_depth.dec_by(arrivals.len() as i64);
         // Callers gone while queued (deadline, cancellation) are not encoded.
         arrivals.retain(|j| !j.events.is_closed());
-        let (searches, arrivals): (Vec<Job>, Vec<Job>) = arrivals.into_iter().partition(|j| j.beam.is_some());
-        if !searches.is_empty() && beams.send(searches).is_err() {
-            return;
-        }
         if arrivals.is_empty() {
             continue;
         }
@@ -685,12 +708,19 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
     }
     let life = Life::new();
     let (queue, jobs) = Admission::new(settings.queue, metrics.clone(), Arc::clone(&life), "navigator");
+    let (searches, search_jobs) = Admission::new(
+        settings.queue,
+        metrics.clone(),
+        Arc::clone(&life),
+        "navigator's search",
+    );
     let service = NavigatorService {
         world: world.clone(),
         vocab,
         default_max_steps,
         max_steps_cap: settings.max_steps_cap,
         queue,
+        searches,
         metrics: metrics.clone(),
     };
     tracing::info!(%version, scans = world.scans().len(), "navigator model loaded");
@@ -711,17 +741,16 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
     let running = AtomicI64::new(0);
     std::thread::scope(|scope| -> Result<()> {
         let (encoded_tx, encoded_rx) = channel::sync_channel(2);
-        let (beams_tx, beams_rx) = channel::sync_channel(2);
         let (encoder_settings, step_settings) = (settings.clone(), settings.clone());
         let (step_world, search_world) = (world.clone(), world.clone());
-        let (encoder_metrics, step_metrics) = (metrics.clone(), metrics.clone());
+        let (encoder_metrics, step_metrics, search_metrics) =
+            (metrics.clone(), metrics.clone(), metrics.clone());
         let running = &running;
         let encoder_thread = serving::worker::spawn(scope, "navigator-encode", &life, move || {
             run_encoder(
                 encoder_agent,
                 jobs,
                 encoded_tx,
-                beams_tx,
                 &encoder_settings,
                 running,
                 &encoder_metrics,
@@ -737,8 +766,16 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
                 &step_metrics,
             )
         })?;
+        let (search_batch, search_pause) = (settings.max_batch, settings.search_pause);
         let search_thread = serving::worker::spawn(scope, "navigator-search", &life, move || {
-            run_searches(searcher, &search_world, beams_rx)
+            run_searches(
+                searcher,
+                &search_world,
+                search_jobs,
+                search_batch,
+                search_pause,
+                &search_metrics,
+            )
         })?;
         let navigator = NavigatorServer::new(service)
             .max_decoding_message_size(serving::MAX_MESSAGE)

@@ -620,48 +620,42 @@ async fn greedy_latency(c: &NavigatorClient<Channel>, good: &[v1::NavigateReques
     times[n / 2]
 }
 
-/// Beam searches run in a lane of their own: while searches keep the search thread busy,
-/// a greedy request's latency stays within 2× of its latency alone (a search on the
-/// stepping thread stalled every greedy episode until it ended).
+/// Beam searches run in a lane of their own: while a search is under way (made long by the
+/// test hook's pause, which holds no core), greedy requests are answered at their usual
+/// latency — within 2× of alone — and before the search ends (a search on the stepping
+/// thread stalled every greedy episode until it ended).
 #[test]
 fn a_greedy_request_is_not_stalled_by_beam_searches() {
-    let sv = served(&["--max-batch", "16"]);
+    let sv = served(&["--max-batch", "16", "--test-search-pause-ms", "3000"]);
     let rt = runtime();
     let good = requests(&sv.world, "val_unseen");
     rt.block_on(async {
         let c = client(&sv.url).await;
         greedy_latency(&c, &good, 3).await; // warm
-        let alone = greedy_latency(&c, &good, 9).await;
-        let searching = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(true));
-        let searches = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
-        let mut load = Vec::new();
-        for k in 0..4 {
-            let (mut c, searching, searches) = (c.clone(), searching.clone(), searches.clone());
-            let r = v1::NavigateRequest {
-                decoding: v1::NavigateDecoding::Beam as i32,
-                beam: 32,
-                ..good[k % good.len()].clone()
-            };
-            load.push(tokio::spawn(async move {
-                while searching.load(std::sync::atomic::Ordering::Relaxed) {
-                    c.navigate(r.clone()).await.unwrap();
-                    searches.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                }
-            }));
-        }
-        tokio::time::sleep(Duration::from_millis(200)).await;
-        let busy = greedy_latency(&c, &good, 9).await;
-        searching.store(false, std::sync::atomic::Ordering::Relaxed);
-        for l in load {
-            l.await.unwrap();
-        }
-        eprintln!(
-            "greedy median alone {alone:?}, during {} searches {busy:?}",
-            searches.load(std::sync::atomic::Ordering::Relaxed)
+        let alone = greedy_latency(&c, &good, 7).await;
+        let mut beam_client = c.clone();
+        let beam = v1::NavigateRequest {
+            decoding: v1::NavigateDecoding::Beam as i32,
+            beam: 8,
+            ..good[0].clone()
+        };
+        let started = std::time::Instant::now();
+        let search = tokio::spawn(async move {
+            beam_client.navigate(beam).await.unwrap();
+            started.elapsed()
+        });
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        let busy = greedy_latency(&c, &good, 7).await;
+        let greedy_done = started.elapsed();
+        let searched = search.await.unwrap();
+        eprintln!("greedy median alone {alone:?}, during a search {busy:?}; search {searched:?}");
+        assert!(
+            greedy_done < searched,
+            "the greedy requests ({greedy_done:?}) waited for the search ({searched:?})"
         );
         assert!(
             busy <= 2 * alone,
-            "greedy {busy:?} during searches against {alone:?} alone"
+            "greedy {busy:?} during a search against {alone:?} alone"
         );
     });
 }

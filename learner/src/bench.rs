@@ -107,6 +107,27 @@ pub struct BenchReport {
 const WARMUP: usize = 3;
 const TIMED: usize = 20;
 
+/// The benchmark's dataset folder and how the report names its data: the real folder for
+/// the paper preset when there is one, else the default synthetic world written to
+/// `scratch`.
+fn bench_data(preset: Preset, shared_data: Option<&Path>, scratch: &Path) -> Result<(PathBuf, String)> {
+    Ok(match (preset, shared_data) {
+        (Preset::Paper, Some(d)) => (
+            d.to_owned(),
+            format!("{} (train), random 2048-d f16 features", d.display()),
+        ),
+        _ => {
+            sim::synth::write_world(&sim::synth::SynthConfig::default(), scratch)
+                .context("generating the synthetic world")?;
+            let what = match preset {
+                Preset::Paper => "synthetic default world (no real data), random 2048-d f16 features",
+                Preset::Synth => "synthetic default world and its features",
+            };
+            (scratch.to_owned(), what.to_owned())
+        }
+    })
+}
+
 /// Runs the benchmark. `shared_data` is the real dataset folder when there is one.
 pub fn run(
     preset: Preset,
@@ -118,21 +139,7 @@ pub fn run(
     tch::set_num_threads(threads);
     tch::manual_seed(0);
     let scratch = std::env::temp_dir().join(format!("learner-bench-{}", std::process::id()));
-    let (data_dir, data): (PathBuf, String) = match (preset, shared_data) {
-        (Preset::Paper, Some(d)) => (
-            d.to_owned(),
-            format!("{} (train), random 2048-d f16 features", d.display()),
-        ),
-        _ => {
-            sim::synth::write_world(&sim::synth::SynthConfig::default(), &scratch)
-                .context("generating the synthetic world")?;
-            let what = match preset {
-                Preset::Paper => "synthetic default world (no real data), random 2048-d f16 features",
-                Preset::Synth => "synthetic default world and its features",
-            };
-            (scratch.clone(), what.to_owned())
-        }
-    };
+    let (data_dir, data) = bench_data(preset, shared_data, &scratch)?;
     let world = World::load(&data_dir)?;
     let store = match preset {
         Preset::Paper => sim::bench::random_store(&world, 2048, 0),
@@ -236,6 +243,51 @@ struct Measured {
     snapshot_bytes: usize,
 }
 
+/// The learner's end of the benchmark's actor processes: `actors` of them on
+/// `data_dir`'s world and `features`, fed the weights of `vs`.
+fn bench_remote(
+    world: &World,
+    vs: &nn::VarStore,
+    config: FollowerConfig,
+    (data_dir, features): (&PathBuf, &PathBuf),
+    actors: BenchActors,
+    threads: i32,
+) -> Result<crate::remote::Remote> {
+    let mut variables: Vec<(String, tch::Tensor)> = vs.variables().into_iter().collect();
+    variables.sort_by(|a, b| a.0.cmp(&b.0));
+    let env = EnvConfig::default();
+    let actor_config = transport::worker::ActorConfig {
+        follower: config,
+        orientation: ORIENTATION,
+        max_steps: env.max_steps,
+        reward: env.reward,
+        success_radius: env.success_radius,
+        speaker: None,
+    };
+    let info = transport::RunInfo {
+        run: format!("bench-{}", std::process::id()),
+        dataset_hash: transport::fingerprint::world_hash(world),
+        feature_hash: transport::fingerprint::store_hash(&FeatureStore::open(features)?),
+        config_json: serde_json::to_string(&actor_config)?,
+    };
+    let d = crate::settings::Distributed {
+        actors: actors.actors,
+        transport: if actors.transport == BenchTransport::Iox {
+            crate::settings::Transport::Iox
+        } else {
+            crate::settings::Transport::Grpc
+        },
+        listen: "127.0.0.1:0".parse().expect("address"),
+        listen_given: false,
+        actor_threads: threads as u32,
+        actor_timeout: std::time::Duration::from_secs(30),
+        max_lag: actors.max_lag,
+        iox_name: None,
+        speaker_endpoint: None,
+    };
+    crate::remote::Remote::start(&d, info, variables, data_dir, features)
+}
+
 #[allow(clippy::too_many_arguments)]
 fn follower_iterations(
     world: &World,
@@ -285,42 +337,15 @@ fn follower_iterations(
             0,
         );
     }
-    let config = FollowerConfig::paper(vocab.len() as i64, store.dim() as i64);
     if let Some((data_dir, features)) = remote {
-        let mut variables: Vec<(String, tch::Tensor)> = vs.variables().into_iter().collect();
-        variables.sort_by(|a, b| a.0.cmp(&b.0));
-        let env = EnvConfig::default();
-        let actor_config = transport::worker::ActorConfig {
-            follower: config,
-            orientation: ORIENTATION,
-            max_steps: env.max_steps,
-            reward: env.reward,
-            success_radius: env.success_radius,
-            speaker: None,
-        };
-        let info = transport::RunInfo {
-            run: format!("bench-{}", std::process::id()),
-            dataset_hash: transport::fingerprint::world_hash(world),
-            feature_hash: transport::fingerprint::store_hash(&FeatureStore::open(features)?),
-            config_json: serde_json::to_string(&actor_config)?,
-        };
-        let d = crate::settings::Distributed {
-            actors: actors.actors,
-            transport: if actors.transport == BenchTransport::Iox {
-                crate::settings::Transport::Iox
-            } else {
-                crate::settings::Transport::Grpc
-            },
-            listen: "127.0.0.1:0".parse().expect("address"),
-            listen_given: false,
-            actor_threads: threads as u32,
-            actor_timeout: std::time::Duration::from_secs(30),
-            max_lag: actors.max_lag,
-            iox_name: None,
-            speaker_endpoint: None,
-        };
-        trainer.use_remote(crate::remote::Remote::start(
-            &d, info, variables, data_dir, features,
+        let config = FollowerConfig::paper(vocab.len() as i64, store.dim() as i64);
+        trainer.use_remote(bench_remote(
+            world,
+            &vs,
+            config,
+            (data_dir, features),
+            actors,
+            threads,
         )?);
     }
     let transport_seconds = |t: &Trainer| t.remote().map_or(0.0, |r| r.stats.snapshot_seconds);

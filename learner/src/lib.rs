@@ -82,7 +82,8 @@ impl VtraceTally {
         for (rho, valid) in log_rho.iter().zip(valid) {
             for (&l, &v) in rho.iter().zip(valid) {
                 if v > 0.0 {
-                    let rho = f64::from(l).exp();
+                    // Bounded, so that an absurd μ keeps the summary a number.
+                    let rho = f64::from(l).min(700.0).exp();
                     self.steps += 1;
                     self.rho_sum += rho;
                     self.clipped += u64::from(rho > 1.0);

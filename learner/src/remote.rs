@@ -463,7 +463,13 @@ impl<'a> crate::source::RolloutSource<'a> for Remote {
             if it <= self.dispatched_through {
                 continue;
             }
-            self.dispatch(jobs.iter().map(|j| j.order(world, it, version)).collect());
+            // Back translation's jobs are the actors' only when they can ask a speaker.
+            let orders = jobs
+                .iter()
+                .filter(|j| self.speaks || !j.is_back_translation())
+                .map(|j| j.order(world, it, version))
+                .collect();
+            self.dispatch(orders);
             self.dispatched_through = it;
         }
         let ids = jobs

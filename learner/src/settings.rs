@@ -327,79 +327,8 @@ impl Options {
         if settings.minutes.is_some_and(|m| !(m > 0.0 && m.is_finite())) {
             bail!("--minutes must be a positive number of minutes");
         }
-        let actors = explicit.actors.unwrap_or(0);
-        if actors > 0 || explicit.listen.is_some() || explicit.transport.is_some() {
-            let listen = explicit.listen.clone().unwrap_or_else(|| "127.0.0.1:0".into());
-            let listen: std::net::SocketAddr = listen
-                .parse()
-                .with_context(|| format!("--listen {listen}: expected HOST:PORT (an IP address)"))?;
-            let timeout = explicit.actor_timeout.unwrap_or(30.0);
-            if !(timeout.is_finite() && timeout > 0.0) {
-                bail!("--actor-timeout must be a positive number of seconds");
-            }
-            let actor_threads = explicit.actor_threads.unwrap_or(settings.threads.max(1) as u32);
-            if actor_threads == 0 {
-                bail!("--actor-threads must be at least 1");
-            }
-            settings.distributed = Some(Distributed {
-                actors,
-                transport: explicit.transport.unwrap_or(Transport::Iox),
-                listen,
-                listen_given: explicit.listen.is_some(),
-                actor_threads,
-                actor_timeout: std::time::Duration::from_secs_f64(timeout),
-                max_lag: explicit.max_lag,
-                iox_name: explicit.iox_name.clone(),
-                speaker_endpoint: explicit.speaker_endpoint.clone(),
-            });
-        } else if let Some(flag) = [
-            ("--iox-name", explicit.iox_name.is_some()),
-            ("--actor-threads", explicit.actor_threads.is_some()),
-            ("--actor-timeout", explicit.actor_timeout.is_some()),
-            ("--max-lag", explicit.max_lag.is_some()),
-            ("--speaker-endpoint", explicit.speaker_endpoint.is_some()),
-        ]
-        .iter()
-        .find(|(_, given)| *given)
-        .map(|(f, _)| f)
-        {
-            bail!("{flag} applies with --actors N or --listen ADDR only");
-        }
-        let mode = settings.mode;
-        let bt_flags = [
-            ("--init", explicit.init.is_some()),
-            ("--speaker", explicit.speaker.is_some()),
-            ("--aug-split", explicit.aug_split.is_some()),
-            ("--envdrop", explicit.envdrop.is_some()),
-            ("--envdrop-p", explicit.envdrop_p.is_some()),
-            ("--aug-lambda", explicit.aug_lambda.is_some()),
-        ];
-        if mode == Mode::Bt && !settings.resume {
-            let (Some(init), Some(speaker)) = (explicit.init.clone(), explicit.speaker.clone()) else {
-                bail!("--mode bt needs --init FOLLOWER_DIR and --speaker SPEAKER_DIR");
-            };
-            let envdrop_p = explicit.envdrop_p.unwrap_or(0.4);
-            if !(0.0..1.0).contains(&envdrop_p) {
-                bail!("--envdrop-p {envdrop_p}: must be in [0, 1)");
-            }
-            let aug_lambda = explicit.aug_lambda.unwrap_or(0.6);
-            if aug_lambda.is_nan() || aug_lambda < 0.0 {
-                bail!("--aug-lambda must be non-negative");
-            }
-            settings.back_translation = Some(BackTranslationRecord {
-                init,
-                speaker,
-                aug_split: explicit.aug_split.clone().unwrap_or_else(|| "aug".into()),
-                envdrop: explicit.envdrop.unwrap_or(EnvDrop::Tied),
-                envdrop_p,
-                aug_lambda,
-            });
-        } else if mode != Mode::Bt
-            && !settings.resume
-            && let Some((flag, _)) = bt_flags.iter().find(|(_, given)| *given)
-        {
-            bail!("{flag} applies to --mode bt only");
-        }
+        settings.distributed = explicit.distributed(settings.threads)?;
+        settings.back_translation = explicit.back_translation(settings.mode, settings.resume)?;
         if settings.max_steps == 0 {
             bail!("--max-steps must be at least 1");
         }
@@ -416,6 +345,92 @@ impl Options {
             bail!("--resume and --force contradict each other");
         }
         Ok(settings)
+    }
+
+    /// The distributed rollouts the flags ask for (`--actors`, `--listen`, `--transport`),
+    /// or none; their flags without those are an error naming the flag.
+    fn distributed(&self, threads: i32) -> Result<Option<Distributed>> {
+        let actors = self.actors.unwrap_or(0);
+        if actors > 0 || self.listen.is_some() || self.transport.is_some() {
+            let listen = self.listen.clone().unwrap_or_else(|| "127.0.0.1:0".into());
+            let listen: std::net::SocketAddr = listen
+                .parse()
+                .with_context(|| format!("--listen {listen}: expected HOST:PORT (an IP address)"))?;
+            let timeout = self.actor_timeout.unwrap_or(30.0);
+            if !(timeout.is_finite() && timeout > 0.0) {
+                bail!("--actor-timeout must be a positive number of seconds");
+            }
+            let actor_threads = self.actor_threads.unwrap_or(threads.max(1) as u32);
+            if actor_threads == 0 {
+                bail!("--actor-threads must be at least 1");
+            }
+            return Ok(Some(Distributed {
+                actors,
+                transport: self.transport.unwrap_or(Transport::Iox),
+                listen,
+                listen_given: self.listen.is_some(),
+                actor_threads,
+                actor_timeout: std::time::Duration::from_secs_f64(timeout),
+                max_lag: self.max_lag,
+                iox_name: self.iox_name.clone(),
+                speaker_endpoint: self.speaker_endpoint.clone(),
+            }));
+        }
+        if let Some(flag) = [
+            ("--iox-name", self.iox_name.is_some()),
+            ("--actor-threads", self.actor_threads.is_some()),
+            ("--actor-timeout", self.actor_timeout.is_some()),
+            ("--max-lag", self.max_lag.is_some()),
+            ("--speaker-endpoint", self.speaker_endpoint.is_some()),
+        ]
+        .iter()
+        .find(|(_, given)| *given)
+        .map(|(f, _)| f)
+        {
+            bail!("{flag} applies with --actors N or --listen ADDR only");
+        }
+        Ok(None)
+    }
+
+    /// Back translation's settings in `--mode bt` (a fresh run), or none; its flags in
+    /// another mode are an error naming the flag.
+    fn back_translation(&self, mode: Mode, resume: bool) -> Result<Option<BackTranslationRecord>> {
+        let bt_flags = [
+            ("--init", self.init.is_some()),
+            ("--speaker", self.speaker.is_some()),
+            ("--aug-split", self.aug_split.is_some()),
+            ("--envdrop", self.envdrop.is_some()),
+            ("--envdrop-p", self.envdrop_p.is_some()),
+            ("--aug-lambda", self.aug_lambda.is_some()),
+        ];
+        if mode == Mode::Bt && !resume {
+            let (Some(init), Some(speaker)) = (self.init.clone(), self.speaker.clone()) else {
+                bail!("--mode bt needs --init FOLLOWER_DIR and --speaker SPEAKER_DIR");
+            };
+            let envdrop_p = self.envdrop_p.unwrap_or(0.4);
+            if !(0.0..1.0).contains(&envdrop_p) {
+                bail!("--envdrop-p {envdrop_p}: must be in [0, 1)");
+            }
+            let aug_lambda = self.aug_lambda.unwrap_or(0.6);
+            if aug_lambda.is_nan() || aug_lambda < 0.0 {
+                bail!("--aug-lambda must be non-negative");
+            }
+            return Ok(Some(BackTranslationRecord {
+                init,
+                speaker,
+                aug_split: self.aug_split.clone().unwrap_or_else(|| "aug".into()),
+                envdrop: self.envdrop.unwrap_or(EnvDrop::Tied),
+                envdrop_p,
+                aug_lambda,
+            }));
+        }
+        if mode != Mode::Bt
+            && !resume
+            && let Some((flag, _)) = bt_flags.iter().find(|(_, given)| *given)
+        {
+            bail!("{flag} applies to --mode bt only");
+        }
+        Ok(None)
     }
 }
 

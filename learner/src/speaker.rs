@@ -242,110 +242,41 @@ pub fn train(options: &SpeakerOptions, stop: &AtomicBool) -> Result<Option<Speak
     } else {
         None
     };
-    let run: SpeakerRun = match &resumed {
-        Some(m) => serde_json::from_value(m.training.clone())
-            .context("--resume: the checkpoint lacks its run settings")?,
-        None => {
-            let (data_dir, features, eval_splits, select_split) = resolve_data(
-                out,
-                options.data_dir.as_deref(),
-                options.features.as_deref(),
-                &options.eval_splits,
-                options.select_split.as_deref(),
-            )?;
-            SpeakerRun {
-                data_dir,
-                features,
-                train_split: options.train_split.clone(),
-                batch: options.batch,
-                lr: options.lr,
-                eval_every: options.eval_every,
-                eval_splits,
-                select_split,
-                seed: options.seed,
-                min_count: options.min_count,
-            }
-        }
-    };
-    let world = World::load(&run.data_dir)?;
-    let store = FeatureStore::open(&run.features)?;
-    let train_file = sim::world::split_path(&run.data_dir, &run.train_split);
-    let split = Split::load(&run.data_dir, &run.train_split, &world)?;
-    if split.episodes.is_empty() {
-        bail!(
-            "{}: no instructions to train the speaker on",
-            train_file.display()
-        );
-    }
-    let evals: Vec<Split> = run
-        .eval_splits
-        .iter()
-        .map(|s| Split::load(&run.data_dir, s, &world))
-        .collect::<Result<_, _>>()?;
-    let hash = dataset_hash(&train_file, &store)?;
-    let vocab = match &resumed {
-        Some(m) if m.dataset_hash != hash => bail!(
-            "--resume: the training split or feature store changed since the checkpoint (dataset hash {} ≠ {hash})",
-            m.dataset_hash
-        ),
-        Some(m) => m.vocab.clone(),
-        None => Vocab::build(
-            split.episodes.iter().map(|e| e.instruction.as_str()),
-            run.min_count,
-        ),
-    };
-    let config = SpeakerConfig::paper(vocab.len() as i64, store.dim() as i64);
+    let run = speaker_run(options, resumed.as_ref())?;
+    let data = SpeakerData::load(&run, resumed.as_ref())?;
+    let config = SpeakerConfig::paper(data.vocab.len() as i64, data.store.dim() as i64);
     let mut vs = nn::VarStore::new(device);
     tch::manual_seed(run.seed as i64);
     let speaker = Speaker::new(&vs.root(), config.clone());
     let mut optimizer = Adam::new(vs.variables(), run.lr);
-    let mut start_iter = 1;
-    let mut metrics: Vec<SpeakerRecord> = Vec::new();
-    if let Some(m) = &resumed {
-        let last = out.join("last");
-        checkpoint::load_speaker_weights(&last, &mut vs, m, store.dim() as i64, None)?;
-        optimizer
-            .load_state(&checkpoint::load_optimizer(&last)?)
-            .map_err(|reason| anyhow::anyhow!("{}: {reason}", last.display()))?;
-        start_iter = m.iteration + 1;
-        metrics = read_metrics::<SpeakerRecord>(&out.join("metrics.jsonl"))?
-            .into_iter()
-            .filter(|r| r.iter <= m.iteration)
-            .collect();
-        tracing::info!("resuming {} at iteration {start_iter}", out.display());
-    }
-    let featurizer = Featurizer::new(&store, &world, ORIENTATION, device)?;
-    let mut stream = EpisodeStream::new(split.episodes.len(), derive_seed(run.seed, 0));
+    let (start_iter, metrics) = match &resumed {
+        Some(m) => resume(out, m, &mut vs, &mut optimizer, data.store.dim() as i64)?,
+        None => (1, Vec::new()),
+    };
+    let featurizer = Featurizer::new(&data.store, &data.world, ORIENTATION, device)?;
+    let mut stream = EpisodeStream::new(data.split.episodes.len(), derive_seed(run.seed, 0));
     for _ in 1..start_iter {
         stream.next_batch(run.batch);
     }
     let manifest_for = |iteration: u64| SpeakerManifest {
         format: 1,
         speaker: config.clone(),
-        vocab: vocab.clone(),
-        dataset_hash: hash.clone(),
+        vocab: data.vocab.clone(),
+        dataset_hash: data.hash.clone(),
         feature_store: run.features.display().to_string(),
         iteration,
         seed: run.seed,
         lr: run.lr,
         training: serde_json::to_value(&run).expect("serialisable"),
     };
-    let mut metrics_file = rewrite_metrics(&out.join("metrics.jsonl"), &metrics)?;
-    let select = run.select_split.clone();
-    let earlier = metrics
-        .iter()
-        .filter_map(|r| select.as_ref().and_then(|s| r.splits.get(s)).map(|m| m.bleu));
-    let mut checkpoints = Checkpoints::new(out, select.is_some(), earlier);
     tracing::info!(
-        instructions = split.episodes.len(),
-        vocab = vocab.len(),
-        feature_dim = store.dim(),
+        instructions = data.split.episodes.len(),
+        vocab = data.vocab.len(),
+        feature_dim = data.store.dim(),
         "training the speaker on {}",
         run.data_dir.display()
     );
-    let bar = progress_bar(options.iters, start_iter - 1);
-    let interactive = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    let mut last_eval = metrics.last().cloned();
+    let mut log = SpeakerLog::start(out, &run, metrics, options.iters, start_iter)?;
     let mut completed = start_iter - 1;
     for iter in start_iter..=options.iters {
         let seed = iteration_seed(run.seed, iter);
@@ -353,52 +284,209 @@ pub fn train(options: &SpeakerOptions, stop: &AtomicBool) -> Result<Option<Speak
             &speaker,
             &mut optimizer,
             &featurizer,
-            &world,
-            &vocab,
-            &split,
+            &data.world,
+            &data.vocab,
+            &data.split,
             &mut stream,
             run.batch,
             seed,
         )?;
         completed = iter;
-        let last_bleu = last_eval
-            .as_ref()
-            .and_then(|r| select.as_ref().and_then(|s| r.splits.get(s)))
-            .map_or(String::from("-"), |m| format!("{:.3}", m.bleu));
-        let message = format!("loss {loss:.3}  eval BLEU {last_bleu}");
-        bar.set_position(iter);
-        bar.set_message(message.clone());
-        if !interactive && (iter % 50 == 0 || iter == start_iter) {
-            eprintln!("iter {iter}/{}  {message}", options.iters);
-        }
+        log.progress(iter, iter == start_iter, loss, options.iters);
         if iter % run.eval_every == 0 || iter == options.iters {
-            let mut record = SpeakerRecord {
-                iter,
-                splits: BTreeMap::new(),
-            };
-            for s in &evals {
-                let scores = evaluate(&speaker, &featurizer, &world, &vocab, s, 64)?;
-                bar.suspend(|| tracing::info!(iter, split = %s.name, bleu = scores.bleu, loss = scores.loss, accuracy = scores.word_accuracy, "speaker evaluation"));
-                record.splits.insert(s.name.clone(), scores);
-            }
-            writeln!(metrics_file, "{}", serde_json::to_string(&record)?)?;
-            metrics_file.flush()?;
-            metrics.push(record.clone());
-            plot(&out.join("curve.png"), &metrics);
-            let score = select.as_ref().map(|sel| record.splits[sel].bleu);
-            checkpoints.evaluated(score, |dir| {
+            let record = log.evaluate(&speaker, &featurizer, &data, iter)?;
+            let score = log.select.as_ref().map(|sel| record.splits[sel].bleu);
+            log.checkpoints.evaluated(score, |dir| {
                 checkpoint::save(dir, &vs, &optimizer.state(), &manifest_for(iter))
             })?;
-            last_eval = Some(record);
         }
         if stop.load(Ordering::Relaxed) {
-            bar.suspend(|| tracing::info!("stopping after iteration {iter} as asked"));
+            log.bar
+                .suspend(|| tracing::info!("stopping after iteration {iter} as asked"));
             break;
         }
     }
-    bar.finish_and_clear();
-    checkpoints.finished(|dir| checkpoint::save(dir, &vs, &optimizer.state(), &manifest_for(completed)))?;
-    Ok(last_eval)
+    log.bar.finish_and_clear();
+    log.checkpoints
+        .finished(|dir| checkpoint::save(dir, &vs, &optimizer.state(), &manifest_for(completed)))?;
+    Ok(log.metrics.last().cloned())
+}
+
+/// The run's settings: the checkpoint's when resuming, else from the options.
+fn speaker_run(options: &SpeakerOptions, resumed: Option<&SpeakerManifest>) -> Result<SpeakerRun> {
+    if let Some(m) = resumed {
+        return serde_json::from_value(m.training.clone())
+            .context("--resume: the checkpoint lacks its run settings");
+    }
+    let (data_dir, features, eval_splits, select_split) = resolve_data(
+        &options.out,
+        options.data_dir.as_deref(),
+        options.features.as_deref(),
+        &options.eval_splits,
+        options.select_split.as_deref(),
+    )?;
+    Ok(SpeakerRun {
+        data_dir,
+        features,
+        train_split: options.train_split.clone(),
+        batch: options.batch,
+        lr: options.lr,
+        eval_every: options.eval_every,
+        eval_splits,
+        select_split,
+        seed: options.seed,
+        min_count: options.min_count,
+    })
+}
+
+/// What a speaker run reads: the world, its features, the training and evaluation
+/// splits, the dataset's hash and the vocabulary (the checkpoint's when resuming).
+struct SpeakerData {
+    world: World,
+    store: FeatureStore,
+    split: Split,
+    evals: Vec<Split>,
+    hash: String,
+    vocab: Vocab,
+}
+
+impl SpeakerData {
+    fn load(run: &SpeakerRun, resumed: Option<&SpeakerManifest>) -> Result<SpeakerData> {
+        let world = World::load(&run.data_dir)?;
+        let store = FeatureStore::open(&run.features)?;
+        let train_file = sim::world::split_path(&run.data_dir, &run.train_split);
+        let split = Split::load(&run.data_dir, &run.train_split, &world)?;
+        if split.episodes.is_empty() {
+            bail!(
+                "{}: no instructions to train the speaker on",
+                train_file.display()
+            );
+        }
+        let evals: Vec<Split> = run
+            .eval_splits
+            .iter()
+            .map(|s| Split::load(&run.data_dir, s, &world))
+            .collect::<Result<_, _>>()?;
+        let hash = dataset_hash(&train_file, &store)?;
+        let vocab = match resumed {
+            Some(m) if m.dataset_hash != hash => bail!(
+                "--resume: the training split or feature store changed since the checkpoint (dataset hash {} ≠ {hash})",
+                m.dataset_hash
+            ),
+            Some(m) => m.vocab.clone(),
+            None => Vocab::build(
+                split.episodes.iter().map(|e| e.instruction.as_str()),
+                run.min_count,
+            ),
+        };
+        Ok(SpeakerData {
+            world,
+            store,
+            split,
+            evals,
+            hash,
+            vocab,
+        })
+    }
+}
+
+/// Weights and optimizer state from `out/last`, the next iteration and the evaluations
+/// the checkpoint covers.
+fn resume(
+    out: &Path,
+    m: &SpeakerManifest,
+    vs: &mut nn::VarStore,
+    optimizer: &mut Adam,
+    dim: i64,
+) -> Result<(u64, Vec<SpeakerRecord>)> {
+    let last = out.join("last");
+    checkpoint::load_speaker_weights(&last, vs, m, dim, None)?;
+    optimizer
+        .load_state(&checkpoint::load_optimizer(&last)?)
+        .map_err(|reason| anyhow::anyhow!("{}: {reason}", last.display()))?;
+    let start_iter = m.iteration + 1;
+    let metrics = read_metrics::<SpeakerRecord>(&out.join("metrics.jsonl"))?
+        .into_iter()
+        .filter(|r| r.iter <= m.iteration)
+        .collect();
+    tracing::info!("resuming {} at iteration {start_iter}", out.display());
+    Ok((start_iter, metrics))
+}
+
+/// What a speaker run writes as it goes: the progress, `metrics.jsonl`, `curve.png` and
+/// the checkpoints.
+struct SpeakerLog<'r> {
+    out: &'r Path,
+    select: Option<String>,
+    metrics: Vec<SpeakerRecord>,
+    metrics_file: std::fs::File,
+    checkpoints: Checkpoints<'r>,
+    bar: indicatif::ProgressBar,
+    interactive: bool,
+}
+
+impl<'r> SpeakerLog<'r> {
+    fn start(
+        out: &'r Path,
+        run: &SpeakerRun,
+        metrics: Vec<SpeakerRecord>,
+        iters: u64,
+        start_iter: u64,
+    ) -> Result<SpeakerLog<'r>> {
+        let metrics_file = rewrite_metrics(&out.join("metrics.jsonl"), &metrics)?;
+        let select = run.select_split.clone();
+        let earlier = metrics
+            .iter()
+            .filter_map(|r| select.as_ref().and_then(|s| r.splits.get(s)).map(|m| m.bleu));
+        let checkpoints = Checkpoints::new(out, select.is_some(), earlier);
+        Ok(SpeakerLog {
+            out,
+            select,
+            metrics,
+            metrics_file,
+            checkpoints,
+            bar: progress_bar(iters, start_iter - 1),
+            interactive: std::io::IsTerminal::is_terminal(&std::io::stderr()),
+        })
+    }
+
+    fn progress(&self, iter: u64, first: bool, loss: f64, iters: u64) {
+        let last_bleu = self
+            .metrics
+            .last()
+            .and_then(|r| self.select.as_ref().and_then(|s| r.splits.get(s)))
+            .map_or(String::from("-"), |m| format!("{:.3}", m.bleu));
+        let message = format!("loss {loss:.3}  eval BLEU {last_bleu}");
+        self.bar.set_position(iter);
+        self.bar.set_message(message.clone());
+        if !self.interactive && (iter % 50 == 0 || first) {
+            eprintln!("iter {iter}/{iters}  {message}");
+        }
+    }
+
+    /// Evaluates on every split, writes the metrics line and the curve.
+    fn evaluate(
+        &mut self,
+        speaker: &Speaker,
+        featurizer: &Featurizer,
+        data: &SpeakerData,
+        iter: u64,
+    ) -> Result<SpeakerRecord> {
+        let mut record = SpeakerRecord {
+            iter,
+            splits: BTreeMap::new(),
+        };
+        for s in &data.evals {
+            let scores = evaluate(speaker, featurizer, &data.world, &data.vocab, s, 64)?;
+            self.bar.suspend(|| tracing::info!(iter, split = %s.name, bleu = scores.bleu, loss = scores.loss, accuracy = scores.word_accuracy, "speaker evaluation"));
+            record.splits.insert(s.name.clone(), scores);
+        }
+        writeln!(self.metrics_file, "{}", serde_json::to_string(&record)?)?;
+        self.metrics_file.flush()?;
+        self.metrics.push(record.clone());
+        plot(&self.out.join("curve.png"), &self.metrics);
+        Ok(record)
+    }
 }
 
 /// `curve.png`: BLEU-4 (×100) per evaluation split.

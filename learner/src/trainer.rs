@@ -187,6 +187,7 @@ impl<'a> Learning<'a> {
     /// RL loss of a record acted by an older policy is corrected by V-trace, its ρ from
     /// the record's behaviour log-probabilities and this policy's.
     pub fn loss(&mut self, delivery: Delivery, weights: IlWeights) -> Result<LossPart> {
+        let replayed = matches!(delivery, Delivery::Record(_));
         let rollout = self.rollout_of(delivery)?;
         let device = self.featurizer.device();
         let n = rollout.trajectory.episodes.len();
@@ -213,6 +214,9 @@ impl<'a> Learning<'a> {
             // Acted by an older policy (asynchronous actors): V-trace corrects for it.
             Feedback::Sample if t.policy_version < self.version => corrected_loss(&t, &g, &valid),
             Feedback::Sample => {
+                if replayed {
+                    on_policy(&t, &g)?;
+                }
                 let returns = discounted_returns(&t.rewards(), &t.bootstrap(), GAMMA);
                 let returns = actor::rollout::matrix(&returns, n, device);
                 let loss = a2c_loss(
@@ -234,6 +238,33 @@ impl<'a> Learning<'a> {
             vtrace,
         })
     }
+}
+
+/// Largest difference between a record's behaviour log-probabilities and the replay's
+/// that still counts as the same policy (the same weights replay bit for bit; thread
+/// counts may move the last bits).
+const SAME_POLICY: f32 = 1e-3;
+
+/// A record that says it was acted by the policy being trained must have that policy's
+/// log-probabilities: one that does not (a wrong version) is refused rather than trained
+/// on without the V-trace correction it needs.
+fn on_policy(t: &Trajectory, g: &Graph) -> Result<()> {
+    for (step, lp) in g.log_probs.iter().enumerate() {
+        let lp = Vec::<f32>::try_from(lp.detach().to_device(Device::Cpu)).expect("f32 log-probs");
+        for (e, pi) in t.episodes.iter().zip(lp) {
+            if let Some(&mu) = e.log_probs.get(step)
+                && (pi - mu).abs() > SAME_POLICY
+            {
+                bail!(
+                    "record of actor {}: episode {} step {step}: behaviour log-probability {mu} but {pi} under version {}: not acted by that version",
+                    t.actor,
+                    e.instr_id,
+                    t.policy_version
+                );
+            }
+        }
+    }
+    Ok(())
 }
 
 /// The V-trace loss of a sampled record `t` acted by an older policy, whose replay under
@@ -490,7 +521,7 @@ impl<'a> Trainer<'a> {
         // service; otherwise this process speaks and rolls them out.
         let speaks = self.source.speaks();
         let (here, sourced): (Vec<Job>, Vec<Job>) =
-            jobs.into_iter().partition(|j| j.environment.is_some() && !speaks);
+            jobs.into_iter().partition(|j| j.is_back_translation() && !speaks);
         self.source
             .deliver(&mut self.learning, iter, &sourced, &self.planned, &mut learn)?;
         if let Some(bt) = self.back_translation.as_mut().filter(|_| !here.is_empty()) {
@@ -557,6 +588,10 @@ pub(crate) fn order_id(iter: u64, slot: u32) -> u64 {
 }
 
 impl Job {
+    pub(crate) fn is_back_translation(&self) -> bool {
+        self.environment.is_some()
+    }
+
     /// The work order of this job of iteration `it`, sent out while `version` is trained.
     pub(crate) fn order(&self, world: &World, it: u64, version: u64) -> transport::WorkOrder {
         transport::WorkOrder {
@@ -663,55 +698,84 @@ mod tests {
     use model::FollowerConfig;
     use sim::features::FeatureStore;
 
+    /// A one-building synthetic world of 6 routes, its features and vocabulary.
+    struct Tiny {
+        _dir: tempfile::TempDir,
+        world: World,
+        store: FeatureStore,
+        split: Split,
+        vocab: Vocab,
+    }
+
+    impl Tiny {
+        fn new() -> Tiny {
+            tch::set_num_threads(1);
+            let dir = tempfile::tempdir().unwrap();
+            let config = sim::synth::SynthConfig {
+                seed: 4,
+                buildings: 1,
+                unseen_buildings: 0,
+                feature_dim: 16,
+                train_routes_per_building: 6,
+                val_seen_routes_per_building: 0,
+                val_unseen_routes_per_building: 0,
+                aug_routes_per_building: 0,
+                ..Default::default()
+            };
+            sim::synth::write_world(&config, dir.path()).unwrap();
+            let world = World::load(dir.path()).unwrap();
+            let store = FeatureStore::open(&dir.path().join("features/default.r2rf")).unwrap();
+            let split = Split::load(dir.path(), "train", &world).unwrap();
+            let vocab = Vocab::build(split.episodes.iter().map(|e| e.instruction.as_str()), 1);
+            Tiny {
+                _dir: dir,
+                world,
+                store,
+                split,
+                vocab,
+            }
+        }
+
+        /// A small follower in `vs` and an in-process trainer of `mode` around it.
+        fn trainer<'a>(&'a self, vs: &nn::VarStore, mode: Mode) -> Trainer<'a> {
+            let mut follower_config = FollowerConfig::paper(self.vocab.len() as i64, 16);
+            (follower_config.hidden, follower_config.encoder_hidden) = (32, 16);
+            let follower = Follower::new(&vs.root(), follower_config);
+            let featurizer =
+                Featurizer::new(&self.store, &self.world, ORIENTATION, tch::Device::Cpu).unwrap();
+            Trainer::new(
+                &self.world,
+                featurizer,
+                follower,
+                &self.vocab,
+                EnvConfig::default(),
+                mode,
+                self.split.episodes.len(),
+                3,
+            )
+        }
+    }
+
     /// A record from another process is replayed into the same loss, with gradients, as
     /// the live rollout it was made from.
     #[test]
     fn a_delivered_record_gives_the_live_rollouts_loss() {
-        tch::set_num_threads(1);
-        let dir = tempfile::tempdir().unwrap();
-        let config = sim::synth::SynthConfig {
-            seed: 4,
-            buildings: 1,
-            unseen_buildings: 0,
-            feature_dim: 16,
-            train_routes_per_building: 6,
-            val_seen_routes_per_building: 0,
-            val_unseen_routes_per_building: 0,
-            aug_routes_per_building: 0,
-            ..Default::default()
-        };
-        sim::synth::write_world(&config, dir.path()).unwrap();
-        let world = World::load(dir.path()).unwrap();
-        let store = FeatureStore::open(&dir.path().join("features/default.r2rf")).unwrap();
-        let split = Split::load(dir.path(), "train", &world).unwrap();
-        let vocab = Vocab::build(split.episodes.iter().map(|e| e.instruction.as_str()), 1);
+        let t = Tiny::new();
         let vs = nn::VarStore::new(tch::Device::Cpu);
-        let mut follower_config = FollowerConfig::paper(vocab.len() as i64, 16);
-        (follower_config.hidden, follower_config.encoder_hidden) = (32, 16);
-        let follower = Follower::new(&vs.root(), follower_config);
-        let featurizer = Featurizer::new(&store, &world, ORIENTATION, tch::Device::Cpu).unwrap();
-        let mut trainer = Trainer::new(
-            &world,
-            featurizer,
-            follower,
-            &vocab,
-            EnvConfig::default(),
-            Mode::Ilrl,
-            split.episodes.len(),
-            3,
-        );
+        let mut trainer = t.trainer(&vs, Mode::Ilrl);
+        let (world, split) = (&t.world, &t.split);
         assert_eq!(trainer.actors.len(), 2);
         for id in 0..2 {
             let (actor_id, feedback) = (trainer.actors[id].id, trainer.actors[id].feedback);
             let mut actor = Actor::new(
                 actor_id,
                 feedback,
-                &world,
+                world,
                 EnvConfig::default(),
                 split.episodes.len(),
                 3,
             );
-            let live = actor.act(trainer.policy(), &split, 8, 0, 77);
+            let live = actor.act(trainer.policy(), split, 8, 0, 77);
             let record = live.trajectory.clone();
             let weights = IlWeights {
                 annotated: 0.2,
@@ -742,49 +806,20 @@ mod tests {
     #[test]
     #[allow(clippy::needless_range_loop)] // the V-trace sums read best by step index
     fn a_stale_record_is_corrected_by_vtrace() {
-        tch::set_num_threads(1);
-        let dir = tempfile::tempdir().unwrap();
-        let config = sim::synth::SynthConfig {
-            seed: 4,
-            buildings: 1,
-            unseen_buildings: 0,
-            feature_dim: 16,
-            train_routes_per_building: 6,
-            val_seen_routes_per_building: 0,
-            val_unseen_routes_per_building: 0,
-            aug_routes_per_building: 0,
-            ..Default::default()
-        };
-        sim::synth::write_world(&config, dir.path()).unwrap();
-        let world = World::load(dir.path()).unwrap();
-        let store = FeatureStore::open(&dir.path().join("features/default.r2rf")).unwrap();
-        let split = Split::load(dir.path(), "train", &world).unwrap();
-        let vocab = Vocab::build(split.episodes.iter().map(|e| e.instruction.as_str()), 1);
+        let t = Tiny::new();
         let vs = nn::VarStore::new(tch::Device::Cpu);
-        let mut follower_config = FollowerConfig::paper(vocab.len() as i64, 16);
-        (follower_config.hidden, follower_config.encoder_hidden) = (32, 16);
-        let follower = Follower::new(&vs.root(), follower_config);
-        let featurizer = Featurizer::new(&store, &world, ORIENTATION, tch::Device::Cpu).unwrap();
-        let mut trainer = Trainer::new(
-            &world,
-            featurizer,
-            follower,
-            &vocab,
-            EnvConfig::default(),
-            Mode::Rl,
-            split.episodes.len(),
-            3,
-        );
+        let mut trainer = t.trainer(&vs, Mode::Rl);
+        let (world, split) = (&t.world, &t.split);
         let mut actor = Actor::new(
             1,
             Feedback::Sample,
-            &world,
+            world,
             EnvConfig::default(),
             split.episodes.len(),
             3,
         );
         // Acted by version 0 ...
-        let record = actor.act(trainer.policy(), &split, 8, 0, 77).trajectory;
+        let record = actor.act(trainer.policy(), split, 8, 0, 77).trajectory;
         assert!(record.episodes.iter().any(|e| e.actions.len() > 1));
         // ... trained on by version 2: other weights.
         tch::manual_seed(5);
@@ -809,7 +844,7 @@ mod tests {
 
         // The same replay by hand: π's log-probabilities, the critic's values, entropies.
         let policy = trainer.policy();
-        let mut env = BatchEnv::new(&world, EnvConfig::default());
+        let mut env = BatchEnv::new(world, EnvConfig::default());
         let again = replay(policy, &mut env, &record, &mut RolloutTimings::default()).unwrap();
         let rows = |steps: &[Tensor]| -> Vec<Vec<f64>> {
             steps
@@ -881,5 +916,18 @@ mod tests {
         assert_eq!(summary.steps, counted);
         assert!(summary.rho_mean != 1.0);
         assert_eq!(trainer.take_vtrace(), VtraceSummary::default(), "taken");
+        // The same record claiming the version being trained is refused: its μ is not π.
+        let mut mislabelled = record.clone();
+        mislabelled.policy_version = 2;
+        let err = trainer.loss(Delivery::Record(mislabelled), weights).unwrap_err();
+        assert!(
+            format!("{err:#}").contains("not acted by that version"),
+            "{err:#}"
+        );
+        // A log-probability above 0 is no probability.
+        let mut positive = record.clone();
+        positive.episodes[0].log_probs[0] = 0.5;
+        let err = trainer.loss(Delivery::Record(positive), weights).unwrap_err();
+        assert!(format!("{err:#}").contains("above 0"), "{err:#}");
     }
 }

@@ -149,6 +149,12 @@ pub enum RecordError {
     NoTokens { instr_id: String },
     #[error("trajectory: environmental dropout rate {p} outside [0, 1)")]
     BadRate { p: f64 },
+    #[error("trajectory episode {instr_id}: log_probs at step {step} is {value}, above 0")]
+    Positive {
+        instr_id: String,
+        step: usize,
+        value: f32,
+    },
     #[error("trajectory episode {instr_id}: {field} at step {step} is not finite")]
     NotFinite {
         instr_id: String,
@@ -225,6 +231,13 @@ impl EpisodeRecord {
                     step,
                 });
             }
+        }
+        if let Some(step) = self.log_probs.iter().position(|&v| v > 0.0) {
+            return Err(RecordError::Positive {
+                instr_id: self.instr_id.clone(),
+                step,
+                value: self.log_probs[step],
+            });
         }
         if !self.bootstrap.is_finite() {
             return Err(RecordError::NotFinite {

@@ -182,8 +182,13 @@ mod tests {
             assert!(handle.join().is_err());
         });
         assert!(!life.is_alive());
-        let runtime = tokio::runtime::Builder::new_current_thread().build().unwrap();
-        runtime.block_on(life.ended());
+        let runtime = tokio::runtime::Builder::new_current_thread()
+            .enable_time()
+            .build()
+            .unwrap();
+        runtime
+            .block_on(async { tokio::time::timeout(std::time::Duration::from_secs(5), life.ended()).await })
+            .expect("the life ended");
         let refused = admission.admit(3).unwrap_err();
         assert_eq!(refused.code(), tonic::Code::Unavailable);
         assert!(refused.message().contains("model thread"), "{refused}");

@@ -370,6 +370,9 @@ impl FeatureStore {
                     "the key table runs past the end of the file",
                 )
             })?;
+        if data_offset > file_len {
+            return Err(bad("data_offset", data_offset, "past the end of the file"));
+        }
         if data_offset % 64 != 0 || data_offset < keys_end {
             return Err(bad(
                 "data_offset",

@@ -27,6 +27,35 @@ enum Command {
     Serve(ServeArgs),
     /// Load an `evaluator serve`: qps and latency percentiles at a concurrency.
     Load(LoadArgs),
+    /// The model's time per decoder step at each batch size and a split's mean steps:
+    /// the bound on what `evaluator serve` can answer (run it on an idle machine).
+    Bench(BenchArgs),
+}
+
+#[derive(Debug, Args)]
+struct BenchArgs {
+    /// Follower checkpoint folder.
+    #[arg(long, value_name = "DIR")]
+    checkpoint: PathBuf,
+    #[arg(long, value_name = "DIR")]
+    data_dir: PathBuf,
+    /// Feature store (default: the folder's own).
+    #[arg(long, value_name = "FILE")]
+    features: Option<PathBuf>,
+    #[arg(long)]
+    split: String,
+    /// Batch sizes, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "1,64")]
+    batch: Vec<usize>,
+    /// Timed repetitions per batch size (the median is reported, every one listed).
+    #[arg(long, default_value_t = 5)]
+    repeats: usize,
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    #[arg(long, default_value_t = 2)]
+    threads: i32,
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Debug, Args)]
@@ -44,6 +73,9 @@ struct ServeArgs {
     /// Largest max_steps a request may ask for.
     #[arg(long, default_value_t = 100)]
     max_steps_cap: u16,
+    /// Test hook: each beam search first waits this many milliseconds.
+    #[arg(long, hide = true, value_name = "MS")]
+    test_search_pause_ms: Option<u64>,
     /// Speaker checkpoint that rescores beam-search requests.
     #[arg(long, value_name = "DIR")]
     speaker: Option<PathBuf>,
@@ -175,6 +207,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Speak(args) => speak(args),
         Command::Serve(args) => serve(args),
         Command::Load(args) => load(args),
+        Command::Bench(args) => bench(args),
     }
 }
 
@@ -207,6 +240,32 @@ fn load(a: LoadArgs) -> Result<()> {
     Ok(())
 }
 
+fn bench(a: BenchArgs) -> Result<()> {
+    tch::set_num_threads(a.threads);
+    let report = evaluator::bench::bench(&evaluator::bench::BenchSettings {
+        checkpoint: a.checkpoint,
+        data_dir: a.data_dir,
+        features: a.features,
+        split: a.split,
+        batches: a.batch,
+        device: model::parse_device(&a.device).map_err(anyhow::Error::msg)?,
+        repeats: a.repeats,
+    })?;
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+        return Ok(());
+    }
+    println!(
+        "{}: {} episodes, {:.2} decoder steps each on average ({} threads)",
+        report.split, report.episodes, report.mean_steps, report.threads
+    );
+    for (b, ms) in &report.step_ms {
+        let bound = b.parse::<f64>().unwrap_or(1.0) * 1000.0 / (report.mean_steps * ms);
+        println!("batch {b:>4}: {ms:.3} ms per step, bound {bound:.1} episodes/s");
+    }
+    Ok(())
+}
+
 fn serve(a: ServeArgs) -> Result<()> {
     let service = a.service;
     tch::set_num_threads(service.threads);
@@ -229,6 +288,7 @@ fn serve(a: ServeArgs) -> Result<()> {
         device: model::parse_device(&service.device).map_err(anyhow::Error::msg)?,
         metrics_addr: service.metrics_addr,
         kill_model_after: service.test_kill_model_after,
+        search_pause: a.test_search_pause_ms.map(std::time::Duration::from_millis),
         speaker_weight: a
             .speaker_weight
             .unwrap_or(if a.speaker.is_some() { 0.5 } else { 0.0 }),
