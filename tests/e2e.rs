@@ -456,15 +456,21 @@ fn back_translation_fine_tunes_and_resumes_bit_exactly() {
     );
 }
 
+/// The tiny world in `dir` and a run folder holding a follower trained one IL iteration.
+fn one_iteration(dir: &Path) -> (String, std::path::PathBuf) {
+    let w = world(dir);
+    let r = dir.join("run");
+    ok(learner(&w, &r, "1", &["--mode", "il"]));
+    (w, r)
+}
+
 /// A feature store whose header was crafted (a viewpoint count whose data size overflows,
 /// or a key table past the end of the file) is refused by every binary that opens one:
 /// exit status 1 and a message naming the file, never a panic (101) or an abort.
 #[test]
 fn a_crafted_feature_store_is_refused_by_every_binary() {
     let dir = tempfile::tempdir().unwrap();
-    let w = world(dir.path());
-    let r = dir.path().join("run");
-    ok(learner(&w, &r, "1", &["--mode", "il"]));
+    let (w, r) = one_iteration(dir.path());
     let good = std::fs::read(Path::new(&w).join("features/default.r2rf")).unwrap();
     let crafted: [(&str, usize, u64); 3] = [
         ("count", 24, u64::MAX / 36 + 1),
@@ -553,9 +559,7 @@ fn a_crafted_feature_store_is_refused_by_every_binary() {
 #[test]
 fn evaluator_bench_reports_steps_and_step_times_per_batch() {
     let dir = tempfile::tempdir().unwrap();
-    let w = world(dir.path());
-    let r = dir.path().join("run");
-    ok(learner(&w, &r, "1", &["--mode", "il"]));
+    let (w, r) = one_iteration(dir.path());
     let checkpoint = s(&r.join("last"));
     let args = [
         "bench",

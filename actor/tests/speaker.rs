@@ -257,42 +257,15 @@ fn the_speaker_reproduces_a_tiny_worlds_training_instructions() {
         optimizer.step();
     }
     let routes: Vec<RouteWalk> = t.split.routes.iter().map(RouteWalk::from).collect();
-    let written = write_instructions(
-        &speaker,
-        &featurizer,
-        &t.world,
-        &routes,
-        &FeatureNoise::Clean,
-        Decoding::Greedy,
-        4,
-    )
-    .unwrap();
+    let written = clean(&speaker, &featurizer, &t.world, &routes, Decoding::Greedy, 4);
     let bleu = split_bleu(&t.vocab, &t.split, &written);
     assert!(bleu.bleu >= 0.9, "BLEU {bleu:?}");
     // Beam search of width 1 is greedy decoding, word for word.
-    let beam = write_instructions(
-        &speaker,
-        &featurizer,
-        &t.world,
-        &routes,
-        &FeatureNoise::Clean,
-        Decoding::Beam(1),
-        4,
-    )
-    .unwrap();
+    let beam = clean(&speaker, &featurizer, &t.world, &routes, Decoding::Beam(1), 4);
     same_words(&beam, &written);
     // A wider beam finds hypotheses at least as likely as greedy's (up to the rounding of
     // another batch composition).
-    let wide = write_instructions(
-        &speaker,
-        &featurizer,
-        &t.world,
-        &routes,
-        &FeatureNoise::Clean,
-        Decoding::Beam(4),
-        3,
-    )
-    .unwrap();
+    let wide = clean(&speaker, &featurizer, &t.world, &routes, Decoding::Beam(4), 3);
     for (w, g) in wide.iter().zip(&written) {
         assert!(w.log_prob >= g.log_prob - 1e-4, "{} < {}", w.log_prob, g.log_prob);
     }
@@ -302,18 +275,30 @@ fn the_speaker_reproduces_a_tiny_worlds_training_instructions() {
             temperature: 1.0,
             seed: 3,
         };
-        write_instructions(
-            &speaker,
-            &featurizer,
-            &t.world,
-            &routes,
-            &FeatureNoise::Clean,
-            d,
-            batch,
-        )
-        .unwrap()
+        clean(&speaker, &featurizer, &t.world, &routes, d, batch)
     };
     assert_eq!(sample(2), sample(2));
+}
+
+/// The instructions `speaker` writes for `routes` on clean features.
+fn clean(
+    speaker: &Speaker,
+    featurizer: &Featurizer,
+    world: &sim::World,
+    routes: &[RouteWalk],
+    decoding: Decoding,
+    batch: usize,
+) -> Vec<model::speaker::Written> {
+    write_instructions(
+        speaker,
+        featurizer,
+        world,
+        routes,
+        &FeatureNoise::Clean,
+        decoding,
+        batch,
+    )
+    .unwrap()
 }
 
 #[test]
@@ -323,26 +308,8 @@ fn beam_of_width_one_equals_greedy_on_an_untrained_speaker() {
     let speaker = Speaker::new(&vs.root(), small(&t.vocab, 0.0));
     let featurizer = Featurizer::new(&t.store, &t.world, 16, Device::Cpu).unwrap();
     let routes: Vec<RouteWalk> = t.split.routes.iter().map(RouteWalk::from).collect();
-    let greedy = write_instructions(
-        &speaker,
-        &featurizer,
-        &t.world,
-        &routes,
-        &FeatureNoise::Clean,
-        Decoding::Greedy,
-        8,
-    )
-    .unwrap();
-    let beam = write_instructions(
-        &speaker,
-        &featurizer,
-        &t.world,
-        &routes,
-        &FeatureNoise::Clean,
-        Decoding::Beam(1),
-        8,
-    )
-    .unwrap();
+    let greedy = clean(&speaker, &featurizer, &t.world, &routes, Decoding::Greedy, 8);
+    let beam = clean(&speaker, &featurizer, &t.world, &routes, Decoding::Beam(1), 8);
     same_words(&greedy, &beam);
     assert!(greedy.iter().all(|w| w.tokens.len() <= 40));
 }
