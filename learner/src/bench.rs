@@ -288,6 +288,50 @@ fn bench_remote(
     crate::remote::Remote::start(&d, info, variables, data_dir, features)
 }
 
+/// The benchmark's trainer: the paper's follower in `vs`, in-process rollouts of
+/// `train_mode`, and for back translation an untrained speaker over the split's routes.
+fn bench_trainer<'a>(
+    world: &'a World,
+    split: &Split,
+    vocab: &'a Vocab,
+    store: &FeatureStore,
+    featurizer: Featurizer,
+    train_mode: Mode,
+    vs: &nn::VarStore,
+) -> Trainer<'a> {
+    let follower = Follower::new(
+        &vs.root(),
+        FollowerConfig::paper(vocab.len() as i64, store.dim() as i64),
+    );
+    let trainer = Trainer::new(
+        world,
+        featurizer,
+        follower,
+        vocab,
+        EnvConfig::default(),
+        train_mode,
+        split.episodes.len(),
+        0,
+    );
+    if train_mode != Mode::Bt {
+        return trainer;
+    }
+    let speaker_vs = nn::VarStore::new(Device::Cpu);
+    let speaker = Speaker::new(
+        &speaker_vs.root(),
+        SpeakerConfig::paper(vocab.len() as i64, store.dim() as i64),
+    );
+    trainer.with_back_translation(
+        world,
+        (speaker, speaker_vs),
+        split.routes.clone(),
+        actor::EnvDropKind::Tied,
+        0.4,
+        EnvConfig::default(),
+        0,
+    )
+}
+
 #[allow(clippy::too_many_arguments)]
 fn follower_iterations(
     world: &World,
@@ -301,42 +345,13 @@ fn follower_iterations(
     threads: i32,
 ) -> Result<Measured> {
     let vs = nn::VarStore::new(Device::Cpu);
-    let follower = Follower::new(
-        &vs.root(),
-        FollowerConfig::paper(vocab.len() as i64, store.dim() as i64),
-    );
-    let mut optimizer = RmsProp::new(vs.variables(), 1e-4);
     let train_mode = if mode == BenchMode::Bt {
         Mode::Bt
     } else {
         Mode::Ilrl
     };
-    let mut trainer = Trainer::new(
-        world,
-        featurizer,
-        follower,
-        vocab,
-        EnvConfig::default(),
-        train_mode,
-        split.episodes.len(),
-        0,
-    );
-    if mode == BenchMode::Bt {
-        let speaker_vs = nn::VarStore::new(Device::Cpu);
-        let speaker = Speaker::new(
-            &speaker_vs.root(),
-            SpeakerConfig::paper(vocab.len() as i64, store.dim() as i64),
-        );
-        trainer = trainer.with_back_translation(
-            world,
-            (speaker, speaker_vs),
-            split.routes.clone(),
-            actor::EnvDropKind::Tied,
-            0.4,
-            EnvConfig::default(),
-            0,
-        );
-    }
+    let mut trainer = bench_trainer(world, split, vocab, store, featurizer, train_mode, &vs);
+    let mut optimizer = RmsProp::new(vs.variables(), 1e-4);
     if let Some((data_dir, features)) = remote {
         let config = FollowerConfig::paper(vocab.len() as i64, store.dim() as i64);
         trainer.use_remote(bench_remote(
