@@ -497,7 +497,14 @@ fn a_learner_waiting_for_stopped_actors_stops_on_a_signal() {
     let w = world(dir.path(), "2");
     for second in [false, true] {
         let run = dir.path().join(format!("signalled-{second}"));
-        let args = learner_args(&w, &run, 1000, &["--listen", "127.0.0.1:0"]);
+        // gRPC only: the second signal's exit skips destructors, and an iceoryx2 node
+        // would leave its shared memory until the next node cleans it up.
+        let args = learner_args(
+            &w,
+            &run,
+            1000,
+            &["--listen", "127.0.0.1:0", "--transport", "grpc"],
+        );
         let (mut learner, lines) = start("learner", &args);
         let mut seen = Vec::new();
         let url = address(&lines, &mut seen);
