@@ -561,7 +561,7 @@ fn evaluator_bench_reports_steps_and_step_times_per_batch() {
     let dir = tempfile::tempdir().unwrap();
     let (w, r) = one_iteration(dir.path());
     let checkpoint = s(&r.join("last"));
-    let args = [
+    let common = [
         "bench",
         "--checkpoint",
         &checkpoint,
@@ -569,15 +569,9 @@ fn evaluator_bench_reports_steps_and_step_times_per_batch() {
         &w,
         "--split",
         "val_seen",
-        "--batch",
-        "1,4",
-        "--repeats",
-        "2",
-        "--threads",
-        "1",
-        "--json",
     ];
-    let out = ok(run("evaluator", &args));
+    let timed = ["--batch", "1,4", "--repeats", "2", "--threads", "1", "--json"];
+    let out = ok(run("evaluator", &[&common[..], &timed[..]].concat()));
     let report: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON document");
     let mean_steps = report["mean_steps"].as_f64().unwrap();
     assert!((1.0..=35.0).contains(&mean_steps), "{report}");
@@ -586,19 +580,6 @@ fn evaluator_bench_reports_steps_and_step_times_per_batch() {
         assert_eq!(report["step_ms_all"][b].as_array().unwrap().len(), 2, "{report}");
     }
     assert_eq!(report["episodes"], 18);
-    let out = run(
-        "evaluator",
-        &[
-            "bench",
-            "--checkpoint",
-            &checkpoint,
-            "--data-dir",
-            &w,
-            "--split",
-            "val_seen",
-            "--batch",
-            "0",
-        ],
-    );
+    let out = run("evaluator", &[&common[..], &["--batch", "0"][..]].concat());
     assert_eq!(out.status.code(), Some(1), "batch 0 refused");
 }

@@ -16,7 +16,6 @@ use records::EnvironmentDraw;
 
 /// Writes one instruction per route, `batch` routes per decode, the routes' features
 /// perturbed by `noise` (one draw across the chunks).
-#[allow(clippy::too_many_arguments)]
 pub fn write_instructions(
     speaker: &Speaker,
     featurizer: &Featurizer,

@@ -249,8 +249,8 @@ const SAME_POLICY: f32 = 1e-3;
 /// log-probabilities: one that does not (a wrong version) is refused rather than trained
 /// on without the V-trace correction it needs.
 fn on_policy(t: &Trajectory, g: &Graph) -> Result<()> {
-    for (step, lp) in g.log_probs.iter().enumerate() {
-        let lp = Vec::<f32>::try_from(lp.detach().to_device(Device::Cpu)).expect("f32 log-probs");
+    let log_probs = host_rows(&Graph::stack(&g.log_probs), t.episodes.len());
+    for (step, lp) in log_probs.into_iter().enumerate() {
         for (e, pi) in t.episodes.iter().zip(lp) {
             if let Some(&mu) = e.log_probs.get(step)
                 && (pi - mu).abs() > SAME_POLICY
@@ -267,6 +267,12 @@ fn on_policy(t: &Trajectory, g: &Graph) -> Result<()> {
     Ok(())
 }
 
+/// A `[T, B]` tensor's values on the host, `T` rows of `B`.
+fn host_rows(x: &Tensor, batch: usize) -> Vec<Vec<f32>> {
+    let flat = Vec::<f32>::try_from(x.detach().to_device(Device::Cpu).view([-1])).expect("f32 rows");
+    flat.chunks(batch.max(1)).map(<[f32]>::to_vec).collect()
+}
+
 /// The V-trace loss of a sampled record `t` acted by an older policy, whose replay under
 /// the current one is `g`: ρ = π/μ of each action, from the graph's log-probabilities and
 /// the record's behaviour ones.
@@ -274,10 +280,7 @@ fn corrected_loss(t: &Trajectory, g: &Graph, valid: &Tensor) -> (Tensor, VtraceT
     let n = t.episodes.len();
     let device = valid.device();
     let (log_probs, values) = (Graph::stack(&g.log_probs), Graph::stack(&g.values));
-    let host = |x: &Tensor| -> Vec<Vec<f32>> {
-        let flat = Vec::<f32>::try_from(x.detach().to_device(Device::Cpu).view([-1])).expect("f32 rows");
-        flat.chunks(n.max(1)).map(<[f32]>::to_vec).collect()
-    };
+    let host = |x: &Tensor| host_rows(x, n);
     let log_rho: Vec<Vec<f32>> = host(&log_probs)
         .iter()
         .enumerate()
