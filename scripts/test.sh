@@ -1,9 +1,16 @@
 #!/usr/bin/env bash
 # The whole test suite, as CI runs it: set-up (libtorch into .venv, once), lints,
-# release build of every binary, then every test in release mode.
+# release build of every binary, every test in release mode, then the deployment's
+# checks (manifests, the image, the cluster test). Arguments go to `cargo test` and skip
+# the deployment's checks.
 set -euo pipefail
+started=$SECONDS
+phase_start=$SECONDS
+# Prints how long the phase that just ended took (the set-up breakdown in docs/results/setup.md).
+phase() { echo "test.sh: $1 took $((SECONDS - phase_start)) s" >&2; phase_start=$SECONDS; }
 . "$(dirname "${BASH_SOURCE[0]}")/setup.sh" || exit 1
 cd "$ENVDROP_ROOT"
+phase setup
 cargo fmt --all --check
 # The records and the wire build without libtorch (and the records without tonic).
 for crate in records proto; do
@@ -14,6 +21,21 @@ done
 if cargo tree -p records -e normal,build --prefix none | grep -qE '^(tonic|prost) '; then
   echo "test.sh: records depends on the wire" >&2; exit 1
 fi
+phase "fmt and dependency checks"
 cargo clippy --release --all-targets -- -D warnings
+phase clippy
 cargo build --release --bins
+phase "release build"
+cargo test --release --no-run "$@"
+phase "test build"
 cargo test --release "$@"
+phase tests
+# The deployment: manifests and Compose file validated offline, then the image built and
+# the cluster test run on it (containers on a private network). Only for the whole suite.
+if [ $# -eq 0 ]; then
+  bash deploy/validate.sh
+  phase "deploy validation"
+  bash deploy/test-cluster.sh
+  phase "cluster test"
+fi
+echo "test.sh: all done in $((SECONDS - started)) s" >&2

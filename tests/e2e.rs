@@ -583,3 +583,74 @@ fn evaluator_bench_reports_steps_and_step_times_per_batch() {
     let out = run("evaluator", &[&common[..], &["--batch", "0"][..]].concat());
     assert_eq!(out.status.code(), Some(1), "batch 0 refused");
 }
+
+/// Every service refuses to start on an empty token file (naming it), and on an address
+/// beyond loopback without TLS and a token unless --insecure; `health` answers for a
+/// running service and fails for a closed port. Nothing is trained or served first.
+#[test]
+fn services_refuse_empty_tokens_and_open_addresses_at_start_up() {
+    let dir = tempfile::tempdir().unwrap();
+    let (w, r) = one_iteration(dir.path());
+    let empty = dir.path().join("empty-token");
+    std::fs::write(&empty, "\n").unwrap();
+    let (empty, checkpoint) = (s(&empty), s(&r.join("last")));
+    let out_dir = s(&dir.path().join("out"));
+    let learner = ["--data-dir", &w, "--iters", "1", "--out", &out_dir];
+    let speaker = ["--checkpoint", &checkpoint, "--data-dir", &w];
+    let navigator = ["serve", "--checkpoint", &checkpoint, "--data-dir", &w];
+    let services: [(&str, &[&str]); 3] = [
+        ("learner", &learner),
+        ("speaker-service", &speaker),
+        ("evaluator", &navigator),
+    ];
+    for (name, base) in services {
+        let out = run(
+            name,
+            &[base, &["--listen", "127.0.0.1:0", "--auth-token-file", &empty]].concat(),
+        );
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{name}: {err}");
+        assert!(
+            err.contains(&empty) && err.contains("empty"),
+            "{name} names the file: {err}"
+        );
+        let out = run(name, &[base, &["--listen", "0.0.0.0:0"]].concat());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{name}: {err}");
+        assert!(
+            err.contains("--insecure"),
+            "{name} says how to listen openly: {err}"
+        );
+    }
+    assert!(
+        !Path::new(&out_dir).join("metrics.jsonl").exists(),
+        "nothing trained"
+    );
+    let (_service, _log, url) = e2e::start_service(
+        "speaker-service",
+        &[
+            "--checkpoint".to_owned(),
+            s(&e2e::train("speaker", Path::new(&w), &dir.path().join("spk"), 1)),
+            "--data-dir".into(),
+            w.clone(),
+        ],
+    );
+    let url = url.replace("http://", "grpc://");
+    let out = ok(run("learner", &["health", "--endpoint", &url]));
+    assert_eq!(String::from_utf8_lossy(&out.stdout).trim(), "SERVING");
+    let closed = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap();
+    let out = run(
+        "evaluator",
+        &[
+            "health",
+            "--endpoint",
+            &format!("grpc://{closed}"),
+            "--timeout",
+            "2",
+        ],
+    );
+    assert_eq!(out.status.code(), Some(1), "a closed port is not healthy");
+}

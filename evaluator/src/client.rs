@@ -9,20 +9,25 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use proto::v1;
 use proto::v1::navigator_client::NavigatorClient;
+use serving::security::{ClientSecurity, SecureChannel};
 use sim::World;
 use sim::dataset::{Episode, Split};
 use sim::metrics::ResultEntry;
-use tonic::transport::Channel;
 
-/// Connects to `endpoint` (`http://HOST:PORT`), waiting up to 10 s for it to answer.
-pub async fn connect(endpoint: &str) -> Result<NavigatorClient<Channel>> {
-    let channel = tonic::transport::Endpoint::from_shared(endpoint.to_owned())
-        .with_context(|| format!("--endpoint {endpoint}: not a URL like http://127.0.0.1:50051"))?
+/// The Navigator's client, through TLS and with the token where asked.
+pub type Client = NavigatorClient<SecureChannel>;
+
+/// Connects to `endpoint` (`grpc://HOST:PORT`, `grpcs://` for TLS, or `http(s)://`),
+/// waiting up to 10 s for it to answer.
+pub async fn connect(endpoint: &str, security: &ClientSecurity) -> Result<Client> {
+    let channel = security
+        .endpoint(endpoint)
+        .with_context(|| format!("--endpoint {endpoint}: not a URL like grpc://127.0.0.1:50051"))?
         .connect_timeout(Duration::from_secs(10))
         .connect()
         .await
         .with_context(|| format!("--endpoint {endpoint}: cannot connect"))?;
-    Ok(NavigatorClient::new(channel)
+    Ok(NavigatorClient::new(security.wrap(channel))
         .max_decoding_message_size(serving::MAX_MESSAGE)
         .max_encoding_message_size(serving::MAX_MESSAGE))
 }
@@ -45,7 +50,7 @@ pub fn request(world: &World, e: &Episode, max_steps: Option<u16>) -> v1::Naviga
 /// Runs every episode of `split` through the service, `concurrency` at a time; the
 /// result entries in the split's order.
 pub async fn navigate_split(
-    client: &NavigatorClient<Channel>,
+    client: &Client,
     world: &World,
     split: &Split,
     max_steps: Option<u16>,
@@ -108,7 +113,7 @@ fn quantile(sorted: &[f64], q: f64) -> f64 {
 /// Sends `requests` navigations (cycling over `split`'s episodes) from `concurrency`
 /// clients, each sending its next as soon as its last is answered.
 pub async fn load(
-    client: &NavigatorClient<Channel>,
+    client: &Client,
     world: &World,
     split: &Split,
     concurrency: usize,

@@ -93,6 +93,8 @@ pub struct RunSettings {
     pub max_steps: Option<u16>,
     /// Navigate through this `vln.v1.Navigator` service instead of a local model.
     pub endpoint: Option<String>,
+    /// TLS and the token for the endpoint.
+    pub client_security: serving::security::ClientSecurity,
     /// Requests in flight at once through the endpoint.
     pub concurrency: usize,
     /// Beam search with this many finished routes per instruction (see [`beam`]).
@@ -144,7 +146,7 @@ fn run_remote(settings: &RunSettings, endpoint: &str) -> Result<Vec<(String, Sum
         .enable_all()
         .build()?;
     runtime.block_on(async {
-        let client = client::connect(endpoint).await?;
+        let client = client::connect(endpoint, &settings.client_security).await?;
         let mut out = Vec::new();
         for name in &settings.splits {
             let split = Split::load(&settings.data_dir, name, &world)?;

@@ -65,6 +65,8 @@ pub struct ServeSettings {
     pub kill_model_after: Option<u64>,
     /// Test hook: each beam search first waits this long (a long search that holds no core).
     pub search_pause: Option<Duration>,
+    /// Who may call: TLS and the token.
+    pub security: serving::security::ServerSecurity,
 }
 
 /// One admitted episode, checked: indices into the world and the vocabulary.
@@ -787,6 +789,7 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
             tonic::service::Routes::new(navigator),
             false,
             &life,
+            &settings.security,
         );
         // The service (and with it the queue's last sender) is gone: the encoder ends,
         // then the stepping thread finishes what is running and ends.

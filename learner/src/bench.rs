@@ -284,6 +284,7 @@ fn bench_remote(
         max_lag: actors.max_lag,
         iox_name: None,
         speaker_endpoint: None,
+        security: Default::default(),
     };
     crate::remote::Remote::start(&d, info, variables, data_dir, features)
 }
@@ -448,14 +449,14 @@ fn snapshot_to_all(remote: &mut crate::remote::Remote, n: usize) -> Result<(f64,
                     let (grpc, iox, hello, ready) = (grpc.clone(), iox.clone(), hello.clone(), &ready);
                     // Each client in its own thread (iceoryx2 ports stay on the thread that made them).
                     scope.spawn(move || -> Result<(usize, Instant)> {
-                        let link: Result<Box<dyn ActorLink>> =
-                            match (&iox, &grpc) {
-                                (Some(name), _) => transport::iox::IoxLink::new(name)
-                                    .map(|l| Box::new(l) as Box<dyn ActorLink>),
-                                (None, Some(url)) => transport::grpc::GrpcLink::new(url)
-                                    .map(|l| Box::new(l) as Box<dyn ActorLink>),
-                                (None, None) => Err(anyhow::anyhow!("no transport")),
-                            };
+                        let link: Result<Box<dyn ActorLink>> = match (&iox, &grpc) {
+                            (Some(name), _) => {
+                                transport::iox::IoxLink::new(name).map(|l| Box::new(l) as Box<dyn ActorLink>)
+                            }
+                            (None, Some(url)) => transport::grpc::GrpcLink::new(url, &Default::default())
+                                .map(|l| Box::new(l) as Box<dyn ActorLink>),
+                            (None, None) => Err(anyhow::anyhow!("no transport")),
+                        };
                         let registered = link.and_then(|mut l| {
                             l.register(&hello).map_err(anyhow::Error::msg)?;
                             Ok(l)

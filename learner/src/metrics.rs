@@ -27,6 +27,10 @@ pub struct LearnerMetrics {
     pub snapshot_bytes: Gauge,
     pub snapshot_seconds: Histogram,
     pub actors_alive: Gauge,
+    /// Connections whose TLS handshake the Rollout server refused.
+    pub refused_handshakes: Counter,
+    /// Requests the Rollout server refused for a missing or wrong token.
+    pub refused_tokens: Counter,
 }
 
 impl Default for LearnerMetrics {
@@ -45,6 +49,8 @@ impl Default for LearnerMetrics {
             snapshot_bytes: Gauge::default(),
             snapshot_seconds: Histogram::new([0.001, 0.005, 0.01, 0.02, 0.05, 0.1, 0.5, 1.0]),
             actors_alive: Gauge::default(),
+            refused_handshakes: Counter::default(),
+            refused_tokens: Counter::default(),
             registry: Registry::default(),
         };
         registry.register("iterations", "Training iterations done", m.iterations.clone());
@@ -62,6 +68,16 @@ impl Default for LearnerMetrics {
             "records_dropped",
             "Records dropped: invalid, or older than --max-lag",
             m.records_dropped.clone(),
+        );
+        registry.register(
+            "refused_handshakes",
+            "Connections refused in the TLS handshake (unknown CA, expired, no client certificate)",
+            m.refused_handshakes.clone(),
+        );
+        registry.register(
+            "refused_tokens",
+            "Requests refused for a missing or wrong bearer token",
+            m.refused_tokens.clone(),
         );
         registry.register(
             "records_duplicate",

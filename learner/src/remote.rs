@@ -144,6 +144,8 @@ pub struct RemoteStats {
 struct Exported {
     intake: transport::IntakeStats,
     remote: RemoteStats,
+    /// Refused handshakes and tokens.
+    refused: (u64, u64),
 }
 
 /// Waiting for records ended because the run was asked to stop (SIGINT/SIGTERM): nothing
@@ -181,6 +183,8 @@ pub struct Remote {
     pub speaks: bool,
     /// A speaker service this learner started.
     speaker: Children,
+    /// What the Rollout server refused: failed TLS handshakes, requests without the token.
+    pub refused: Arc<serving::security::Rejections>,
 }
 
 /// The program that runs a local actor: `$ENVDROP_ACTOR` if set, else the `actor` binary
@@ -218,8 +222,10 @@ impl Remote {
         features: &Path,
     ) -> Result<Remote> {
         let intake = Arc::new(Intake::new(info, d.actor_timeout));
+        let security = serving::security::ServerSecurity::load(&d.security, d.listen, "learner")?;
+        let rejections = Arc::clone(&security.rejections);
         let server = if d.transport == Transport::Grpc || d.listen_given {
-            Some(transport::grpc::serve(Arc::clone(&intake), d.listen)?)
+            Some(transport::grpc::serve(Arc::clone(&intake), d.listen, &security)?)
         } else {
             None
         };
@@ -257,6 +263,9 @@ impl Remote {
                     .arg("--name")
                     .arg(format!("local-{k}"))
                     .arg("--exit-with-parent");
+                if let Some(token) = &d.security.auth_token_file {
+                    cmd.arg("--auth-token-file").arg(token);
+                }
                 // Its own process group: a Ctrl-C reaches the learner, which finishes its
                 // iteration with the actors still there, then stops them.
                 std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
@@ -283,6 +292,7 @@ impl Remote {
             early: std::collections::HashMap::new(),
             speaks: false,
             speaker: Children::default(),
+            refused: rejections,
         })
     }
 
@@ -317,9 +327,12 @@ impl Remote {
             duplicates = s.duplicates,
             reassigned = s.reassigned,
             registered = s.registered,
+            stale = s.stale,
             snapshot_bytes = self.stats.snapshot_bytes,
             lag_max = self.stats.lag_max,
             lag_mean = self.stats.lag_sum as f64 / self.stats.applied.max(1) as f64,
+            refused_handshakes = self.refused.handshakes(),
+            refused_tokens = self.refused.tokens(),
             "distributed rollouts"
         );
     }
@@ -343,7 +356,14 @@ impl Remote {
         for lag in self.lags.drain(..) {
             m.policy_lag.observe(lag as f64);
         }
-        self.exported = Exported { intake: i, remote: r };
+        let refused = (self.refused.handshakes(), self.refused.tokens());
+        m.refused_handshakes.inc_by(refused.0 - before.refused.0);
+        m.refused_tokens.inc_by(refused.1 - before.refused.1);
+        self.exported = Exported {
+            intake: i,
+            remote: r,
+            refused,
+        };
     }
 
     /// Publishes the policy as `version`.

@@ -200,6 +200,29 @@ pub struct Options {
     /// Serve Prometheus metrics at http://ADDR/metrics (HOST:PORT).
     #[arg(long, value_name = "ADDR")]
     pub metrics_addr: Option<String>,
+    /// TLS for actors over gRPC: the PEM certificate chain the learner presents (with
+    /// --tls-key).
+    #[arg(long, value_name = "PEM")]
+    pub tls_cert: Option<PathBuf>,
+    /// TLS: the PEM private key of --tls-cert.
+    #[arg(long, value_name = "PEM")]
+    pub tls_key: Option<PathBuf>,
+    /// Mutual TLS: actors must present a certificate signed by this PEM CA.
+    #[arg(long, value_name = "PEM")]
+    pub tls_client_ca: Option<PathBuf>,
+    /// Actors must send `authorization: Bearer TOKEN`, TOKEN being this file's content
+    /// (the learner's local actors are given the file).
+    #[arg(long, value_name = "FILE")]
+    pub auth_token_file: Option<PathBuf>,
+    /// Listen beyond loopback (--listen 0.0.0.0:PORT) without TLS and a token.
+    #[arg(long)]
+    #[serde(default)]
+    pub insecure: bool,
+    /// Continue the run in --out when it has a last/ checkpoint, else start it afresh
+    /// (what a platform that restarts the learner runs).
+    #[arg(long, conflicts_with_all = ["resume", "force"])]
+    #[serde(default)]
+    pub resume_or_start: bool,
 }
 
 /// `--transport`: how records and snapshots travel between actors and the learner.
@@ -231,6 +254,8 @@ pub struct Distributed {
     pub iox_name: Option<String>,
     /// Back translation: the speaker service actors ask (none: the learner starts one).
     pub speaker_endpoint: Option<String>,
+    /// Who may reach the Rollout service over gRPC: TLS, mutual TLS, the token.
+    pub security: serving::security::ServerSecurityArgs,
 }
 
 impl Options {
@@ -280,10 +305,29 @@ impl Options {
             max_lag: self.max_lag.or(base.max_lag),
             iox_name: self.iox_name.or(base.iox_name),
             speaker_endpoint: self.speaker_endpoint.or(base.speaker_endpoint),
+            tls_cert: self.tls_cert.or(base.tls_cert),
+            tls_key: self.tls_key.or(base.tls_key),
+            tls_client_ca: self.tls_client_ca.or(base.tls_client_ca),
+            auth_token_file: self.auth_token_file.or(base.auth_token_file),
+            insecure: self.insecure || base.insecure,
+            resume_or_start: self.resume_or_start || base.resume_or_start,
         }
     }
 
-    pub fn resolve(self) -> Result<Settings> {
+    pub fn resolve(mut self) -> Result<Settings> {
+        if self.resume_or_start {
+            if self.resume || self.force {
+                bail!("--resume-or-start decides between --resume and --force itself: give neither");
+            }
+            let out = self.out.clone().unwrap_or_else(|| PathBuf::from("runs/latest"));
+            // Nothing to take back (a first start, or killed before its first save): start
+            // afresh over whatever the folder holds.
+            self.resume = out.join("last").join("manifest.json").is_file();
+            self.force = !self.resume;
+            if self.resume {
+                tracing::info!("--resume-or-start: continuing the run in {}", out.display());
+            }
+        }
         let explicit = self.clone();
         let device =
             model::parse_device(self.device.as_deref().unwrap_or("cpu")).map_err(anyhow::Error::msg)?;
@@ -364,7 +408,23 @@ impl Options {
             if actor_threads == 0 {
                 bail!("--actor-threads must be at least 1");
             }
+            let security = serving::security::ServerSecurityArgs {
+                tls_cert: self.tls_cert.clone(),
+                tls_key: self.tls_key.clone(),
+                tls_client_ca: self.tls_client_ca.clone(),
+                auth_token_file: self.auth_token_file.clone(),
+                insecure: self.insecure,
+            };
+            // Read the files now: a bad certificate or an empty token is a start-up error.
+            serving::security::ServerSecurity::load(&security, listen, "learner")?;
+            if security.tls_cert.is_some() && actors > 0 && self.transport == Some(Transport::Grpc) {
+                bail!(
+                    "--actors N over --transport grpc with --tls-cert: local actors use iceoryx2 \
+                     (--transport iox) or plain loopback; start TLS actors with the actor binary"
+                );
+            }
             return Ok(Some(Distributed {
+                security,
                 actors,
                 transport: self.transport.unwrap_or(Transport::Iox),
                 listen,
@@ -382,6 +442,11 @@ impl Options {
             ("--actor-timeout", self.actor_timeout.is_some()),
             ("--max-lag", self.max_lag.is_some()),
             ("--speaker-endpoint", self.speaker_endpoint.is_some()),
+            ("--tls-cert", self.tls_cert.is_some()),
+            ("--tls-key", self.tls_key.is_some()),
+            ("--tls-client-ca", self.tls_client_ca.is_some()),
+            ("--auth-token-file", self.auth_token_file.is_some()),
+            ("--insecure", self.insecure),
         ]
         .iter()
         .find(|(_, given)| *given)

@@ -115,6 +115,7 @@ fn bad_records_are_dropped_counted_and_their_orders_redone() {
         max_lag: None,
         iox_name: None,
         speaker_endpoint: None,
+        security: Default::default(),
     };
     let info = transport::RunInfo {
         run: "test".into(),
@@ -136,7 +137,7 @@ fn bad_records_are_dropped_counted_and_their_orders_redone() {
         let follower_config = follower_config.clone();
         let actor = scope.spawn(move || {
             tch::set_num_threads(1);
-            let mut link = GrpcLink::new(&url).unwrap();
+            let mut link = GrpcLink::new(&url, &Default::default()).unwrap();
             link.register(&Hello {
                 name: "mischief".into(),
                 threads: 1,

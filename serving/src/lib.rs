@@ -1,5 +1,7 @@
-//! What both model services (`evaluator serve`'s `vln.v1.Navigator` and
-//! `speaker-service`'s `vln.v1.Speaker`) share: binding and serving a tonic server with
+//! What every gRPC service shares: TLS, mutual TLS and bearer tokens for servers and
+//! clients ([`security`], also the learner's `vln.v1.Rollout` and the actors); and, for
+//! both model services (`evaluator serve`'s `vln.v1.Navigator` and `speaker-service`'s
+//! `vln.v1.Speaker`), binding and serving a tonic server with
 //! `grpc.health.v1.Health`, raised message limits and a drain on SIGTERM/SIGINT; request
 //! metrics (by status, batch sizes, queue depth, latency) in Prometheus text on a scrape
 //! endpoint; and the model's version string.
@@ -10,6 +12,7 @@
 //! depend on `sim`, `model` or `proto`.
 
 pub mod exporter;
+pub mod security;
 pub mod worker;
 
 use std::net::SocketAddr;
@@ -54,6 +57,8 @@ pub struct ServiceArgs {
     /// Test hook: the model thread panics once it has answered this many requests.
     #[arg(long, hide = true, value_name = "N")]
     pub test_kill_model_after: Option<u64>,
+    #[command(flatten)]
+    pub security: security::ServerSecurityArgs,
 }
 
 impl ServiceArgs {
@@ -204,48 +209,34 @@ pub async fn shutdown(with_parent: bool) {
     }
 }
 
-/// Accepted connections, with Nagle's algorithm off: a server given its own incoming
-/// stream does not apply tonic's `tcp_nodelay`, and small replies would wait for the
-/// peer's delayed ACK (about 40 ms a round trip on Linux).
-pub type Incoming =
-    std::pin::Pin<Box<dyn tokio_stream::Stream<Item = std::io::Result<tokio::net::TcpStream>> + Send>>;
-
-/// `listener`'s connections, each with `TCP_NODELAY` set.
-pub fn incoming(listener: tokio::net::TcpListener) -> Incoming {
-    Box::pin(tokio_stream::StreamExt::map(
-        tokio_stream::wrappers::TcpListenerStream::new(listener),
-        |stream| {
-            let stream = stream?;
-            stream.set_nodelay(true)?;
-            Ok(stream)
-        },
-    ))
-}
-
-/// A bound listener: the address it got (port 0 picks one) and the stream of connections.
-pub struct Listening {
-    pub addr: SocketAddr,
-    pub incoming: Incoming,
-}
-
-impl std::fmt::Debug for Listening {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Listening").field("addr", &self.addr).finish()
-    }
-}
+/// How often a server pings an idle HTTP/2 connection, and how long it waits for the
+/// answer: a peer cut off without a FIN (a host gone, a network cut) is dropped.
+pub const KEEPALIVE: (std::time::Duration, std::time::Duration) = (
+    std::time::Duration::from_secs(10),
+    std::time::Duration::from_secs(10),
+);
 
 /// Binds `addr` and prints `listening on ADDR` (the line scripts and tests wait for).
-pub async fn bind(addr: SocketAddr, what: &str) -> anyhow::Result<Listening> {
+pub async fn bind(addr: SocketAddr, what: &str) -> anyhow::Result<(tokio::net::TcpListener, SocketAddr)> {
     let listener = tokio::net::TcpListener::bind(addr)
         .await
         .with_context(|| format!("--listen {addr}"))?;
     let addr = listener.local_addr()?;
     tracing::info!("{what} listening on {addr}");
     println!("listening on {addr}");
-    Ok(Listening {
-        addr,
-        incoming: incoming(listener),
-    })
+    Ok((listener, addr))
+}
+
+/// A tonic server as every service runs it: HTTP/2 keepalive ([`KEEPALIVE`]) and
+/// `security`'s token check (connections come from [`security::ServerSecurity::incoming`],
+/// which sets `TCP_NODELAY` and runs the TLS handshakes).
+pub fn server(
+    security: &security::ServerSecurity,
+) -> tonic::transport::Server<tower_layer::Stack<security::AuthLayer, tower_layer::Identity>> {
+    tonic::transport::Server::builder()
+        .http2_keepalive_interval(Some(KEEPALIVE.0))
+        .http2_keepalive_timeout(Some(KEEPALIVE.1))
+        .layer(security.layer())
 }
 
 /// Serves `routes` (one model service, its message limits set) on `listen`, with
@@ -254,7 +245,7 @@ pub async fn bind(addr: SocketAddr, what: &str) -> anyhow::Result<Listening> {
 /// gone): then health turns NOT_SERVING, no connection is taken and in-flight requests
 /// finish. A model that dies turns health NOT_SERVING at once (the server stays up, so
 /// probes and callers learn it). `what` names the service in the log line `<what>
-/// listening on ADDR`.
+/// listening on ADDR`. `security` says who may call (TLS, token); health needs no token.
 pub fn serve(
     listen: SocketAddr,
     what: &str,
@@ -262,14 +253,16 @@ pub fn serve(
     routes: tonic::service::Routes,
     with_parent: bool,
     life: &Arc<worker::Life>,
+    security: &security::ServerSecurity,
 ) -> anyhow::Result<()> {
     use tonic_health::ServingStatus;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
         .build()?;
+    let security = security.clone();
     runtime.block_on(async move {
-        let listening = bind(listen, what).await?;
+        let (listener, _) = bind(listen, what).await?;
         let (reporter, health) = tonic_health::server::health_reporter();
         reporter.set_service_status(name, ServingStatus::Serving).await;
         let watcher = reporter.clone();
@@ -279,9 +272,9 @@ pub fn serve(
             watcher.set_service_status(name, ServingStatus::NotServing).await;
             watcher.set_service_status("", ServingStatus::NotServing).await;
         });
-        tonic::transport::Server::builder()
+        server(&security)
             .add_routes(routes.add_service(health))
-            .serve_with_incoming_shutdown(listening.incoming, async move {
+            .serve_with_incoming_shutdown(security.incoming(listener), async move {
                 shutdown(with_parent).await;
                 reporter.set_service_status(name, ServingStatus::NotServing).await;
             })

@@ -64,6 +64,8 @@ pub struct ServeSettings {
     pub exit_with_parent: bool,
     /// Test hook: the model thread panics once it has answered this many requests.
     pub kill_model_after: Option<u64>,
+    /// Who may call: TLS and the token.
+    pub security: serving::security::ServerSecurity,
 }
 
 /// A checked request.
@@ -406,6 +408,7 @@ pub fn serve(settings: ServeSettings) -> Result<()> {
             tonic::service::Routes::new(speaker),
             settings.exit_with_parent,
             &life,
+            &settings.security,
         );
         model_thread
             .join()

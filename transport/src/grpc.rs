@@ -13,8 +13,8 @@ use anyhow::Context;
 use proto::v1::rollout_client::RolloutClient;
 use proto::v1::rollout_server::{Rollout, RolloutServer};
 use proto::{WorkOrder, v1};
+use serving::security::{ClientSecurity, SecureChannel};
 use tokio_stream::Stream;
-use tonic::transport::Channel;
 use tonic::{Code, Request, Response, Status};
 
 use crate::intake::Intake;
@@ -42,7 +42,7 @@ fn link_error(s: Status) -> LinkError {
         Code::NotFound => LinkError::StaleRun,
         Code::InvalidArgument => LinkError::Invalid(s.message().to_owned()),
         Code::Aborted => LinkError::Finished,
-        _ => LinkError::Unavailable(format!("{}: {}", s.code(), s.message())),
+        _ => LinkError::Unavailable(format!("{:?}: {}", s.code(), s.message())),
     }
 }
 
@@ -135,8 +135,13 @@ impl Drop for Server {
 }
 
 /// Serves `vln.v1.Rollout` over `intake` on `listen` (port 0: any free port), on its own
-/// threads.
-pub fn serve(intake: Arc<Intake>, listen: SocketAddr) -> anyhow::Result<Server> {
+/// threads; `security` says who may call (TLS, mutual TLS, the token; health needs none).
+pub fn serve(
+    intake: Arc<Intake>,
+    listen: SocketAddr,
+    security: &serving::security::ServerSecurity,
+) -> anyhow::Result<Server> {
+    let security = security.clone();
     let listener = std::net::TcpListener::bind(listen).with_context(|| format!("binding {listen}"))?;
     listener.set_nonblocking(true)?;
     let addr = listener.local_addr()?;
@@ -163,10 +168,10 @@ pub fn serve(intake: Arc<Intake>, listen: SocketAddr) -> anyhow::Result<Server> 
                     .max_decoding_message_size(MAX_MESSAGE)
                     .max_encoding_message_size(MAX_MESSAGE);
                 let mut stopping = rx.clone();
-                let served = tonic::transport::Server::builder()
+                let served = serving::server(&security)
                     .add_service(health)
                     .add_service(service)
-                    .serve_with_incoming_shutdown(serving::incoming(listener), async move {
+                    .serve_with_incoming_shutdown(security.incoming(listener), async move {
                         let _ = stopping.changed().await;
                     });
                 // Graceful shutdown waits for clients to hang up; a second is enough.
@@ -196,30 +201,33 @@ pub fn serve(intake: Arc<Intake>, listen: SocketAddr) -> anyhow::Result<Server> 
 #[derive(Debug)]
 pub struct GrpcLink {
     runtime: tokio::runtime::Runtime,
-    client: RolloutClient<Channel>,
+    client: RolloutClient<SecureChannel>,
     session: Option<(u32, String)>,
     latest: Option<Snapshot>,
 }
 
 impl GrpcLink {
-    /// `url`: `http://HOST:PORT` (or `grpc://HOST:PORT`).
-    pub fn new(url: &str) -> anyhow::Result<GrpcLink> {
-        let url = match url.strip_prefix("grpc://") {
-            Some(rest) => format!("http://{rest}"),
-            None => url.to_owned(),
-        };
+    /// `url`: `grpc://HOST:PORT` (or `http://`), `grpcs://HOST:PORT` (or `https://`) over
+    /// TLS; HOST may be a DNS name (resolved again at each reconnection).
+    pub fn new(url: &str, security: &ClientSecurity) -> anyhow::Result<GrpcLink> {
         let runtime = tokio::runtime::Builder::new_current_thread()
             .enable_all()
             .build()?;
-        let endpoint = tonic::transport::Endpoint::from_shared(url.clone())
+        // A learner gone without a FIN (its host down, a network cut) fails the call in
+        // flight within the keepalive's timeout; the worker then reconnects and registers.
+        let endpoint = security
+            .endpoint(url)
             .with_context(|| format!("learner address {url}"))?
             .connect_timeout(Duration::from_secs(2))
+            .http2_keep_alive_interval(serving::KEEPALIVE.0)
+            .keep_alive_timeout(serving::KEEPALIVE.1)
+            .keep_alive_while_idle(true)
             .tcp_nodelay(true);
         let channel = {
             let _guard = runtime.enter();
             endpoint.connect_lazy()
         };
-        let client = RolloutClient::new(channel)
+        let client = RolloutClient::new(security.wrap(channel))
             .max_decoding_message_size(MAX_MESSAGE)
             .max_encoding_message_size(MAX_MESSAGE);
         Ok(GrpcLink {

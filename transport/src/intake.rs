@@ -39,6 +39,9 @@ pub struct Arrival {
 pub struct IntakeStats {
     pub registered: u64,
     pub refused: u64,
+    /// Requests of another run, or of an actor this intake does not know (registered
+    /// with a learner before a restart): refused with NOT_FOUND, so the actor registers again.
+    pub stale: u64,
     pub received: u64,
     pub duplicates: u64,
     pub reassigned: u64,
@@ -150,15 +153,15 @@ impl Intake {
         if inner.closed {
             return Err(LinkError::Finished);
         }
-        if run != self.info.run {
-            return Err(LinkError::StaleRun);
-        }
         match inner.actors.get_mut(&actor) {
-            Some(a) => {
+            Some(a) if run == self.info.run => {
                 a.last_seen = Instant::now();
                 Ok(())
             }
-            None => Err(LinkError::StaleRun),
+            _ => {
+                inner.stats.stale += 1;
+                Err(LinkError::StaleRun)
+            }
         }
     }
 

@@ -7,12 +7,12 @@ use anyhow::{Context, Result, bail};
 use proto::v1;
 use proto::v1::speaker_client::SpeakerClient;
 use proto::{WorkOrder, draw_to_wire};
-use tonic::transport::Channel;
+use serving::security::{ClientSecurity, SecureChannel};
 
 /// Where the learner's speaker service is and which checkpoint it must serve.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct SpeakerUse {
-    /// `http://HOST:PORT`.
+    /// `grpc://HOST:PORT` or `grpcs://HOST:PORT` (or `http(s)://`).
     pub endpoint: String,
     /// The version the service must report (`<iteration>-<weights hash>`).
     pub version: String,
@@ -22,25 +22,29 @@ pub struct SpeakerUse {
 #[derive(Debug)]
 pub struct SpeakerLink {
     runtime: tokio::runtime::Runtime,
-    client: SpeakerClient<Channel>,
+    client: SpeakerClient<SecureChannel>,
     version: String,
 }
 
 impl SpeakerLink {
-    pub fn connect(to: &SpeakerUse) -> Result<SpeakerLink> {
+    /// Connects to the service `to` names, with this actor's TLS settings and token.
+    pub fn connect(to: &SpeakerUse, security: &ClientSecurity) -> Result<SpeakerLink> {
         let runtime = tokio::runtime::Builder::new_current_thread()
             .enable_all()
             .build()?;
         let channel = runtime
             .block_on(
-                tonic::transport::Endpoint::from_shared(to.endpoint.clone())?
+                security
+                    .endpoint(&to.endpoint)?
                     .connect_timeout(std::time::Duration::from_secs(10))
+                    .http2_keep_alive_interval(serving::KEEPALIVE.0)
+                    .keep_alive_timeout(serving::KEEPALIVE.1)
                     .connect(),
             )
             .with_context(|| format!("connecting to the speaker service at {}", to.endpoint))?;
         Ok(SpeakerLink {
             runtime,
-            client: SpeakerClient::new(channel)
+            client: SpeakerClient::new(security.wrap(channel))
                 .max_decoding_message_size(serving::MAX_MESSAGE)
                 .max_encoding_message_size(serving::MAX_MESSAGE),
             version: to.version.clone(),

@@ -50,6 +50,8 @@ pub struct WorkerOptions {
     pub wait: Duration,
     /// Stop after this many submitted records (tests).
     pub max_orders: Option<u64>,
+    /// TLS and the token for the speaker service (the learner's link has its own).
+    pub security: serving::security::ClientSecurity,
 }
 
 /// What a worker did.
@@ -198,11 +200,13 @@ pub fn run(
                 // Back translation: the instructions come from the speaker service.
                 let spoken = match (&mut speaker, &config.speaker) {
                     (Some(link), _) => link.speak(&order),
-                    (None, Some(to)) => crate::speaker::SpeakerLink::connect(to).and_then(|mut link| {
-                        let spoken = link.speak(&order);
-                        speaker = Some(link);
-                        spoken
-                    }),
+                    (None, Some(to)) => {
+                        crate::speaker::SpeakerLink::connect(to, &options.security).and_then(|mut link| {
+                            let spoken = link.speak(&order);
+                            speaker = Some(link);
+                            spoken
+                        })
+                    }
                     (None, None) => Err(anyhow::anyhow!(
                         "order {}: back translation, but the learner named no speaker service",
                         order.id
@@ -287,6 +291,9 @@ pub struct ActorOptions {
     /// Exit when the process that started this one is gone (local actors of a learner).
     #[arg(long, hide = true)]
     pub exit_with_parent: bool,
+    /// TLS and the token, for the learner and the speaker service alike.
+    #[command(flatten)]
+    pub security: serving::security::ClientSecurityArgs,
 }
 
 /// Runs an actor process until SIGTERM/SIGINT.
@@ -307,6 +314,7 @@ pub fn main(options: &ActorOptions) -> Result<()> {
             stop.store(true, Ordering::Relaxed);
         });
     }
+    let security = serving::security::ClientSecurity::load(&options.security)?;
     let world = World::load(&options.data_dir)?;
     let features = sim::features::store_path(options.features.as_deref(), &options.data_dir)?;
     let store = FeatureStore::open(&features)?;
@@ -316,11 +324,14 @@ pub fn main(options: &ActorOptions) -> Result<()> {
         .unwrap_or_else(|| format!("{}:{}", hostname(), std::process::id()));
     let mut link: Box<dyn ActorLink> = if let Some(name) = options.learner.strip_prefix("iox://") {
         Box::new(crate::iox::IoxLink::new(name)?)
-    } else if options.learner.starts_with("grpc://") || options.learner.starts_with("http://") {
-        Box::new(crate::grpc::GrpcLink::new(&options.learner)?)
+    } else if ["grpc://", "grpcs://", "http://", "https://"]
+        .iter()
+        .any(|p| options.learner.starts_with(p))
+    {
+        Box::new(crate::grpc::GrpcLink::new(&options.learner, &security)?)
     } else {
         bail!(
-            "--learner {}: expected iox://NAME or grpc://HOST:PORT",
+            "--learner {}: expected iox://NAME, grpc://HOST:PORT or grpcs://HOST:PORT",
             options.learner
         );
     };
@@ -329,6 +340,7 @@ pub fn main(options: &ActorOptions) -> Result<()> {
         threads: options.threads,
         wait: Duration::from_secs(1),
         max_orders: None,
+        security,
     };
     let report = run(link.as_mut(), &world, &store, &worker, &stop)?;
     tracing::info!(

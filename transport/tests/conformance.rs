@@ -93,8 +93,13 @@ fn inproc(intake: &Arc<Intake>) -> (Box<dyn ActorLink>, Server) {
 }
 
 fn grpc(intake: &Arc<Intake>) -> (Box<dyn ActorLink>, Server) {
-    let server = transport::grpc::serve(Arc::clone(intake), "127.0.0.1:0".parse().unwrap()).unwrap();
-    let link = GrpcLink::new(&format!("grpc://{}", server.addr)).unwrap();
+    let server = transport::grpc::serve(
+        Arc::clone(intake),
+        "127.0.0.1:0".parse().unwrap(),
+        &Default::default(),
+    )
+    .unwrap();
+    let link = GrpcLink::new(&format!("grpc://{}", server.addr), &Default::default()).unwrap();
     (Box::new(link), Server::Grpc(server))
 }
 
@@ -115,7 +120,9 @@ const TRANSPORTS: [(&str, Connect); 3] = [("inproc", inproc), ("grpc", grpc), ("
 /// A second link to the same learner (another actor process).
 fn another(intake: &Arc<Intake>, server: &Server) -> Box<dyn ActorLink> {
     match server {
-        Server::Grpc(s) => Box::new(GrpcLink::new(&format!("grpc://{}", s.addr)).unwrap()),
+        Server::Grpc(s) => {
+            Box::new(GrpcLink::new(&format!("grpc://{}", s.addr), &Default::default()).unwrap())
+        }
         Server::Iox(s) => Box::new(transport::iox::IoxLink::new(&s.name).unwrap()),
         Server::None => Box::new(InProcLink::new(Arc::clone(intake))),
     }
@@ -268,7 +275,7 @@ fn an_unreachable_learner_is_unavailable_not_fatal() {
         .local_addr()
         .unwrap()
         .port();
-    let mut link = GrpcLink::new(&format!("grpc://127.0.0.1:{port}")).unwrap();
+    let mut link = GrpcLink::new(&format!("grpc://127.0.0.1:{port}"), &Default::default()).unwrap();
     assert!(matches!(
         link.register(&hello("d1")),
         Err(LinkError::Unavailable(_))
@@ -281,7 +288,12 @@ fn an_unreachable_learner_is_unavailable_not_fatal() {
 fn a_snapshot_request_from_another_run_is_refused() {
     use proto::v1;
     let intake = Arc::new(Intake::new(info(), Duration::from_secs(30)));
-    let server = transport::grpc::serve(Arc::clone(&intake), "127.0.0.1:0".parse().unwrap()).unwrap();
+    let server = transport::grpc::serve(
+        Arc::clone(&intake),
+        "127.0.0.1:0".parse().unwrap(),
+        &Default::default(),
+    )
+    .unwrap();
     let vs = nn::VarStore::new(Device::Cpu);
     let _ = vs.root().var("w", &[3], nn::Init::Const(1.0));
     intake.publish(Snapshot::of(&vs, 0));
@@ -309,6 +321,11 @@ fn a_snapshot_request_from_another_run_is_refused() {
             };
             assert_eq!(status.code(), tonic::Code::NotFound, "run {run:?}: {status}");
         }
+        assert_eq!(
+            intake.stats().stale,
+            2,
+            "each refused request of another run is counted"
+        );
         let request = v1::SnapshotRequest {
             actor_id: welcome.actor_id,
             min_version: 0,

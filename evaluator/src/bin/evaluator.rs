@@ -30,6 +30,8 @@ enum Command {
     /// The model's time per decoder step at each batch size and a split's mean steps:
     /// the bound on what `evaluator serve` can answer (run it on an idle machine).
     Bench(BenchArgs),
+    /// Exit 0 when a service's grpc.health.v1.Health reports SERVING (container probes).
+    Health(serving::security::HealthArgs),
 }
 
 #[derive(Debug, Args)]
@@ -126,6 +128,8 @@ struct RunArgs {
     /// Requests in flight at once with --endpoint.
     #[arg(long, default_value_t = 64)]
     concurrency: usize,
+    #[command(flatten)]
+    client_security: serving::security::ClientSecurityArgs,
     /// Beam search (state-factored, as Speaker-Follower): K finished routes per
     /// instruction, the best by --speaker-weight; the result file holds every viewpoint
     /// the search visited.
@@ -156,6 +160,8 @@ struct LoadArgs {
     /// Requests in all [default: 4 × --concurrency, at least 64].
     #[arg(long)]
     requests: Option<usize>,
+    #[command(flatten)]
+    client_security: serving::security::ClientSecurityArgs,
     #[arg(long)]
     json: bool,
 }
@@ -208,18 +214,20 @@ fn run(cli: Cli) -> Result<()> {
         Command::Serve(args) => serve(args),
         Command::Load(args) => load(args),
         Command::Bench(args) => bench(args),
+        Command::Health(args) => serving::security::probe(&args),
     }
 }
 
 fn load(a: LoadArgs) -> Result<()> {
     let (world, split) = evaluator::client::split_of(&a.data_dir, &a.split)?;
     let requests = a.requests.unwrap_or((4 * a.concurrency).max(64));
+    let security = serving::security::ClientSecurity::load(&a.client_security)?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
         .build()?;
     let report = runtime.block_on(async {
-        let client = evaluator::client::connect(&a.endpoint).await?;
+        let client = evaluator::client::connect(&a.endpoint, &security).await?;
         evaluator::client::load(&client, &world, &split, a.concurrency, requests).await
     })?;
     if a.json {
@@ -276,7 +284,9 @@ fn serve(a: ServeArgs) -> Result<()> {
             "--speaker-weight {w}: must be in [0, 1]"
         );
     }
+    let security = serving::security::ServerSecurity::load(&service.security, a.listen, "evaluator serve")?;
     evaluator::serve(evaluator::ServeSettings {
+        security,
         checkpoint: a.checkpoint,
         data_dir: a.data_dir,
         features: service.features.clone(),
@@ -313,6 +323,7 @@ fn navigate(a: RunArgs) -> Result<()> {
         batch: c.batch,
         max_steps: a.max_steps,
         endpoint: a.endpoint,
+        client_security: serving::security::ClientSecurity::load(&a.client_security)?,
         concurrency: a.concurrency,
         speaker_weight: a
             .speaker_weight

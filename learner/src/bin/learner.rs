@@ -34,6 +34,8 @@ enum Command {
     },
     /// Run as a rollout actor of a learner elsewhere (the `actor` binary's flags).
     Actor(transport::worker::ActorOptions),
+    /// Exit 0 when a service's grpc.health.v1.Health reports SERVING (container probes).
+    Health(serving::security::HealthArgs),
     /// Train the speaker (paper §3.3.3) with teacher forcing.
     Speaker(learner::speaker::SpeakerOptions),
     /// Seconds per training iteration and where they go.
@@ -65,8 +67,10 @@ enum Command {
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
-    if let Some(Command::Actor(options)) = &cli.command {
-        return cli::exit(transport::worker::main(options));
+    match &cli.command {
+        Some(Command::Actor(options)) => return cli::exit(transport::worker::main(options)),
+        Some(Command::Health(args)) => return cli::exit(serving::security::probe(args)),
+        _ => {}
     }
     cli::exit(run(cli))
 }

@@ -45,6 +45,8 @@ enum Client {
     /// Write a split's instructions through a running service (the R2R-format file and
     /// BLEU-4 of `evaluator speak`).
     Speak(SpeakArgs),
+    /// Exit 0 when a service's grpc.health.v1.Health reports SERVING (container probes).
+    Health(serving::security::HealthArgs),
 }
 
 use serving::DecodingKind;
@@ -92,6 +94,7 @@ fn run(cli: Cli) -> Result<()> {
     cli::init_tracing();
     match cli.client {
         Some(Client::Speak(a)) => speak(a),
+        Some(Client::Health(a)) => serving::security::probe(&a),
         None => serve(cli.serve),
     }
 }
@@ -100,6 +103,7 @@ fn serve(a: ServeArgs) -> Result<()> {
     let service = a.service;
     tch::set_num_threads(service.threads);
     anyhow::ensure!(service.max_batch >= 1, "--max-batch must be at least 1");
+    let security = serving::security::ServerSecurity::load(&service.security, a.listen, "speaker-service")?;
     speaker_service::serve(speaker_service::ServeSettings {
         checkpoint: a.checkpoint.expect("required"),
         data_dir: a.data_dir.expect("required"),
@@ -112,6 +116,7 @@ fn serve(a: ServeArgs) -> Result<()> {
         metrics_addr: service.metrics_addr,
         exit_with_parent: a.exit_with_parent,
         kill_model_after: service.test_kill_model_after,
+        security,
     })
 }
 
