@@ -22,7 +22,7 @@ image="envdrop-cluster-test:$run_id"
 net="envdrop-cluster-$run_id"
 vol="envdrop-cluster-$run_id"
 tmp="$(mktemp -d)"
-iters=12
+iters=16
 started=$SECONDS
 step_start=$SECONDS
 step() { echo "test-cluster: $1 ($((SECONDS - step_start)) s)"; step_start=$SECONDS; }
@@ -95,10 +95,11 @@ step "follower, speaker and the in-process BT run ($iters iterations) trained in
 
 server_tls=(--tls-cert /tls/server.pem --tls-key /tls/server.key --auth-token-file /tls/token)
 client_tls=(--tls-ca /tls/ca.pem --tls-cert /tls/client.pem --tls-key /tls/client.key --auth-token-file /tls/token)
-start() { # name, args...
-  local name=$1; shift
+start() { # name, [docker run options...] program args...
+  local name=$1 opts=(); shift
+  while [[ "$1" == -* ]]; do opts+=("$1" "$2"); shift 2; done
   docker run -d --label "$label" --name "$name-$run_id" --network "$net" --network-alias "$name" \
-    "${mounts[@]}" "$image" "$@" >/dev/null
+    "${opts[@]}" "${mounts[@]}" "$image" "$@" >/dev/null
 }
 speaker() { start speaker speaker-service --checkpoint /data/spk/best --data-dir /world \
   --listen 0.0.0.0:50052 "${server_tls[@]}"; }
@@ -112,12 +113,16 @@ actor() { # index, extra flags (default: the good client credentials)
   local i=$1; shift
   local creds=("${client_tls[@]}")
   [ $# -gt 0 ] && creds=("$@")
-  start "actor$i" actor --learner grpcs://learner:50051 --data-dir /world --threads 1 --name "actor$i" "${creds[@]}"
+  start "actor$i" -e RUST_LOG=info,transport::worker=debug actor --learner grpcs://learner:50051 --data-dir /world --threads 1 --name "actor$i" "${creds[@]}"
 }
-wait_log() { # container, pattern, seconds
-  local deadline=$((SECONDS + $3))
-  until docker logs "$1-$run_id" 2>&1 | grep -qE -- "$2"; do
-    [ $SECONDS -lt $deadline ] || fail "$1 did not log /$2/ within $3 s"
+# A container's log so far (read whole: `docker logs | grep -q` would end docker logs with
+# SIGPIPE, a failed pipeline under pipefail).
+logs() { docker logs "$1-$run_id" 2>&1; }
+wait_log() { # container, pattern, seconds[, since (a docker logs --since time)]
+  local deadline=$((SECONDS + $3)) since=()
+  [ $# -gt 3 ] && since=(--since "$4")
+  until grep -qE -- "$2" <<<"$(docker logs "${since[@]}" "$1-$run_id" 2>&1)"; do
+    [ $SECONDS -lt $deadline ] || fail "$1 did not log /$2/ within $3 s${4:+ after $4}"
     sleep 0.2
   done
 }
@@ -129,7 +134,7 @@ finish() { # waits for the learner, checks its metrics against the in-process ru
   docker cp "learner-$run_id:/data/$out/last/model.safetensors" "$tmp/$out.safetensors"
   cmp -s "$tmp/$out.jsonl" "$tmp/ref.jsonl" || { diff "$tmp/ref.jsonl" "$tmp/$out.jsonl" | head -5 >&2; fail "$what: metrics.jsonl differs from the in-process run's"; }
   cmp -s "$tmp/$out.safetensors" "$tmp/ref.safetensors" || fail "$what: the final weights differ"
-  summary=$(docker logs "learner-$run_id" 2>&1 | grep "distributed rollouts" | tail -1)
+  summary=$(grep "distributed rollouts" <<<"$(logs learner)" | tail -1)
   echo "    $summary" | sed 's/.*distributed rollouts/    distributed rollouts/'
 }
 field() { sed -nE "s/.*[ ]$1=([0-9]+).*/\1/p" <<<"$summary"; }
@@ -148,7 +153,7 @@ finish run1 "the clean run"
 [ "$(field rejected)" = 0 ] || fail "records rejected in the clean run"
 [ "$(field refused_tokens)" -ge 1 ] || fail "the wrong token was not counted"
 [ "$(field refused_handshakes)" -ge 1 ] || fail "the other CA's certificate was not counted"
-docker logs "learner-$run_id" 2>&1 | grep -q "TLS handshake refused" || fail "no refused handshake in the learner's log"
+grep -q "TLS handshake refused" <<<"$(logs learner)" || fail "no refused handshake in the learner's log"
 step "1. clean run over 3 actor containers equals in-process; wrong token and other CA refused ($(field refused_tokens) requests, $(field refused_handshakes) handshakes)"
 stop_all
 
@@ -156,33 +161,33 @@ stop_all
 speaker
 learner run2
 for i in 1 2 3; do actor $i; done
-wait_log learner "iter 2/" 120
+wait_log learner "evaluation iter=2 " 120
 docker kill "actor1-$run_id" >/dev/null
 step "2. actor1 killed at iteration 2"
-wait_log learner "iter 4/" 120
+wait_log learner "evaluation iter=4 " 120
 docker network disconnect "$net" "actor2-$run_id"
 wait_log learner "reassign" 60
+reconnected=$(date -u +%Y-%m-%dT%H:%M:%SZ)
 docker network connect --alias actor2 "$net" "actor2-$run_id"
-step "3. actor2 cut off until its order was reassigned, reconnected"
-wait_log learner "iter 6/" 120
+wait_log actor2 "submitted|registered" 60 "$reconnected"
+step "3. actor2 cut off until its order was reassigned, reconnected: it works again"
+wait_log learner "evaluation iter=6 " 120
 docker restart -t 2 "speaker-$run_id" >/dev/null
 step "5. speaker-service restarted at iteration 6"
 finish run2 "the run with faults"
 [ "$(field applied)" = $((iters * 4)) ] || fail "applied $(field applied), expected $((iters * 4))"
 [ "$(field reassigned)" -ge 1 ] || fail "no order reassigned"
-n2=$(docker logs "actor2-$run_id" 2>&1 | grep -c "registered" || true)
-[ "$n2" -ge 2 ] || fail "actor2 did not register again after it was reconnected ($n2 registrations)"
-step "2, 3, 5. the run with faults equals in-process (reassigned $(field reassigned), actor2 registered $n2 times)"
+step "2, 3, 5. the run with faults equals in-process (reassigned $(field reassigned))"
 stop_all
 
 # 4. The learner killed once last/ holds an iteration, restarted with --resume.
 speaker
 learner run4
 for i in 1 2 3; do actor $i; done
-wait_log learner "iter 4/" 120
+wait_log learner "evaluation iter=4 " 120
 docker kill "learner-$run_id" >/dev/null
 docker rm "learner-$run_id" >/dev/null
-start learner learner --out /data/run4 --resume --listen 0.0.0.0:50051 "${server_tls[@]}" \
+start learner learner --out /data/run4 --resume --iters "$iters" --threads 1 --listen 0.0.0.0:50051 "${server_tls[@]}" \
   --tls-client-ca /tls/ca.pem --speaker-endpoint grpcs://speaker:50052 --actor-timeout 3 --save-every 1
 finish run4 "the resumed run"
 [ "$(field registered)" -ge 3 ] || fail "the actors did not all register with the restarted learner"

@@ -212,8 +212,8 @@ pub async fn shutdown(with_parent: bool) {
 /// How often a server pings an idle HTTP/2 connection, and how long it waits for the
 /// answer: a peer cut off without a FIN (a host gone, a network cut) is dropped.
 pub const KEEPALIVE: (std::time::Duration, std::time::Duration) = (
-    std::time::Duration::from_secs(10),
-    std::time::Duration::from_secs(10),
+    std::time::Duration::from_secs(5),
+    std::time::Duration::from_secs(5),
 );
 
 /// Binds `addr` and prints `listening on ADDR` (the line scripts and tests wait for).

@@ -251,6 +251,7 @@ pub fn run(
                 Ok(duplicate) => {
                     report.submitted += 1;
                     report.duplicates += u64::from(duplicate);
+                    tracing::debug!(order = order.id, duplicate, "submitted");
                 }
                 Err(LinkError::Finished) => break 'session,
                 Err(LinkError::StaleRun) => continue 'session,
