@@ -443,7 +443,13 @@ fn an_actor_on_another_host_trains_the_same_run() {
     train(&w, &base, 4, &[]);
     let run = dir.path().join("two-hosts");
     let listen = format!("{host_ip}:0");
-    let (learner, lines) = start("learner", &learner_args(&w, &run, 4, &["--listen", &listen]));
+    // Beyond loopback: a token, and --insecure for the missing TLS (the cluster test,
+    // deploy/test-cluster.sh, runs this across containers with TLS).
+    let token = dir.path().join("token");
+    std::fs::write(&token, "a-token-for-the-test").unwrap();
+    let token = s(&token);
+    let flags = ["--listen", &listen, "--auth-token-file", &token, "--insecure"];
+    let (learner, lines) = start("learner", &learner_args(&w, &run, 4, &flags));
     let mut seen = Vec::new();
     let url = address(&lines, &mut seen);
     assert!(url.contains(&host_ip), "{url}");
@@ -455,6 +461,7 @@ fn an_actor_on_another_host_trains_the_same_run() {
         s(&binary("actor")),
     ];
     args.extend(actor_args(&url, &w));
+    args.extend(["--auth-token-file".to_owned(), token.clone()]);
     let mut child = Command::new("ip")
         .args(&args)
         .stderr(Stdio::null())

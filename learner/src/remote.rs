@@ -328,6 +328,8 @@ impl Remote {
             reassigned = s.reassigned,
             registered = s.registered,
             stale = s.stale,
+            record_bytes = s.record_bytes,
+            intake_us_per_record = s.intake_nanos as f64 / 1e3 / s.received.max(1) as f64,
             snapshot_bytes = self.stats.snapshot_bytes,
             lag_max = self.stats.lag_max,
             lag_mean = self.stats.lag_sum as f64 / self.stats.applied.max(1) as f64,

@@ -42,6 +42,10 @@ pub struct IntakeStats {
     /// Requests of another run, or of an actor this intake does not know (registered
     /// with a learner before a restart): refused with NOT_FOUND, so the actor registers again.
     pub stale: u64,
+    /// Wire bytes of the submissions received (records as `vln.v1.Submission`).
+    pub record_bytes: u64,
+    /// Time spent taking them in (decoding, checking, queueing), nanoseconds.
+    pub intake_nanos: u64,
     pub received: u64,
     pub duplicates: u64,
     pub reassigned: u64,
@@ -287,11 +291,18 @@ impl Intake {
     /// [`Intake::submit`] of a submission as it came over a wire: its record converted
     /// (and checked) first.
     pub fn submit_wire(&self, s: proto::v1::Submission) -> Result<bool, LinkError> {
-        let wire = s
-            .trajectory
-            .ok_or_else(|| LinkError::Invalid("trajectory: missing".into()))?;
-        let t = Trajectory::try_from(wire).map_err(|e| LinkError::Invalid(e.to_string()))?;
-        self.submit(s.actor_id, &s.run, s.order_id, t)
+        let start = Instant::now();
+        let bytes = prost::Message::encoded_len(&s) as u64;
+        let result = match s.trajectory {
+            None => Err(LinkError::Invalid("trajectory: missing".into())),
+            Some(wire) => Trajectory::try_from(wire)
+                .map_err(|e| LinkError::Invalid(e.to_string()))
+                .and_then(|t| self.submit(s.actor_id, &s.run, s.order_id, t)),
+        };
+        let mut inner = self.lock();
+        inner.stats.record_bytes += bytes;
+        inner.stats.intake_nanos += start.elapsed().as_nanos() as u64;
+        result
     }
 
     // ---- the learner's side ----------------------------------------------------------

@@ -180,6 +180,9 @@ fn orders_come_in_order_and_each_record_is_applied_once() {
         assert!(link.submit(2, &record(&order(2))).unwrap(), "{name}");
         assert!(intake.next_arrival(Duration::from_millis(50)).is_none(), "{name}");
         assert_eq!(intake.stats().duplicates, 1, "{name}");
+        // Over a wire, the submissions' bytes are counted (the in-process link has none).
+        let bytes = intake.stats().record_bytes;
+        assert_eq!(bytes > 0, name != "inproc", "{name}: {bytes} record bytes");
     }
 }
 
