@@ -34,7 +34,7 @@ docker run --rm --label "$label" --network none -v "$vol:/data" "$image" r2r syn
 for n in "${counts[@]}"; do
   docker run -d --label "$label" --name "learner-$id" --network "$net" --network-alias learner \
     -v "$vol:/data" "$image" learner --data-dir /data/world --iters "$iters" --threads 1 \
-    --eval-every 100000 --eval-splits val_seen --listen 0.0.0.0:50051 --insecure \
+    --eval-every 100000 --eval-splits val_seen --transport grpc --listen 0.0.0.0:50051 --insecure \
     --out "/data/scale-$n" --force "${lag[@]}" >/dev/null
   for k in $(seq 1 "$n"); do
     docker run -d --label "$label" --name "actor$k-$id" --network "$net" -e RUST_LOG=info,transport::worker=debug \

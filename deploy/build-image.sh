@@ -19,8 +19,10 @@ binaries=(learner actor r2r evaluator speaker-service)
 ctx=target/image
 rm -rf "$ctx"
 mkdir -p "$ctx/rootfs/opt/envdrop/bin" "$ctx/rootfs/opt/envdrop/lib" "$ctx/rootfs/etc" \
-  "$ctx/writable/data" "$ctx/writable/tmp"
+  "$ctx/writable/data/runs" "$ctx/writable/world" "$ctx/writable/tmp"
 chmod 1777 "$ctx/writable/tmp"
+# Owned by the image's user: a named volume mounted on /data, /data/runs or /world starts
+# with this owner, so the processes can write it.
 cp deploy/Dockerfile "$ctx/"
 for b in "${binaries[@]}"; do
   cp "target/release/$b" "$ctx/rootfs/opt/envdrop/bin/"

@@ -37,6 +37,7 @@ services:
       - --out=/data/runs/${ENVDROP_RUN:-compose}
       - --iters=${ENVDROP_ITERS:-2000}
       - --threads=${ENVDROP_LEARNER_THREADS:-2}
+      - --transport=grpc
       - --listen=0.0.0.0:50051
       - --insecure
       - --actor-timeout=30

@@ -106,7 +106,7 @@ speaker() { start speaker speaker-service --checkpoint /data/spk/best --data-dir
 learner() { # out folder, extra flags...
   local out=$1; shift
   start learner learner "${small[@]}" "${bt[@]}" --iters "$iters" --out "/data/$out" \
-    --listen 0.0.0.0:50051 "${server_tls[@]}" --tls-client-ca /tls/ca.pem \
+    --transport grpc --listen 0.0.0.0:50051 "${server_tls[@]}" --tls-client-ca /tls/ca.pem \
     --speaker-endpoint grpcs://speaker:50052 --actor-timeout 3 --save-every 1 "$@"
 }
 actor() { # index, extra flags (default: the good client credentials)
@@ -138,12 +138,11 @@ finish() { # waits for the learner, checks its metrics against the in-process ru
   echo "    $summary" | sed 's/.*distributed rollouts/    distributed rollouts/'
 }
 field() { sed -nE "s/.*[ ]$1=([0-9]+).*/\1/p" <<<"$summary"; }
+cluster() { speaker; learner "$1"; for i in 1 2 3; do actor $i; done; } # speaker, learner (out folder), 3 actors
 stop_all() { docker ps -aq --filter "label=$label" --filter "name=(actor|learner|speaker)" | xargs -r docker rm -f >/dev/null; }
 
 # 1. A clean run, with two actors that must be refused beside it.
-speaker
-learner run1
-for i in 1 2 3; do actor $i; done
+cluster run1
 actor bad-token --tls-ca /tls/ca.pem --tls-cert /tls/client.pem --tls-key /tls/client.key --auth-token-file /other/token
 actor other-ca --tls-ca /tls/ca.pem --tls-cert /other/client.pem --tls-key /other/client.key --auth-token-file /tls/token
 wait_log actorbad-token "Unauthenticated|bearer token" 120
@@ -158,9 +157,7 @@ step "1. clean run over 3 actor containers equals in-process; wrong token and ot
 stop_all
 
 # 2., 3., 5. One run with the faults: an actor killed, one cut off, the speaker restarted.
-speaker
-learner run2
-for i in 1 2 3; do actor $i; done
+cluster run2
 wait_log learner "evaluation iter=2 " 120
 docker kill "actor1-$run_id" >/dev/null
 step "2. actor1 killed at iteration 2"
@@ -181,13 +178,11 @@ step "2, 3, 5. the run with faults equals in-process (reassigned $(field reassig
 stop_all
 
 # 4. The learner killed once last/ holds an iteration, restarted with --resume.
-speaker
-learner run4
-for i in 1 2 3; do actor $i; done
+cluster run4
 wait_log learner "evaluation iter=4 " 120
 docker kill "learner-$run_id" >/dev/null
 docker rm "learner-$run_id" >/dev/null
-start learner learner --out /data/run4 --resume --iters "$iters" --threads 1 --listen 0.0.0.0:50051 "${server_tls[@]}" \
+start learner learner --out /data/run4 --resume --iters "$iters" --threads 1 --transport grpc --listen 0.0.0.0:50051 "${server_tls[@]}" \
   --tls-client-ca /tls/ca.pem --speaker-endpoint grpcs://speaker:50052 --actor-timeout 3 --save-every 1
 finish run4 "the resumed run"
 [ "$(field registered)" -ge 3 ] || fail "the actors did not all register with the restarted learner"

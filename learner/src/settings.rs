@@ -650,6 +650,43 @@ mod tests {
         assert_eq!(Options::default().resolve().unwrap().minutes, None);
     }
 
+    /// `--resume-or-start`: a folder without `last/manifest.json` (none, or a run killed
+    /// before its first save) starts afresh over what is there; one with it resumes.
+    #[test]
+    fn resume_or_start_resumes_only_a_run_with_a_checkpoint() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("run");
+        let with = |extra: Options| {
+            Options {
+                out: Some(out.clone()),
+                resume_or_start: true,
+                ..extra
+            }
+            .resolve()
+        };
+        let fresh = with(Options::default()).unwrap();
+        assert!(
+            !fresh.resume && fresh.force,
+            "nothing to resume: start (over a partial folder)"
+        );
+        std::fs::create_dir_all(out.join("last")).unwrap();
+        std::fs::write(out.join("metrics.jsonl"), "").unwrap();
+        assert!(
+            !with(Options::default()).unwrap().resume,
+            "last/ without its manifest is not a checkpoint"
+        );
+        std::fs::write(out.join("last/manifest.json"), "{}").unwrap();
+        let resumed = with(Options::default()).unwrap();
+        assert!(resumed.resume && !resumed.force, "a checkpoint: resume it");
+        let e = with(Options {
+            resume: true,
+            ..Default::default()
+        })
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("--resume-or-start"), "{e}");
+    }
+
     #[test]
     fn resume_refuses_a_contradicting_flag_by_name() {
         let record = RunRecord {

@@ -70,6 +70,7 @@ spec:
             - --iters=$(ITERS)
             - --threads=$(LEARNER_THREADS)
             - --actor-timeout=$(ACTOR_TIMEOUT)
+            - --transport=grpc
             - --listen=0.0.0.0:50051
             - --metrics-addr=0.0.0.0:9100
             # Takes the run back from the volume after a restart; starts it the first time.
