@@ -80,6 +80,27 @@ pub enum CheckpointError {
     },
 }
 
+/// A save killed between its two renames leaves the previous checkpoint in `dir.old` and
+/// no `dir`: put it back (best effort: a read-only folder is left as it is).
+fn recover(dir: &Path) {
+    let old = dir.with_extension("old");
+    if !dir.join("manifest.json").exists() && old.join("manifest.json").exists() && !dir.exists() {
+        if let Err(e) = std::fs::rename(&old, dir) {
+            tracing::warn!(
+                "{}: cannot restore the checkpoint from {}: {e}",
+                dir.display(),
+                old.display()
+            );
+        } else {
+            tracing::warn!(
+                "{}: restored from {} (a save was interrupted)",
+                dir.display(),
+                old.display()
+            );
+        }
+    }
+}
+
 /// Writes `dir` atomically: everything goes to `dir.tmp`, which then replaces `dir`.
 pub fn save(
     dir: &Path,
@@ -114,6 +135,11 @@ pub fn save(
     )
     .map_err(io(&man))?;
     let old = dir.with_extension("old");
+    // A save killed after its first rename leaves `dir.old` behind: stale when `dir` is
+    // there (a newer checkpoint), and no longer needed once `tmp`, complete, replaces it.
+    if old.exists() && dir.exists() {
+        std::fs::remove_dir_all(&old).map_err(io(&old))?;
+    }
     if dir.exists() {
         std::fs::rename(dir, &old).map_err(io(dir))?;
     }
@@ -125,6 +151,7 @@ pub fn save(
 }
 
 pub fn read_manifest(dir: &Path) -> Result<Manifest, CheckpointError> {
+    recover(dir);
     let path = dir.join("manifest.json");
     let text = std::fs::read_to_string(&path).map_err(|source| CheckpointError::Io {
         path: path.clone(),
@@ -261,4 +288,34 @@ pub fn load_speaker(
         manifest,
         vs,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A save killed after its first rename leaves `dir.old`: the next save still works
+    /// (the observed failure: "Directory not empty" on resume), and a save killed between
+    /// the renames is undone when the checkpoint is read.
+    #[test]
+    fn an_interrupted_save_neither_blocks_the_next_nor_loses_the_last() {
+        let d = tempfile::tempdir().unwrap();
+        let dir = d.path().join("last");
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let _ = vs.root().var("w", &[2], nn::Init::Const(1.0));
+        let manifest = serde_json::json!({"step": 1});
+        save(&dir, &vs, &[], &manifest).unwrap();
+        let old = dir.with_extension("old");
+        std::fs::create_dir_all(&old).unwrap();
+        std::fs::write(old.join("manifest.json"), "{}").unwrap();
+        save(&dir, &vs, &[], &manifest).expect("a stale dir.old does not block a save");
+        assert!(!old.exists() && dir.join("model.safetensors").exists());
+        // Killed between `dir → dir.old` and `dir.tmp → dir`.
+        std::fs::rename(&dir, &old).unwrap();
+        recover(&dir);
+        assert!(
+            dir.join("manifest.json").exists() && !old.exists(),
+            "the last checkpoint is back"
+        );
+    }
 }

@@ -8,19 +8,20 @@ use std::time::Duration;
 use anyhow::{Context, Result};
 use proto::v1;
 use proto::v1::speaker_client::SpeakerClient;
+use serving::security::{ClientSecurity, SecureChannel};
 use sim::World;
 use sim::dataset::Split;
-use tonic::transport::Channel;
 
 /// Connects to `endpoint` (`http://HOST:PORT`), waiting up to 10 s.
-pub async fn connect(endpoint: &str) -> Result<SpeakerClient<Channel>> {
-    let channel = tonic::transport::Endpoint::from_shared(endpoint.to_owned())
-        .with_context(|| format!("--endpoint {endpoint}: not a URL like http://127.0.0.1:50052"))?
+pub async fn connect(endpoint: &str, security: &ClientSecurity) -> Result<SpeakerClient<SecureChannel>> {
+    let channel = security
+        .endpoint(endpoint)
+        .with_context(|| format!("--endpoint {endpoint}: not a URL like grpc://127.0.0.1:50052"))?
         .connect_timeout(Duration::from_secs(10))
         .connect()
         .await
         .with_context(|| format!("--endpoint {endpoint}: cannot connect"))?;
-    Ok(SpeakerClient::new(channel)
+    Ok(SpeakerClient::new(security.wrap(channel))
         .max_decoding_message_size(serving::MAX_MESSAGE)
         .max_encoding_message_size(serving::MAX_MESSAGE))
 }
@@ -49,7 +50,7 @@ pub struct SpeakSplit {
 
 /// Speaks every route of the split through the service (requests of `per_request`
 /// routes, all in flight at once), writes the file and returns (BLEU-4, paths).
-pub async fn speak_split(client: &SpeakerClient<Channel>, s: &SpeakSplit) -> Result<(f64, usize)> {
+pub async fn speak_split(client: &SpeakerClient<SecureChannel>, s: &SpeakSplit) -> Result<(f64, usize)> {
     let source = sim::world::split_path(&s.data_dir, &s.split);
     let world = World::load_scans(&s.data_dir, &Split::scans_in(&source)?)?;
     let split = Split::load(&s.data_dir, &s.split, &world)?;

@@ -100,7 +100,9 @@ fn instructions_equal_the_in_process_speakers_and_bad_input_is_refused_precisely
         ..tied
     };
     let rt = runtime();
-    let client = rt.block_on(speaker_service::client::connect(&url)).unwrap();
+    let client = rt
+        .block_on(speaker_service::client::connect(&url, &Default::default()))
+        .unwrap();
     // Three callers at once, two sharing a draw (one decode) and one under another.
     let request =
         |routes: &[v1::Route], draw: Option<actor::EnvironmentDraw>, decoding: v1::SpeakDecoding, beam| {

@@ -84,6 +84,8 @@ struct SpeakArgs {
     out: Option<PathBuf>,
     #[arg(long)]
     json: bool,
+    #[command(flatten)]
+    security: serving::security::ClientSecurityArgs,
 }
 
 fn main() -> std::process::ExitCode {
@@ -153,7 +155,8 @@ fn speak(a: SpeakArgs) -> Result<()> {
         .enable_all()
         .build()?;
     let (bleu, paths) = runtime.block_on(async {
-        let client = speaker_service::client::connect(&a.endpoint).await?;
+        let security = serving::security::ClientSecurity::load(&a.security)?;
+        let client = speaker_service::client::connect(&a.endpoint, &security).await?;
         speaker_service::client::speak_split(&client, &job).await
     })?;
     if a.json {
