@@ -217,6 +217,86 @@ pub enum FeaturesCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Object features from REVERIE's boxes: per view, one channel per class, the share
+    /// of the 640×480 image the class's boxes cover.
+    Objects {
+        #[command(flatten)]
+        data: DataDir,
+        /// REVERIE's `BBox/` folder of `<scan>_<viewpoint>.json` files.
+        #[arg(long, value_name = "DIR")]
+        bbox: PathBuf,
+        /// Matterport3D's `category_mapping.tsv` (raw names → mpcat40).
+        #[arg(long, value_name = "TSV")]
+        mapping: PathBuf,
+        #[arg(long, value_name = "FILE")]
+        output: PathBuf,
+        /// mpcat40: 41 channels (void + 40 classes); raw: names seen at least --min-count
+        /// times in the training buildings, then mpcat40 for the rest.
+        #[arg(long, default_value = "mpcat40", value_parser = ["mpcat40", "raw"])]
+        classes: String,
+        #[arg(long, default_value_t = 50)]
+        min_count: usize,
+        /// Take the class list from an earlier objects store (unseen buildings).
+        #[arg(long, value_name = "STORE", conflicts_with = "min_count")]
+        classes_from: Option<PathBuf>,
+        /// union: overlapping boxes of a class count once; sum: their areas add up (≤ 1).
+        #[arg(long, default_value = "union")]
+        combine: sim::semantic::Combine,
+        /// share: the covered share s; sqrt: √s.
+        #[arg(long, default_value = "share")]
+        transform: sim::semantic::Transform,
+        /// The split whose buildings raw names are counted in.
+        #[arg(long, default_value = "train")]
+        train_split: String,
+        /// Only these scans (default: every scan of the folder).
+        #[arg(long, value_delimiter = ',')]
+        scans: Vec<String>,
+        #[arg(long, default_value = "f16")]
+        dtype: Dtype,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Caption features from NavGPT's BLIP-2 captions: each view's caption line as a bag
+    /// of words over a vocabulary of the training buildings, saved with the store.
+    Captions {
+        #[command(flatten)]
+        data: DataDir,
+        /// NavGPT's `observations_list/` folder of `<scan>.json` files.
+        #[arg(long, value_name = "DIR")]
+        observations: PathBuf,
+        #[arg(long, value_name = "FILE")]
+        output: PathBuf,
+        /// Words in the vocabulary (the most frequent of the training buildings).
+        #[arg(long, default_value_t = 512)]
+        vocab_size: usize,
+        /// Reuse a vocabulary: an earlier captions store, or one word per line.
+        #[arg(long, value_name = "FILE", conflicts_with = "vocab_size")]
+        vocab: Option<PathBuf>,
+        /// The split whose buildings the vocabulary is chosen in.
+        #[arg(long, default_value = "train")]
+        train_split: String,
+        #[arg(long, value_delimiter = ',')]
+        scans: Vec<String>,
+        #[arg(long, default_value = "f16")]
+        dtype: Dtype,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Concatenate stores of the same viewpoints into one, each input one or more channel
+    /// groups (a store without metadata is one group named by its file stem).
+    Concat {
+        #[arg(long = "input", value_name = "FILE", required = true)]
+        inputs: Vec<PathBuf>,
+        #[arg(long, value_name = "FILE")]
+        output: PathBuf,
+        /// Channel groups no dropout may touch (the paper's key labels), comma-separated.
+        #[arg(long, value_delimiter = ',')]
+        envdrop_keep: Vec<String>,
+        #[arg(long, default_value = "f16")]
+        dtype: Dtype,
+        #[arg(long)]
+        json: bool,
+    },
     /// Print a store's summary (verifies its checksums).
     Info {
         #[arg(long, value_name = "FILE")]
@@ -525,9 +605,144 @@ fn write_r2r(path: &Path, routes: &[R2rPath]) -> Result<()> {
     std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
 }
 
+/// The world of `data_dir`, or of its scans `scans` when given.
+fn world_of(data_dir: &Path, scans: &[String]) -> Result<World> {
+    Ok(if scans.is_empty() {
+        World::load(data_dir)?
+    } else {
+        World::load_scans(data_dir, scans)?
+    })
+}
+
+/// The training buildings of `split` in `data_dir`, which vocabularies and raw classes are
+/// chosen in.
+fn training_scans(data_dir: &Path, split: &str, reuse: &str) -> Result<Vec<String>> {
+    let path = split_path(data_dir, split);
+    Split::scans_in(&path).with_context(|| {
+        format!("the training buildings are those of --train-split {split} (or give {reuse} from a training store)")
+    })
+}
+
 fn features(cmd: FeaturesCommand) -> Result<()> {
     let is_tsv = |p: &Path| p.extension().is_some_and(|e| e == "tsv");
     match cmd {
+        FeaturesCommand::Objects {
+            data,
+            bbox,
+            mapping,
+            output,
+            classes,
+            min_count,
+            classes_from,
+            combine,
+            transform,
+            train_split,
+            scans,
+            dtype,
+            json,
+        } => {
+            let world = world_of(&data.data_dir, &scans)?;
+            let classes = match classes.as_str() {
+                "raw" => sim::semantic::Classes::Raw { min_count },
+                _ => sim::semantic::Classes::Mpcat40,
+            };
+            let training_scans = match (classes, &classes_from) {
+                (sim::semantic::Classes::Raw { .. }, None) => {
+                    training_scans(&data.data_dir, &train_split, "--classes-from")?
+                }
+                _ => Vec::new(),
+            };
+            let options = sim::semantic::ObjectsOptions {
+                classes,
+                combine,
+                transform,
+                training_scans,
+                classes_from,
+                dtype,
+            };
+            let report = sim::semantic::write_objects(&world, &bbox, &mapping, &output, &options)?;
+            let value = serde_json::to_value(&report)?;
+            emit(json, &value, || {
+                format!(
+                    "wrote {}: {} viewpoints × 36 × {} classes in {:.1} s; {} viewpoints without a file and {} without objects are all-zero rows; {} of {} objects had a name the table does not list (void)",
+                    output.display(),
+                    report.viewpoints,
+                    report.dim,
+                    report.seconds,
+                    report.missing_files,
+                    report.no_objects,
+                    report.unmapped_objects,
+                    report.objects
+                )
+            });
+        }
+        FeaturesCommand::Captions {
+            data,
+            observations,
+            output,
+            vocab_size,
+            vocab,
+            train_split,
+            scans,
+            dtype,
+            json,
+        } => {
+            let world = world_of(&data.data_dir, &scans)?;
+            let words = match &vocab {
+                Some(path) => sim::semantic::read_vocab(path)?,
+                None => {
+                    let training = training_scans(&data.data_dir, &train_split, "--vocab")?;
+                    sim::semantic::caption_vocab(&observations, &training, vocab_size)?
+                }
+            };
+            let report = sim::semantic::write_captions(&world, &observations, words, &output, dtype)?;
+            let value = serde_json::to_value(&report)?;
+            emit(json, &value, || {
+                format!(
+                    "wrote {}: {} viewpoints × 36 × {} words in {:.1} s; {} viewpoints without captions are all-zero rows; {:.1} % of caption words in the vocabulary",
+                    output.display(),
+                    report.viewpoints,
+                    report.dim,
+                    report.seconds,
+                    report.missing_viewpoints,
+                    100.0 * report.word_coverage
+                )
+            });
+        }
+        FeaturesCommand::Concat {
+            inputs,
+            output,
+            envdrop_keep,
+            dtype,
+            json,
+        } => {
+            sim::semantic::concat(&inputs, &output, &envdrop_keep, dtype)?;
+            let summary = FeatureStore::open(&output)?.summary();
+            let value = serde_json::to_value(&summary)?;
+            emit(json, &value, || {
+                let groups: Vec<String> = summary
+                    .channels
+                    .iter()
+                    .flat_map(|c| &c.groups)
+                    .map(|g| {
+                        format!(
+                            "{} {}..{}{}",
+                            g.name,
+                            g.start,
+                            g.start + g.len,
+                            if g.keep { " (kept)" } else { "" }
+                        )
+                    })
+                    .collect();
+                format!(
+                    "wrote {}: {} viewpoints × 36 × {} ({})",
+                    output.display(),
+                    summary.viewpoints,
+                    summary.dim,
+                    groups.join(", ")
+                )
+            });
+        }
         FeaturesCommand::Convert {
             input,
             output,

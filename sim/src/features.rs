@@ -13,8 +13,11 @@
 //! 48  u64    xxh3-64 of the key table
 //! 56  u64    xxh3-64 of the data
 //! 64  key table: one "scan\tviewpoint\n" line per viewpoint, in row order
+//!     version 2 only: u64 length, then the channel metadata as JSON ([`Channels`])
 //!     zero padding, then count·36·D values
 //! ```
+//! Version 2 differs from version 1 only by the channel metadata, which the key-table
+//! checksum covers with the key table; stores without metadata are written as version 1.
 //! The community's ResNet TSV (scanId, viewpointId, image_w, image_h, vfov, base64 of
 //! little-endian float32 36×D, tab-separated, no header) is read and written as well.
 
@@ -30,6 +33,8 @@ use crate::panorama::VIEWS;
 
 const MAGIC: &[u8; 8] = b"R2RFEAT\0";
 const VERSION: u32 = 1;
+/// The version of a store that carries channel metadata.
+const VERSION_CHANNELS: u32 = 2;
 const HEADER_LEN: usize = 64;
 /// File extension of the binary store.
 pub const STORE_EXTENSION: &str = "r2rf";
@@ -147,6 +152,8 @@ pub enum StoreError {
         len: usize,
         dim: usize,
     },
+    #[error("{path}: channel metadata: {reason}")]
+    BadChannels { path: PathBuf, reason: String },
     #[error("{path}: no feature for scan {scan} viewpoint {viewpoint}")]
     MissingViewpoint {
         path: PathBuf,
@@ -179,6 +186,92 @@ pub struct FeatureStore {
     rows: HashMap<(String, String), u32>,
     backing: std::sync::Arc<Backing>,
     data_offset: usize,
+    channels: Option<std::sync::Arc<Channels>>,
+}
+
+/// What a store's channels are: consecutive named groups covering `[0, D)` (geometry,
+/// objects, captions, ...), each optionally with one name per channel (a class, a word),
+/// and whether environmental and feature dropout may touch it (`keep`: never dropped, the
+/// paper's key labels).
+#[derive(Debug, Clone, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct Channels {
+    pub groups: Vec<ChannelGroup>,
+}
+
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ChannelGroup {
+    pub name: String,
+    pub start: usize,
+    pub len: usize,
+    /// Never dropped by environmental or feature dropout.
+    #[serde(default)]
+    pub keep: bool,
+    /// One name per channel (classes, words), or none.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub names: Vec<String>,
+    /// How the values were made (free text: source, transform).
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub about: String,
+}
+
+impl Channels {
+    /// One group covering all `dim` channels.
+    pub fn single(name: &str, dim: usize, names: Vec<String>, about: &str) -> Channels {
+        Channels {
+            groups: vec![ChannelGroup {
+                name: name.to_owned(),
+                start: 0,
+                len: dim,
+                keep: false,
+                names,
+                about: about.to_owned(),
+            }],
+        }
+    }
+
+    /// Checks that the groups cover `[0, dim)` in order, with distinct names and one name
+    /// per channel where names are given.
+    pub fn validate(&self, dim: usize) -> Result<(), String> {
+        let mut at = 0;
+        let mut seen = std::collections::HashSet::new();
+        for g in &self.groups {
+            if g.start != at {
+                return Err(format!("group {} starts at {}, expected {at}", g.name, g.start));
+            }
+            if g.len == 0 {
+                return Err(format!("group {} is empty", g.name));
+            }
+            if !g.names.is_empty() && g.names.len() != g.len {
+                return Err(format!(
+                    "group {} has {} names for {} channels",
+                    g.name,
+                    g.names.len(),
+                    g.len
+                ));
+            }
+            if !seen.insert(g.name.as_str()) {
+                return Err(format!("group {} appears twice", g.name));
+            }
+            at += g.len;
+        }
+        if at != dim {
+            return Err(format!("groups cover {at} channels, the store has {dim}"));
+        }
+        Ok(())
+    }
+
+    pub fn group(&self, name: &str) -> Option<&ChannelGroup> {
+        self.groups.iter().find(|g| g.name == name)
+    }
+
+    /// The channels no dropout may touch, ascending.
+    pub fn kept(&self) -> Vec<usize> {
+        self.groups
+            .iter()
+            .filter(|g| g.keep)
+            .flat_map(|g| g.start..g.start + g.len)
+            .collect()
+    }
 }
 
 impl std::fmt::Debug for FeatureStore {
@@ -202,6 +295,8 @@ pub struct StoreSummary {
     pub dtype: Dtype,
     pub bytes: u64,
     pub scans: usize,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub channels: Option<Channels>,
 }
 
 fn key_table(keys: &[(String, String)]) -> Vec<u8> {
@@ -251,6 +346,7 @@ impl FeatureStore {
             rows,
             backing: std::sync::Arc::new(Backing::F32(data)),
             data_offset: 0,
+            channels: None,
         })
     }
 
@@ -275,6 +371,7 @@ impl FeatureStore {
             rows,
             backing: std::sync::Arc::new(Backing::F16(data)),
             data_offset: 0,
+            channels: None,
         })
     }
 
@@ -291,7 +388,31 @@ impl FeatureStore {
             }
             _ => return self.clone(),
         };
-        store.expect("the keys of an existing store are distinct")
+        let mut store = store.expect("the keys of an existing store are distinct");
+        store.channels = self.channels.clone();
+        store
+    }
+
+    /// This store with channel metadata (checked against its D).
+    pub fn with_channels(mut self, channels: Channels) -> Result<FeatureStore, StoreError> {
+        channels
+            .validate(self.dim)
+            .map_err(|reason| StoreError::BadChannels {
+                path: self.origin.clone(),
+                reason,
+            })?;
+        self.channels = Some(std::sync::Arc::new(channels));
+        Ok(self)
+    }
+
+    /// The store's channel metadata, if it has any (version-2 stores).
+    pub fn channels(&self) -> Option<&Channels> {
+        self.channels.as_deref()
+    }
+
+    /// The channels no dropout may touch (none without metadata).
+    pub fn kept_channels(&self) -> Vec<usize> {
+        self.channels().map(Channels::kept).unwrap_or_default()
     }
 
     /// Memory-maps a binary store, verifying header, key table and data checksums.
@@ -317,7 +438,7 @@ impl FeatureStore {
         let u32_at = |o: usize| u32::from_le_bytes(map[o..o + 4].try_into().expect("4 bytes"));
         let u64_at = |o: usize| u64::from_le_bytes(map[o..o + 8].try_into().expect("8 bytes"));
         let version = u32_at(8);
-        if version != VERSION {
+        if version != VERSION && version != VERSION_CHANNELS {
             return Err(StoreError::Version {
                 path: path.to_owned(),
                 version,
@@ -380,6 +501,23 @@ impl FeatureStore {
                 "must be a multiple of 64 after the key table",
             ));
         }
+        // Version 2: the channel metadata follows the key table, under its checksum.
+        let mut meta_end = keys_end;
+        if version == VERSION_CHANNELS {
+            let len_end = keys_end + 8;
+            if len_end > data_offset {
+                return Err(bad(
+                    "data_offset",
+                    data_offset,
+                    "no room for the channel metadata",
+                ));
+            }
+            let meta_len = u64_at(keys_end as usize);
+            meta_end = len_end
+                .checked_add(meta_len)
+                .filter(|&end| end <= data_offset)
+                .ok_or_else(|| bad("channels length", meta_len, "runs past the data offset"))?;
+        }
         let expected = data_offset.saturating_add(data_len);
         if expected != file_len {
             return Err(StoreError::Truncated {
@@ -389,7 +527,7 @@ impl FeatureStore {
             });
         }
         let table = &map[HEADER_LEN..keys_end as usize];
-        let computed = xxhash_rust::xxh3::xxh3_64(table);
+        let computed = xxhash_rust::xxh3::xxh3_64(&map[HEADER_LEN..meta_end as usize]);
         if computed != keys_sum {
             return Err(StoreError::Checksum {
                 path: path.to_owned(),
@@ -432,6 +570,20 @@ impl FeatureStore {
             });
         }
         let rows = index_keys(path, &keys)?;
+        let channels = if version == VERSION_CHANNELS {
+            let json = &map[keys_end as usize + 8..meta_end as usize];
+            let channels: Channels = serde_json::from_slice(json).map_err(|e| StoreError::BadChannels {
+                path: path.to_owned(),
+                reason: e.to_string(),
+            })?;
+            channels.validate(dim).map_err(|reason| StoreError::BadChannels {
+                path: path.to_owned(),
+                reason,
+            })?;
+            Some(std::sync::Arc::new(channels))
+        } else {
+            None
+        };
         Ok(FeatureStore {
             origin: path.to_owned(),
             dim,
@@ -440,6 +592,7 @@ impl FeatureStore {
             rows,
             backing: std::sync::Arc::new(Backing::Mapped(map)),
             data_offset: data_offset as usize,
+            channels,
         })
     }
 
@@ -538,12 +691,14 @@ impl FeatureStore {
             dtype: self.dtype,
             bytes: self.bytes().len() as u64,
             scans: scans.len(),
+            channels: self.channels().cloned(),
         }
     }
 
     /// Writes this store in the binary format (optionally converting the dtype).
     pub fn write(&self, path: &Path, dtype: Dtype) -> Result<(), StoreError> {
-        let mut writer = StoreWriter::create(path, self.keys.clone(), self.dim, dtype)?;
+        let mut writer =
+            StoreWriter::create_with_channels(path, self.keys.clone(), self.dim, dtype, self.channels())?;
         let mut row = vec![0.0f32; VIEWS * self.dim];
         for r in 0..self.len() as u32 {
             self.read_row(r, &mut row);
@@ -674,7 +829,28 @@ impl StoreWriter {
         dim: usize,
         dtype: Dtype,
     ) -> Result<StoreWriter, StoreError> {
+        StoreWriter::create_with_channels(path, keys, dim, dtype, None)
+    }
+
+    /// A writer whose store carries `channels` (a version-2 store) when given.
+    pub fn create_with_channels(
+        path: &Path,
+        keys: Vec<(String, String)>,
+        dim: usize,
+        dtype: Dtype,
+        channels: Option<&Channels>,
+    ) -> Result<StoreWriter, StoreError> {
         index_keys(path, &keys)?;
+        let mut meta = Vec::new();
+        if let Some(channels) = channels {
+            channels.validate(dim).map_err(|reason| StoreError::BadChannels {
+                path: path.to_owned(),
+                reason,
+            })?;
+            let json = serde_json::to_vec(channels).expect("serialisable");
+            meta.extend_from_slice(&(json.len() as u64).to_le_bytes());
+            meta.extend_from_slice(&json);
+        }
         if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
             std::fs::create_dir_all(parent).map_err(io_err(parent))?;
         }
@@ -682,22 +858,29 @@ impl StoreWriter {
         let file = File::create(&tmp).map_err(io_err(&tmp))?;
         let mut out = BufWriter::with_capacity(1 << 20, file);
         let table = key_table(&keys);
-        let data_offset = (HEADER_LEN + table.len()).div_ceil(64) * 64;
+        let data_offset = (HEADER_LEN + table.len() + meta.len()).div_ceil(64) * 64;
+        let version = if channels.is_some() {
+            VERSION_CHANNELS
+        } else {
+            VERSION
+        };
+        let mut checked = table.clone();
+        checked.extend_from_slice(&meta);
         let mut header = Vec::with_capacity(HEADER_LEN);
         header.extend_from_slice(MAGIC);
-        header.extend_from_slice(&VERSION.to_le_bytes());
+        header.extend_from_slice(&version.to_le_bytes());
         header.extend_from_slice(&dtype.code().to_le_bytes());
         header.extend_from_slice(&(VIEWS as u32).to_le_bytes());
         header.extend_from_slice(&(dim as u32).to_le_bytes());
         header.extend_from_slice(&(keys.len() as u64).to_le_bytes());
         header.extend_from_slice(&(table.len() as u64).to_le_bytes());
         header.extend_from_slice(&(data_offset as u64).to_le_bytes());
-        header.extend_from_slice(&xxhash_rust::xxh3::xxh3_64(&table).to_le_bytes());
+        header.extend_from_slice(&xxhash_rust::xxh3::xxh3_64(&checked).to_le_bytes());
         header.extend_from_slice(&0u64.to_le_bytes()); // data checksum, patched by finish
         let write = |out: &mut BufWriter<File>, bytes: &[u8]| out.write_all(bytes).map_err(io_err(&tmp));
         write(&mut out, &header)?;
-        write(&mut out, &table)?;
-        write(&mut out, &vec![0u8; data_offset - HEADER_LEN - table.len()])?;
+        write(&mut out, &checked)?;
+        write(&mut out, &vec![0u8; data_offset - HEADER_LEN - checked.len()])?;
         Ok(StoreWriter {
             path: path.to_owned(),
             tmp: tmp.clone(),

@@ -2,7 +2,8 @@
 //! paths, the 36-view panorama, candidates exactly as the Matterport3D simulator reports
 //! them, feature stores (the community's ResNet TSV and our memory-mapped binary format),
 //! geometry features, R2R annotations, the batch environment with teacher and rewards, the
-//! official metrics and scorer, and the route sampler.
+//! official metrics and scorer, the route sampler, and semantic view features from public
+//! annotations (object boxes, captions).
 //!
 //! Must not depend on tch, tokio or any global state: every function is deterministic for
 //! its inputs and seed, so actors, learner, evaluator and tests can rebuild the same world.
@@ -19,6 +20,7 @@ pub mod graph;
 pub mod metrics;
 pub mod panorama;
 pub mod routes;
+pub mod semantic;
 pub mod stats;
 pub mod synth;
 pub mod toy;

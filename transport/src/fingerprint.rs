@@ -24,10 +24,14 @@ pub fn world_hash(world: &World) -> String {
     format!("{:016x}", h.digest())
 }
 
-/// Hash of a feature store's dimension, keys and values.
+/// Hash of a feature store's dimension, keys, values and channel metadata (which says
+/// which channels dropout may touch: processes must agree on it).
 pub fn store_hash(store: &FeatureStore) -> String {
     let mut h = xxhash_rust::xxh3::Xxh3::new();
     h.update(&(store.dim() as u64).to_le_bytes());
+    if let Some(channels) = store.channels() {
+        h.update(&serde_json::to_vec(channels).expect("serialisable"));
+    }
     for (scan, viewpoint) in store.keys() {
         h.update(scan.as_bytes());
         h.update(viewpoint.as_bytes());

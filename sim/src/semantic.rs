@@ -1,0 +1,1189 @@
+//! Semantic view features from two public releases derived from the Matterport3D
+//! images: REVERIE's object boxes (the paper's §6.3 *semantic view*, as boxes instead of
+//! pixels) and NavGPT's BLIP-2 captions; and stores made by concatenating stores.
+//!
+//! - Objects: for each of the 36 views, one channel per class, the share of the 640×480
+//!   image that the union of the class's boxes covers (overlapping boxes count once;
+//!   [`Combine::Sum`] adds areas instead, capped at 1), optionally square-rooted.
+//! - Captions: each view takes the caption line of its heading sector and elevation
+//!   ([`caption_of_view`]) as a bag of words over a vocabulary chosen on training
+//!   buildings only and saved with the store as the group's channel names.
+//!
+//! Every store here carries [`Channels`] metadata. Nothing depends on which buildings a
+//! dataset folder holds: unseen buildings take the same commands, with the vocabulary
+//! and the class list of the training store (`vocab`, `classes_from`).
+
+use std::collections::{BTreeMap, HashMap, HashSet};
+use std::path::{Path, PathBuf};
+
+use crate::features::{ChannelGroup, Channels, Dtype, FeatureStore, StoreError, StoreWriter};
+use crate::panorama::VIEWS;
+use crate::world::World;
+
+/// Image size of an R2R view (the releases' box coordinates are in these pixels).
+pub const IMAGE_W: f64 = 640.0;
+pub const IMAGE_H: f64 = 480.0;
+/// NavGPT's heading sectors: sector s is centred on 45°·s, absolute, clockwise.
+pub const SECTORS: usize = 8;
+
+#[derive(Debug, thiserror::Error)]
+pub enum SemanticError {
+    #[error("{path}: {reason}")]
+    File { path: PathBuf, reason: String },
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    #[error("{0}")]
+    Other(String),
+}
+
+fn file_err(path: &Path, reason: impl Into<String>) -> SemanticError {
+    SemanticError::File {
+        path: path.to_owned(),
+        reason: reason.into(),
+    }
+}
+
+fn read_json(path: &Path) -> Result<serde_json::Value, SemanticError> {
+    let text = std::fs::read_to_string(path).map_err(|e| file_err(path, e.to_string()))?;
+    if text.trim().is_empty() {
+        return Err(file_err(path, "empty file (expected a JSON object)"));
+    }
+    serde_json::from_str(&text).map_err(|e| {
+        file_err(
+            path,
+            format!("not valid JSON: line {}, column {}: {e}", e.line(), e.column()),
+        )
+    })
+}
+
+/// Which channels object features have.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Classes {
+    /// The `mpcat40` classes: void (index 0), the 40 classes and any further index of the
+    /// table (Matterport3D's: 41, `unlabeled`), 42 channels.
+    Mpcat40,
+    /// Raw names seen at least `min_count` times in the training buildings, then the
+    /// 41 mpcat40 classes for every other name.
+    Raw { min_count: usize },
+}
+
+/// How the boxes of one class in one view combine.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Combine {
+    /// The area of their union (overlaps count once).
+    Union,
+    /// The sum of their areas, capped at the image.
+    Sum,
+}
+
+/// What is stored of a share s ∈ [0, 1].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Transform {
+    Share,
+    /// √s: small objects weigh more.
+    Sqrt,
+}
+
+impl std::str::FromStr for Combine {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "union" => Ok(Combine::Union),
+            "sum" => Ok(Combine::Sum),
+            _ => Err(format!("`{s}`: expected union or sum")),
+        }
+    }
+}
+
+impl std::str::FromStr for Transform {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "share" => Ok(Transform::Share),
+            "sqrt" => Ok(Transform::Sqrt),
+            _ => Err(format!("`{s}`: expected share or sqrt")),
+        }
+    }
+}
+
+/// Matterport3D's `category_mapping.tsv`: raw names to mpcat40 classes.
+#[derive(Debug, Clone)]
+pub struct CategoryMap {
+    /// mpcat40 class names by index (0 = void).
+    pub mpcat40: Vec<String>,
+    by_name: HashMap<String, usize>,
+}
+
+/// A raw name as the releases are compared: lower case, single spaces (REVERIE writes
+/// `#` for a space: `air#conditioner`).
+pub fn normalise_name(name: &str) -> String {
+    name.replace('#', " ")
+        .split_whitespace()
+        .collect::<Vec<_>>()
+        .join(" ")
+        .to_lowercase()
+}
+
+impl CategoryMap {
+    /// Reads the TSV: its `raw_category`, `category`, `mpcat40index` and `mpcat40`
+    /// columns (found by header name).
+    pub fn load(path: &Path) -> Result<CategoryMap, SemanticError> {
+        let text = std::fs::read_to_string(path).map_err(|e| file_err(path, e.to_string()))?;
+        let mut lines = text.lines();
+        let header: Vec<&str> = lines
+            .next()
+            .ok_or_else(|| file_err(path, "empty file"))?
+            .split('\t')
+            .collect();
+        let col = |name: &str| {
+            header
+                .iter()
+                .position(|h| h.trim() == name)
+                .ok_or_else(|| file_err(path, format!("line 1: no `{name}` column")))
+        };
+        let (raw, category, index, class) = (
+            col("raw_category")?,
+            col("category")?,
+            col("mpcat40index")?,
+            col("mpcat40")?,
+        );
+        // Indices 0 (void) to 40, and any beyond that the table uses (Matterport3D's has 41,
+        // `unlabeled`).
+        let mut mpcat40 = vec![String::new(); 41];
+        mpcat40[0] = "void".into();
+        let mut by_name = HashMap::new();
+        for (i, line) in lines.enumerate() {
+            if line.trim().is_empty() {
+                continue;
+            }
+            let f: Vec<&str> = line.split('\t').collect();
+            let field = |c: usize| {
+                f.get(c).map(|s| s.trim()).ok_or_else(|| {
+                    file_err(
+                        path,
+                        format!("line {}: {} fields, expected {}", i + 2, f.len(), header.len()),
+                    )
+                })
+            };
+            let k: usize = field(index)?.parse().ok().filter(|&k| k < 256).ok_or_else(|| {
+                file_err(
+                    path,
+                    format!("line {}: mpcat40index {:?} is not 0–255", i + 2, f[index]),
+                )
+            })?;
+            if k >= mpcat40.len() {
+                mpcat40.resize(k + 1, String::new());
+            }
+            mpcat40[k] = field(class)?.to_owned();
+            // The raw name wins over a cleaned category of the same spelling.
+            let (raw, category) = (normalise_name(field(raw)?), normalise_name(field(category)?));
+            by_name.entry(raw.replace(' ', "")).or_insert(k);
+            by_name.insert(raw, k);
+            by_name.entry(category.replace(' ', "")).or_insert(k);
+            by_name.entry(category).or_insert(k);
+        }
+        for (k, name) in mpcat40.iter_mut().enumerate() {
+            if name.is_empty() {
+                *name = format!("mpcat40_{k}");
+            }
+        }
+        Ok(CategoryMap { mpcat40, by_name })
+    }
+
+    /// The mpcat40 class of a raw name, `None` when the table does not list it (with or
+    /// without its spaces: `arm chair` is `armchair`).
+    pub fn class_of(&self, name: &str) -> Option<usize> {
+        let name = normalise_name(name);
+        self.by_name
+            .get(&name)
+            .or_else(|| self.by_name.get(&name.replace(' ', "")))
+            .copied()
+    }
+}
+
+/// One object of a REVERIE viewpoint file: its name and its box in each view it is seen
+/// in.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ObjectBoxes {
+    pub name: String,
+    /// (view 0–35, [x, y, w, h]).
+    pub boxes: Vec<(usize, [f64; 4])>,
+}
+
+/// The path of a viewpoint's REVERIE file.
+pub fn bbox_path(dir: &Path, scan: &str, viewpoint: &str) -> PathBuf {
+    dir.join(format!("{scan}_{viewpoint}.json"))
+}
+
+/// Reads one REVERIE file `{viewpoint: {object_id: {name, visible_pos, bbox2d}}}`.
+/// `Ok(None)` when the file does not exist (the release has none for the viewpoint).
+pub fn read_objects(path: &Path, viewpoint: &str) -> Result<Option<Vec<ObjectBoxes>>, SemanticError> {
+    if !path.exists() {
+        return Ok(None);
+    }
+    let value = read_json(path)?;
+    let top = value
+        .as_object()
+        .ok_or_else(|| file_err(path, "expected a JSON object keyed by viewpoint"))?;
+    let objects = match top.get(viewpoint) {
+        Some(o) => o,
+        None if top.is_empty() => return Ok(Some(Vec::new())),
+        None => {
+            let keys: Vec<&String> = top.keys().take(3).collect();
+            return Err(file_err(
+                path,
+                format!("no entry for viewpoint {viewpoint} (keys: {keys:?})"),
+            ));
+        }
+    };
+    let objects = objects.as_object().ok_or_else(|| {
+        file_err(
+            path,
+            format!("viewpoint {viewpoint}: expected an object keyed by object id"),
+        )
+    })?;
+    let mut out = Vec::with_capacity(objects.len());
+    for (id, object) in objects {
+        let bad = |reason: String| file_err(path, format!("viewpoint {viewpoint}: object {id}: {reason}"));
+        let name = object
+            .get("name")
+            .and_then(|n| n.as_str())
+            .ok_or_else(|| bad("no `name` string".into()))?;
+        let views = object
+            .get("visible_pos")
+            .and_then(|v| v.as_array())
+            .ok_or_else(|| bad("no `visible_pos` array".into()))?;
+        let boxes = object
+            .get("bbox2d")
+            .and_then(|v| v.as_array())
+            .ok_or_else(|| bad("no `bbox2d` array".into()))?;
+        if views.len() != boxes.len() {
+            return Err(bad(format!(
+                "{} views in visible_pos but {} boxes in bbox2d",
+                views.len(),
+                boxes.len()
+            )));
+        }
+        let mut list = Vec::with_capacity(views.len());
+        for (v, b) in views.iter().zip(boxes) {
+            let view = v
+                .as_u64()
+                .filter(|&v| (v as usize) < VIEWS)
+                .ok_or_else(|| bad(format!("view index {v} outside 0–35")))? as usize;
+            let b = b
+                .as_array()
+                .filter(|b| b.len() == 4)
+                .and_then(|b| b.iter().map(|x| x.as_f64()).collect::<Option<Vec<f64>>>())
+                .ok_or_else(|| bad(format!("view {view}: box {b} is not [x, y, w, h]")))?;
+            if b[2] < 0.0 || b[3] < 0.0 {
+                return Err(bad(format!("view {view}: box {b:?} has a negative size")));
+            }
+            list.push((view, [b[0], b[1], b[2], b[3]]));
+        }
+        out.push(ObjectBoxes {
+            name: name.to_owned(),
+            boxes: list,
+        });
+    }
+    Ok(Some(out))
+}
+
+/// The area of the union of axis-aligned boxes `[x, y, w, h]`, clipped to the image.
+pub fn union_area(boxes: &[[f64; 4]]) -> f64 {
+    let clipped: Vec<[f64; 4]> = boxes
+        .iter()
+        .map(|b| {
+            [
+                b[0].clamp(0.0, IMAGE_W),
+                b[1].clamp(0.0, IMAGE_H),
+                (b[0] + b[2]).clamp(0.0, IMAGE_W),
+                (b[1] + b[3]).clamp(0.0, IMAGE_H),
+            ]
+        })
+        .filter(|b| b[2] > b[0] && b[3] > b[1])
+        .collect();
+    if clipped.len() <= 1 {
+        return clipped.first().map_or(0.0, |b| (b[2] - b[0]) * (b[3] - b[1]));
+    }
+    // Coordinate compression: a grid of every box edge, each cell counted once if any
+    // box covers it. A view has a few dozen boxes at most.
+    let mut xs: Vec<f64> = clipped.iter().flat_map(|b| [b[0], b[2]]).collect();
+    let mut ys: Vec<f64> = clipped.iter().flat_map(|b| [b[1], b[3]]).collect();
+    xs.sort_by(f64::total_cmp);
+    xs.dedup();
+    ys.sort_by(f64::total_cmp);
+    ys.dedup();
+    let mut area = 0.0;
+    for x in xs.windows(2) {
+        let cx = 0.5 * (x[0] + x[1]);
+        for y in ys.windows(2) {
+            let cy = 0.5 * (y[0] + y[1]);
+            if clipped
+                .iter()
+                .any(|b| b[0] <= cx && cx < b[2] && b[1] <= cy && cy < b[3])
+            {
+                area += (x[1] - x[0]) * (y[1] - y[0]);
+            }
+        }
+    }
+    area
+}
+
+/// What [`write_objects`] did.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct ObjectsReport {
+    pub output: String,
+    pub viewpoints: usize,
+    pub dim: usize,
+    pub classes: Vec<String>,
+    /// Viewpoints with no file in the release: written as all-zero rows.
+    pub missing_files: usize,
+    /// Viewpoints whose file lists no object: all-zero rows as well.
+    pub no_objects: usize,
+    pub objects: usize,
+    /// Objects whose name the category table does not list: counted as void.
+    pub unmapped_objects: usize,
+    pub unmapped_names: Vec<String>,
+    pub combine: String,
+    pub transform: String,
+    pub seconds: f64,
+}
+
+/// Options of [`write_objects`].
+#[derive(Debug, Clone)]
+pub struct ObjectsOptions {
+    pub classes: Classes,
+    pub combine: Combine,
+    pub transform: Transform,
+    /// Buildings the raw-name counts are taken from (raw classes only).
+    pub training_scans: Vec<String>,
+    /// Take the class list from this store's `objects` group instead of counting.
+    pub classes_from: Option<PathBuf>,
+    pub dtype: Dtype,
+}
+
+/// The channel of each object name: the class list and a name → channel function.
+struct ClassChannels {
+    names: Vec<String>,
+    raw: HashMap<String, usize>,
+    /// Channel of mpcat40 class k.
+    mpcat_offset: usize,
+}
+
+impl ClassChannels {
+    fn channel(&self, map: &CategoryMap, name: &str) -> (usize, bool) {
+        let norm = normalise_name(name);
+        if let Some(&c) = self.raw.get(&norm) {
+            return (c, true);
+        }
+        match map.class_of(&norm) {
+            Some(k) => (self.mpcat_offset + k, true),
+            None => (self.mpcat_offset, false),
+        }
+    }
+}
+
+fn class_channels(
+    world: &World,
+    bbox_dir: &Path,
+    map: &CategoryMap,
+    options: &ObjectsOptions,
+) -> Result<ClassChannels, SemanticError> {
+    let mpcat_names = |prefix: &str| {
+        map.mpcat40
+            .iter()
+            .map(|n| format!("{prefix}{n}"))
+            .collect::<Vec<_>>()
+    };
+    if let Some(from) = &options.classes_from {
+        let store = FeatureStore::open_with(from, false)?;
+        let group = store
+            .channels()
+            .and_then(|c| c.group("objects"))
+            .ok_or_else(|| file_err(from, "has no `objects` channel group to take the classes from"))?;
+        let names = group.names.clone();
+        let mpcat_offset = names
+            .iter()
+            .position(|n| n == "mpcat40:void" || n == "void")
+            .ok_or_else(|| file_err(from, "objects group has no void channel"))?;
+        let raw = names[..mpcat_offset]
+            .iter()
+            .enumerate()
+            .map(|(i, n)| (n.clone(), i))
+            .collect();
+        return Ok(ClassChannels {
+            names,
+            raw,
+            mpcat_offset,
+        });
+    }
+    match options.classes {
+        Classes::Mpcat40 => Ok(ClassChannels {
+            names: mpcat_names(""),
+            raw: HashMap::new(),
+            mpcat_offset: 0,
+        }),
+        Classes::Raw { min_count } => {
+            let training: HashSet<&str> = options.training_scans.iter().map(String::as_str).collect();
+            let mut counts: BTreeMap<String, usize> = BTreeMap::new();
+            for scan in world.scans().iter().filter(|s| training.contains(s.name())) {
+                for vp in scan.viewpoint_ids() {
+                    let path = bbox_path(bbox_dir, scan.name(), vp);
+                    for o in read_objects(&path, vp)?.unwrap_or_default() {
+                        *counts.entry(normalise_name(&o.name)).or_default() += 1;
+                    }
+                }
+            }
+            let mut kept: Vec<(String, usize)> = counts
+                .into_iter()
+                .filter(|(_, c)| *c >= min_count.max(1))
+                .collect();
+            kept.sort_by(|a, b| b.1.cmp(&a.1).then_with(|| a.0.cmp(&b.0)));
+            let mut names: Vec<String> = kept.into_iter().map(|(n, _)| n).collect();
+            let raw = names.iter().enumerate().map(|(i, n)| (n.clone(), i)).collect();
+            let mpcat_offset = names.len();
+            names.extend(mpcat_names("mpcat40:"));
+            Ok(ClassChannels {
+                names,
+                raw,
+                mpcat_offset,
+            })
+        }
+    }
+}
+
+/// Writes object features of every viewpoint of `world` to `output`.
+pub fn write_objects(
+    world: &World,
+    bbox_dir: &Path,
+    mapping: &Path,
+    output: &Path,
+    options: &ObjectsOptions,
+) -> Result<ObjectsReport, SemanticError> {
+    let start = std::time::Instant::now();
+    if !bbox_dir.is_dir() {
+        return Err(file_err(
+            bbox_dir,
+            "not a folder of REVERIE `<scan>_<viewpoint>.json` files",
+        ));
+    }
+    let map = CategoryMap::load(mapping)?;
+    let classes = class_channels(world, bbox_dir, &map, options)?;
+    let dim = classes.names.len();
+    let about = format!(
+        "REVERIE boxes: {} of each class's boxes as a share of the 640x480 view{}",
+        match options.combine {
+            Combine::Union => "union",
+            Combine::Sum => "summed area",
+        },
+        match options.transform {
+            Transform::Share => "",
+            Transform::Sqrt => ", square-rooted",
+        }
+    );
+    let channels = Channels::single("objects", dim, classes.names.clone(), &about);
+    let mut writer =
+        StoreWriter::create_with_channels(output, world.keys(), dim, options.dtype, Some(&channels))?;
+    let mut report = ObjectsReport {
+        output: output.display().to_string(),
+        dim,
+        classes: classes.names.clone(),
+        combine: format!("{:?}", options.combine).to_lowercase(),
+        transform: format!("{:?}", options.transform).to_lowercase(),
+        ..Default::default()
+    };
+    let mut unmapped: BTreeMap<String, usize> = BTreeMap::new();
+    let mut row = vec![0.0f32; VIEWS * dim];
+    let mut per_cell: HashMap<(usize, usize), Vec<[f64; 4]>> = HashMap::new();
+    for scan in world.scans() {
+        for vp in scan.viewpoint_ids() {
+            row.fill(0.0);
+            per_cell.clear();
+            report.viewpoints += 1;
+            let path = bbox_path(bbox_dir, scan.name(), vp);
+            match read_objects(&path, vp)? {
+                None => report.missing_files += 1,
+                Some(objects) if objects.is_empty() => report.no_objects += 1,
+                Some(objects) => {
+                    for o in objects {
+                        report.objects += 1;
+                        let (channel, mapped) = classes.channel(&map, &o.name);
+                        if !mapped {
+                            report.unmapped_objects += 1;
+                            *unmapped.entry(normalise_name(&o.name)).or_default() += 1;
+                        }
+                        for (view, b) in o.boxes {
+                            per_cell.entry((view, channel)).or_default().push(b);
+                        }
+                    }
+                }
+            }
+            for (&(view, channel), boxes) in &per_cell {
+                let area = match options.combine {
+                    Combine::Union => union_area(boxes),
+                    Combine::Sum => boxes.iter().map(|b| union_area(std::slice::from_ref(b))).sum(),
+                };
+                let share = (area / (IMAGE_W * IMAGE_H)).min(1.0);
+                row[view * dim + channel] = match options.transform {
+                    Transform::Share => share,
+                    Transform::Sqrt => share.sqrt(),
+                } as f32;
+            }
+            writer.push_row(&row)?;
+        }
+    }
+    writer.finish()?;
+    report.unmapped_names = unmapped.into_keys().collect();
+    report.seconds = start.elapsed().as_secs_f64();
+    Ok(report)
+}
+
+/// The caption of view `view` (0–35, R2R's discretisation: elevation −30°, 0°, +30° by
+/// thirds, heading 30°·(view mod 12) absolute, clockwise) in NavGPT's release: the heading
+/// sector whose centre 45°·s is nearest (there are no ties: 30°·k is never 22.5° + 45°·m)
+/// and the line of its elevation (0: `down`, 1: `middle`, 2: `top`).
+pub fn caption_of_view(view: usize) -> (usize, usize) {
+    assert!(view < VIEWS, "view {view} outside 0–35");
+    let heading = 30 * (view % 12);
+    // round(heading / 45) mod 8, in integers: (2·heading + 45) div 90.
+    let sector = ((2 * heading + 45) / 90) % SECTORS;
+    (sector, view / 12)
+}
+
+/// The sector of an absolute heading in degrees (NavGPT's objects list).
+pub fn sector_of_heading(degrees: f64) -> usize {
+    ((degrees.rem_euclid(360.0) / 45.0).round() as usize) % SECTORS
+}
+
+const CAPTION_LINES: [&str; 3] = ["down", "middle", "top"];
+
+/// Words of a caption line: lower-case alphabetic runs of two letters or more, without
+/// the words every caption has.
+pub fn caption_words(text: &str) -> Vec<String> {
+    const STOP: [&str; 16] = [
+        "a", "an", "the", "of", "in", "on", "with", "and", "is", "are", "there", "to", "it", "at", "that",
+        "this",
+    ];
+    text.split(|c: char| !c.is_ascii_alphabetic())
+        .filter(|w| w.len() >= 2)
+        .map(str::to_ascii_lowercase)
+        .filter(|w| !STOP.contains(&w.as_str()))
+        .collect()
+}
+
+/// One viewpoint's captions: `[sector][line]`.
+pub type Captions = Vec<[String; 3]>;
+
+/// Reads a NavGPT `observations_list/<scan>.json`: `{viewpoint: [8 strings]}`, each three
+/// lines `down: …`, `middle: …`, `top: …`.
+pub fn read_captions(path: &Path) -> Result<HashMap<String, Captions>, SemanticError> {
+    let value = read_json(path)?;
+    let top = value
+        .as_object()
+        .ok_or_else(|| file_err(path, "expected a JSON object keyed by viewpoint"))?;
+    let mut out = HashMap::with_capacity(top.len());
+    for (vp, sectors) in top {
+        let sectors = sectors.as_array().filter(|s| s.len() == SECTORS).ok_or_else(|| {
+            file_err(
+                path,
+                format!("viewpoint {vp}: expected an array of {SECTORS} strings"),
+            )
+        })?;
+        let mut list = Vec::with_capacity(SECTORS);
+        for (s, text) in sectors.iter().enumerate() {
+            let text = text
+                .as_str()
+                .ok_or_else(|| file_err(path, format!("viewpoint {vp}: sector {s} is not a string")))?;
+            let mut lines: [String; 3] = Default::default();
+            for line in text.lines() {
+                if let Some((label, rest)) = line.split_once(':')
+                    && let Some(k) = CAPTION_LINES.iter().position(|l| *l == label.trim())
+                {
+                    lines[k] = rest.trim().to_owned();
+                }
+            }
+            if let Some(k) = lines.iter().position(String::is_empty) {
+                return Err(file_err(
+                    path,
+                    format!("viewpoint {vp}: sector {s} has no `{}:` line", CAPTION_LINES[k]),
+                ));
+            }
+            list.push(lines);
+        }
+        out.insert(vp.clone(), list);
+    }
+    Ok(out)
+}
+
+pub fn captions_path(dir: &Path, scan: &str) -> PathBuf {
+    dir.join(format!("{scan}.json"))
+}
+
+/// The `size` most frequent caption words (count of caption lines containing them, ties
+/// by the word) of the training buildings `scans`.
+pub fn caption_vocab(dir: &Path, scans: &[String], size: usize) -> Result<Vec<String>, SemanticError> {
+    let mut counts: HashMap<String, usize> = HashMap::new();
+    for scan in scans {
+        for captions in read_captions(&captions_path(dir, scan))?.values() {
+            for line in captions.iter().flatten() {
+                let words: HashSet<String> = caption_words(line).into_iter().collect();
+                for w in words {
+                    *counts.entry(w).or_default() += 1;
+                }
+            }
+        }
+    }
+    let mut words: Vec<(String, usize)> = counts.into_iter().collect();
+    words.sort_by(|a, b| b.1.cmp(&a.1).then_with(|| a.0.cmp(&b.0)));
+    Ok(words.into_iter().take(size).map(|(w, _)| w).collect())
+}
+
+/// A vocabulary saved before: a store's `captions` group, or a text file of one word per
+/// line.
+pub fn read_vocab(path: &Path) -> Result<Vec<String>, SemanticError> {
+    if let Ok(store) = FeatureStore::open_with(path, false) {
+        let group = store
+            .channels()
+            .and_then(|c| c.group("captions"))
+            .ok_or_else(|| file_err(path, "a feature store without a `captions` channel group"))?;
+        return Ok(group.names.clone());
+    }
+    let text = std::fs::read_to_string(path).map_err(|e| file_err(path, e.to_string()))?;
+    let words: Vec<String> = text
+        .lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty())
+        .map(str::to_owned)
+        .collect();
+    if words.is_empty() {
+        return Err(file_err(path, "empty vocabulary"));
+    }
+    let mut seen = HashSet::new();
+    if let Some((i, w)) = words.iter().enumerate().find(|(_, w)| !seen.insert(w.as_str())) {
+        return Err(file_err(
+            path,
+            format!("line {}: word {w:?} appears twice", i + 1),
+        ));
+    }
+    Ok(words)
+}
+
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct CaptionsReport {
+    pub output: String,
+    pub viewpoints: usize,
+    pub dim: usize,
+    /// Viewpoints the release has no captions for: all-zero rows.
+    pub missing_viewpoints: usize,
+    /// Scans without a captions file: all their rows zero.
+    pub missing_scans: Vec<String>,
+    /// Mean share of a view's caption words that are in the vocabulary.
+    pub word_coverage: f64,
+    pub seconds: f64,
+}
+
+/// Writes caption bag-of-words features (1 where the view's caption line has the word)
+/// of every viewpoint of `world`.
+pub fn write_captions(
+    world: &World,
+    dir: &Path,
+    vocab: Vec<String>,
+    output: &Path,
+    dtype: Dtype,
+) -> Result<CaptionsReport, SemanticError> {
+    let start = std::time::Instant::now();
+    if !dir.is_dir() {
+        return Err(file_err(
+            dir,
+            "not a folder of NavGPT `<scan>.json` caption files",
+        ));
+    }
+    let dim = vocab.len();
+    if dim == 0 {
+        return Err(SemanticError::Other("the caption vocabulary is empty".into()));
+    }
+    let index: HashMap<&str, usize> = vocab.iter().enumerate().map(|(i, w)| (w.as_str(), i)).collect();
+    let channels = Channels::single(
+        "captions",
+        dim,
+        vocab.clone(),
+        "NavGPT BLIP-2 captions: 1 where the view's caption line (its heading sector and elevation) has the word",
+    );
+    let mut writer = StoreWriter::create_with_channels(output, world.keys(), dim, dtype, Some(&channels))?;
+    let mut report = CaptionsReport {
+        output: output.display().to_string(),
+        dim,
+        ..Default::default()
+    };
+    let (mut covered, mut total) = (0usize, 0usize);
+    let mut row = vec![0.0f32; VIEWS * dim];
+    for scan in world.scans() {
+        let path = captions_path(dir, scan.name());
+        let captions = if path.exists() {
+            read_captions(&path)?
+        } else {
+            report.missing_scans.push(scan.name().to_owned());
+            HashMap::new()
+        };
+        for vp in scan.viewpoint_ids() {
+            row.fill(0.0);
+            report.viewpoints += 1;
+            match captions.get(vp) {
+                None => report.missing_viewpoints += 1,
+                Some(c) => {
+                    for view in 0..VIEWS {
+                        let (sector, line) = caption_of_view(view);
+                        for w in caption_words(&c[sector][line]) {
+                            total += 1;
+                            if let Some(&k) = index.get(w.as_str()) {
+                                covered += 1;
+                                row[view * dim + k] = 1.0;
+                            }
+                        }
+                    }
+                }
+            }
+            writer.push_row(&row)?;
+        }
+    }
+    writer.finish()?;
+    report.word_coverage = if total == 0 {
+        0.0
+    } else {
+        covered as f64 / total as f64
+    };
+    report.seconds = start.elapsed().as_secs_f64();
+    Ok(report)
+}
+
+/// The concatenation of stores over the same viewpoints (rows in the first store's
+/// order), each input one channel group (its own groups when it has metadata, else one
+/// named by its file stem); groups named in `keep` are never dropped.
+pub fn concat(
+    inputs: &[PathBuf],
+    output: &Path,
+    keep: &[String],
+    dtype: Dtype,
+) -> Result<Channels, SemanticError> {
+    if inputs.is_empty() {
+        return Err(SemanticError::Other("no input stores to concatenate".into()));
+    }
+    let stores = inputs
+        .iter()
+        .map(|p| FeatureStore::open(p))
+        .collect::<Result<Vec<_>, _>>()?;
+    let mut groups = Vec::new();
+    let mut at = 0;
+    for (store, path) in stores.iter().zip(inputs) {
+        let own = match store.channels() {
+            Some(c) => c.groups.clone(),
+            None => vec![ChannelGroup {
+                name: path
+                    .file_stem()
+                    .map(|s| s.to_string_lossy().into_owned())
+                    .unwrap_or_default(),
+                start: 0,
+                len: store.dim(),
+                keep: false,
+                names: Vec::new(),
+                about: format!(
+                    "from {}",
+                    path.file_name().map(|s| s.to_string_lossy()).unwrap_or_default()
+                ),
+            }],
+        };
+        for mut g in own {
+            g.start += at;
+            groups.push(g);
+        }
+        at += store.dim();
+    }
+    for name in keep {
+        let g = groups.iter_mut().find(|g| &g.name == name).ok_or_else(|| {
+            SemanticError::Other(format!("--envdrop-keep {name}: no channel group of that name"))
+        })?;
+        g.keep = true;
+    }
+    let channels = Channels { groups };
+    channels
+        .validate(at)
+        .map_err(|reason| file_err(output, format!("channel groups: {reason}")))?;
+    let first = &stores[0];
+    let rows: Vec<Vec<u32>> = stores[1..]
+        .iter()
+        .zip(&inputs[1..])
+        .map(|(s, path)| {
+            if s.len() != first.len() {
+                return Err(file_err(
+                    path,
+                    format!(
+                        "{} viewpoints, {} has {}",
+                        s.len(),
+                        inputs[0].display(),
+                        first.len()
+                    ),
+                ));
+            }
+            first
+                .keys()
+                .iter()
+                .map(|(scan, vp)| {
+                    s.row_of(scan, vp)
+                        .ok_or_else(|| file_err(path, format!("no row for scan {scan} viewpoint {vp}")))
+                })
+                .collect()
+        })
+        .collect::<Result<_, _>>()?;
+    let mut writer =
+        StoreWriter::create_with_channels(output, first.keys().to_vec(), at, dtype, Some(&channels))?;
+    let mut row = vec![0.0f32; VIEWS * at];
+    let mut part: Vec<Vec<f32>> = stores.iter().map(|s| vec![0.0f32; VIEWS * s.dim()]).collect();
+    for r in 0..first.len() as u32 {
+        first.read_row(r, &mut part[0]);
+        for (i, s) in stores.iter().enumerate().skip(1) {
+            s.read_row(rows[i - 1][r as usize], &mut part[i]);
+        }
+        for view in 0..VIEWS {
+            let mut col = view * at;
+            for (s, p) in stores.iter().zip(&part) {
+                let d = s.dim();
+                row[col..col + d].copy_from_slice(&p[view * d..(view + 1) * d]);
+                col += d;
+            }
+        }
+        writer.push_row(&row)?;
+    }
+    writer.finish()?;
+    Ok(channels)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fixture;
+
+    fn world(dir: &Path) -> World {
+        fixture::write_dataset(dir).unwrap();
+        World::load(dir).unwrap()
+    }
+
+    const MAPPING: &str = "index\traw_category\tcategory\tcount\tmpcat40index\tmpcat40\n\
+        1\tchair\tchair\t10\t3\tchair\n\
+        2\tarmchair\tchair\t4\t3\tchair\n\
+        3\tpicture\tpicture\t9\t6\tpicture\n\
+        4\twall\twall\t9\t1\twall\n";
+
+    fn write_bbox(dir: &Path, vp: &str, objects: serde_json::Value) {
+        std::fs::create_dir_all(dir).unwrap();
+        std::fs::write(
+            bbox_path(dir, fixture::SCAN, vp),
+            serde_json::to_string(&serde_json::json!({ vp: objects })).unwrap(),
+        )
+        .unwrap();
+    }
+
+    #[test]
+    fn union_area_counts_overlaps_once_and_clips_to_the_image() {
+        assert_eq!(union_area(&[[0.0, 0.0, 10.0, 10.0]]), 100.0);
+        // Two 10×10 boxes overlapping in a 5×10 strip: 150.
+        assert_eq!(
+            union_area(&[[0.0, 0.0, 10.0, 10.0], [5.0, 0.0, 10.0, 10.0]]),
+            150.0
+        );
+        // One inside another.
+        assert_eq!(union_area(&[[0.0, 0.0, 10.0, 10.0], [2.0, 2.0, 3.0, 3.0]]), 100.0);
+        // Past the right edge: 630..650 keeps 10 columns.
+        assert_eq!(union_area(&[[630.0, 0.0, 20.0, 2.0]]), 20.0);
+        assert_eq!(union_area(&[]), 0.0);
+    }
+
+    #[test]
+    fn object_features_are_the_hand_computed_shares() {
+        let dir = tempfile::tempdir().unwrap();
+        let w = world(dir.path());
+        let (bbox, mapping) = (dir.path().join("bbox"), dir.path().join("map.tsv"));
+        std::fs::write(&mapping, MAPPING).unwrap();
+        // A: a chair in views 0 and 13, an armchair (also mpcat40 chair) overlapping it in
+        // view 0, a picture in view 35 and an unlisted name in view 1.
+        write_bbox(
+            &bbox,
+            fixture::A,
+            serde_json::json!({
+                "1": {"name": "chair", "visible_pos": [0, 13], "bbox2d": [[0, 0, 320, 240], [0, 0, 640, 480]]},
+                "2": {"name": "Arm#chair", "visible_pos": [0], "bbox2d": [[160, 0, 320, 240]]},
+                "3": {"name": "picture", "visible_pos": [35], "bbox2d": [[600, 400, 100, 100]]},
+                "4": {"name": "gizmo", "visible_pos": [1], "bbox2d": [[0, 0, 64, 48]]}
+            }),
+        );
+        write_bbox(&bbox, fixture::B, serde_json::json!({}));
+        let out = dir.path().join("objects.r2rf");
+        let options = ObjectsOptions {
+            classes: Classes::Mpcat40,
+            combine: Combine::Union,
+            transform: Transform::Share,
+            training_scans: vec![],
+            classes_from: None,
+            dtype: Dtype::F32,
+        };
+        let report = write_objects(&w, &bbox, &mapping, &out, &options).unwrap();
+        assert_eq!(report.dim, 41);
+        assert_eq!((report.objects, report.unmapped_objects), (4, 1));
+        assert_eq!(report.unmapped_names, vec!["gizmo".to_owned()]);
+        assert_eq!(report.no_objects, 1, "B's file lists nothing");
+        assert_eq!(report.missing_files, w.keys().len() - 2);
+        let store = FeatureStore::open(&out).unwrap();
+        assert_eq!(store.channels().unwrap().groups[0].names[3], "chair");
+        let row = store.row_of(fixture::SCAN, fixture::A).unwrap();
+        let mut v = vec![0.0f32; 41];
+        store.read_view(row, 0, &mut v);
+        // Union of [0,320]×[0,240] and [160,480]×[0,240]: 480·240 of 640·480 = 0.375.
+        assert_eq!(v[3], 0.375);
+        assert_eq!(v.iter().sum::<f32>(), 0.375);
+        store.read_view(row, 13, &mut v);
+        assert_eq!(v[3], 1.0);
+        store.read_view(row, 35, &mut v);
+        // Clipped to 40×80 of the image.
+        assert_eq!(v[6], (40.0 * 80.0 / (640.0 * 480.0)) as f32);
+        store.read_view(row, 1, &mut v);
+        assert_eq!(v[0], 0.01, "the unlisted name counts as void");
+        let b = store.row_of(fixture::SCAN, fixture::B).unwrap();
+        let mut all = vec![0.0f32; 36 * 41];
+        store.read_row(b, &mut all);
+        assert!(all.iter().all(|&x| x == 0.0));
+
+        // Sum instead of union: 0.25 + 0.25 in view 0.
+        let sum = ObjectsOptions {
+            combine: Combine::Sum,
+            transform: Transform::Sqrt,
+            ..options.clone()
+        };
+        write_objects(&w, &bbox, &mapping, &out, &sum).unwrap();
+        let store = FeatureStore::open(&out).unwrap();
+        store.read_view(row, 0, &mut v);
+        assert_eq!(v[3], 0.5f64.sqrt() as f32);
+
+        // Raw classes, counted per object: chair, arm chair, picture, gizmo once each, so
+        // min-count 1 keeps all four names, then the 41 mpcat40 channels.
+        let raw = ObjectsOptions {
+            classes: Classes::Raw { min_count: 1 },
+            training_scans: vec![fixture::SCAN.into()],
+            ..options.clone()
+        };
+        let report = write_objects(&w, &bbox, &mapping, &out, &raw).unwrap();
+        assert_eq!(report.dim, 4 + 41);
+        assert_eq!(report.unmapped_objects, 0, "every raw name has its channel");
+        // No training building: no raw channel, every name goes to its mpcat40 class.
+        let none = ObjectsOptions {
+            training_scans: vec!["elsewhere".into()],
+            ..raw.clone()
+        };
+        assert_eq!(write_objects(&w, &bbox, &mapping, &out, &none).unwrap().dim, 41);
+        // The class list of an earlier store is reused exactly.
+        write_objects(&w, &bbox, &mapping, &out, &raw).unwrap();
+        let again = dir.path().join("again.r2rf");
+        let from = ObjectsOptions {
+            training_scans: vec![],
+            classes_from: Some(out.clone()),
+            ..raw
+        };
+        let report = write_objects(&w, &bbox, &mapping, &again, &from).unwrap();
+        assert_eq!(
+            report.classes,
+            FeatureStore::open(&out).unwrap().channels().unwrap().groups[0].names
+        );
+    }
+
+    #[test]
+    fn bad_object_files_are_refused_naming_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let w = world(dir.path());
+        let (bbox, mapping) = (dir.path().join("bbox"), dir.path().join("map.tsv"));
+        std::fs::write(&mapping, MAPPING).unwrap();
+        let options = ObjectsOptions {
+            classes: Classes::Mpcat40,
+            combine: Combine::Union,
+            transform: Transform::Share,
+            training_scans: vec![],
+            classes_from: None,
+            dtype: Dtype::F32,
+        };
+        let out = dir.path().join("o.r2rf");
+        let check = |expect: &str| {
+            let e = write_objects(&w, &bbox, &mapping, &out, &options)
+                .unwrap_err()
+                .to_string();
+            let file = format!("{}_{}.json", fixture::SCAN, fixture::A);
+            assert!(e.contains(&file) && e.contains(expect), "{e}");
+        };
+        write_bbox(
+            &bbox,
+            fixture::A,
+            serde_json::json!({"7": {"name": "chair", "visible_pos": [36], "bbox2d": [[0, 0, 1, 1]]}}),
+        );
+        check("view index 36 outside 0–35");
+        write_bbox(
+            &bbox,
+            fixture::A,
+            serde_json::json!({"7": {"name": "chair", "visible_pos": [1, 2], "bbox2d": [[0, 0, 1, 1]]}}),
+        );
+        check("2 views in visible_pos but 1 boxes");
+        std::fs::write(bbox_path(&bbox, fixture::SCAN, fixture::A), "{\"aaaa\": {").unwrap();
+        check("not valid JSON: line 1");
+        std::fs::write(bbox_path(&bbox, fixture::SCAN, fixture::A), "").unwrap();
+        check("empty file");
+        let missing = dir.path().join("nowhere");
+        let e = write_objects(&w, &missing, &mapping, &out, &options)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("nowhere"), "{e}");
+    }
+
+    #[test]
+    fn views_map_to_the_nearest_sector_and_their_elevation_line() {
+        // Headings 0, 30, ..., 330 → sectors 0 1 1 2 3 3 4 5 5 6 7 7.
+        let sectors: Vec<usize> = (0..12).map(|v| caption_of_view(v).0).collect();
+        assert_eq!(sectors, vec![0, 1, 1, 2, 3, 3, 4, 5, 5, 6, 7, 7]);
+        assert_eq!(caption_of_view(0).1, 0, "views 0–11 look down");
+        assert_eq!(caption_of_view(12).1, 1);
+        assert_eq!(caption_of_view(35), (7, 2));
+        for view in 0..36 {
+            let (s, line) = caption_of_view(view);
+            // The view's heading is within 30° of its sector's centre, and the same
+            // heading at each elevation takes the same sector.
+            let heading = 30.0 * (view % 12) as f64;
+            let gap = (heading - 45.0 * s as f64).rem_euclid(360.0);
+            assert!(gap.min(360.0 - gap) <= 15.0 + 1e-9, "view {view}");
+            assert_eq!(sector_of_heading(heading), s);
+            assert_eq!(caption_of_view(view % 12 + 12 * line).0, s);
+        }
+        assert_eq!(sector_of_heading(359.0), 0);
+        assert_eq!(sector_of_heading(-44.0), 7);
+    }
+
+    fn write_captions_file(dir: &Path, scan: &str, value: serde_json::Value) {
+        std::fs::create_dir_all(dir).unwrap();
+        std::fs::write(captions_path(dir, scan), serde_json::to_string(&value).unwrap()).unwrap();
+    }
+
+    fn sectors(word: &str) -> Vec<String> {
+        (0..8)
+            .map(|s| format!("down: a {word}{s} floor\nmiddle: the hall {s}\ntop: a lamp"))
+            .collect()
+    }
+
+    #[test]
+    fn caption_features_round_trip_the_view_mapping_and_the_vocabulary() {
+        let dir = tempfile::tempdir().unwrap();
+        let w = world(dir.path());
+        let caps = dir.path().join("caps");
+        let mut a = sectors("rug");
+        a[5] = "down: zebra stairs\nmiddle: hall\ntop: lamp".into();
+        write_captions_file(
+            &caps,
+            fixture::SCAN,
+            serde_json::json!({ fixture::A: a, fixture::B: sectors("rug") }),
+        );
+        // An unseen building's captions hold a word no training building has.
+        write_captions_file(&caps, "unseen", serde_json::json!({ "v": sectors("okapi") }));
+        let vocab = caption_vocab(&caps, &[fixture::SCAN.to_owned()], 100).unwrap();
+        assert!(vocab.contains(&"zebra".to_owned()) && vocab.contains(&"lamp".to_owned()));
+        assert!(
+            !vocab.iter().any(|v| v.contains("okapi")),
+            "no word of an unseen building"
+        );
+        assert_eq!(
+            &vocab[..4],
+            ["hall", "lamp", "floor", "rug"],
+            "by lines containing them, then alphabetically"
+        );
+        let out = dir.path().join("captions.r2rf");
+        let report = write_captions(&w, &caps, vocab.clone(), &out, Dtype::F32).unwrap();
+        assert_eq!(report.missing_viewpoints, w.keys().len() - 2);
+        let store = FeatureStore::open(&out).unwrap();
+        let dim = store.dim();
+        let zebra = vocab.iter().position(|v| v == "zebra").unwrap();
+        let lamp = vocab.iter().position(|v| v == "lamp").unwrap();
+        let row = store.row_of(fixture::SCAN, fixture::A).unwrap();
+        let mut v = vec![0.0f32; dim];
+        for view in 0..36 {
+            store.read_view(row, view, &mut v);
+            let (s, line) = caption_of_view(view);
+            assert_eq!(v[zebra] == 1.0, s == 5 && line == 0, "view {view}");
+            assert_eq!(v[lamp] == 1.0, line == 2, "view {view}");
+        }
+        // Reused through the store: exactly the same words, in the same order.
+        assert_eq!(read_vocab(&out).unwrap(), vocab);
+        let text = dir.path().join("vocab.txt");
+        std::fs::write(&text, vocab.join("\n")).unwrap();
+        assert_eq!(read_vocab(&text).unwrap(), vocab);
+        std::fs::write(&text, "lamp\nhall\nlamp\n").unwrap();
+        assert!(read_vocab(&text).unwrap_err().to_string().contains("line 3"));
+        // A sector without its `top:` line is refused, naming file, viewpoint, sector.
+        let mut bad = sectors("rug");
+        bad[2] = "down: x\nmiddle: y".into();
+        write_captions_file(&caps, fixture::SCAN, serde_json::json!({ fixture::A: bad }));
+        let e = write_captions(&w, &caps, vocab, &out, Dtype::F32)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("house.json") && e.contains("aaaa") && e.contains("sector 2 has no `top:`"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn concatenation_keeps_rows_groups_and_the_kept_channels() {
+        let dir = tempfile::tempdir().unwrap();
+        let w = world(dir.path());
+        let geometry = dir.path().join("geometry.r2rf");
+        crate::geometry::write_geometry_store(&w, &geometry, 16, Dtype::F32).unwrap();
+        let caps = dir.path().join("caps");
+        write_captions_file(
+            &caps,
+            fixture::SCAN,
+            serde_json::json!({ fixture::A: sectors("rug") }),
+        );
+        let captions = dir.path().join("captions.r2rf");
+        let vocab = caption_vocab(&caps, &[fixture::SCAN.to_owned()], 3).unwrap();
+        write_captions(&w, &caps, vocab, &captions, Dtype::F32).unwrap();
+        let out = dir.path().join("all.r2rf");
+        let channels = concat(
+            &[geometry.clone(), captions.clone()],
+            &out,
+            &["geometry".into()],
+            Dtype::F16,
+        )
+        .unwrap();
+        let store = FeatureStore::open(&out).unwrap();
+        assert_eq!(store.dim(), 19);
+        assert_eq!(store.channels(), Some(&channels));
+        assert_eq!(store.kept_channels(), (0..16).collect::<Vec<_>>());
+        let g = FeatureStore::open(&geometry).unwrap();
+        let c = FeatureStore::open(&captions).unwrap();
+        let (mut row, mut gr, mut cr) = (vec![0.0; 36 * 19], vec![0.0; 36 * 16], vec![0.0; 36 * 3]);
+        for (scan, vp) in store.keys() {
+            store.read_row(store.row_of(scan, vp).unwrap(), &mut row);
+            g.read_row(g.row_of(scan, vp).unwrap(), &mut gr);
+            c.read_row(c.row_of(scan, vp).unwrap(), &mut cr);
+            for view in 0..36 {
+                for k in 0..16 {
+                    assert_eq!(
+                        row[view * 19 + k],
+                        half::f16::from_f32(gr[view * 16 + k]).to_f32()
+                    );
+                }
+                assert_eq!(&row[view * 19 + 16..view * 19 + 19], &cr[view * 3..view * 3 + 3]);
+            }
+        }
+        // The metadata is under the key-table checksum: an edited group name is caught.
+        let mut bytes = std::fs::read(&out).unwrap();
+        let at = bytes.windows(10).position(|w| w == b"\"geometry\"").unwrap();
+        bytes[at + 1] = b'G';
+        let edited = dir.path().join("edited.r2rf");
+        std::fs::write(&edited, bytes).unwrap();
+        let e = FeatureStore::open(&edited).unwrap_err().to_string();
+        assert!(e.contains("key table checksum mismatch"), "{e}");
+        let e = concat(&[geometry, captions], &out, &["colour".into()], Dtype::F16).unwrap_err();
+        assert!(e.to_string().contains("--envdrop-keep colour"), "{e}");
+    }
+}
