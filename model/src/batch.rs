@@ -80,6 +80,10 @@ pub struct Featurizer {
     /// An f16 host store's values as a tensor over its own memory, which the model's
     /// attention reads rows of in place ([`Rows`]).
     half_table: Option<crate::rows::StoreTable>,
+    /// The store's channels that no dropout may touch (its `keep` groups), ascending, and
+    /// the same as an index tensor on the device; empty and `None` for most stores.
+    kept: Vec<usize>,
+    kept_index: Option<Tensor>,
 }
 
 /// What perturbs the visual features a policy is shown.
@@ -148,6 +152,16 @@ impl EnvDropMask {
     /// The `D` multipliers.
     pub fn values(&self) -> &[f32] {
         &self.values
+    }
+
+    /// The mask with the channels `kept` (a store's never-dropped groups) left alone:
+    /// multiplier 1, so no draw removes them and none rescales them.
+    pub fn sparing(&self, kept: &[usize]) -> EnvDropMask {
+        let mut mask = self.clone();
+        for &k in kept {
+            mask.values[k] = 1.0;
+        }
+        mask
     }
 }
 
@@ -535,6 +549,10 @@ impl Featurizer {
         let orientation_table = Tensor::from_slice(&orient)
             .view([VIEWS as i64, VIEWS as i64, orientation as i64])
             .to_device(device);
+        let kept = store.kept_channels();
+        let kept_index = (!kept.is_empty()).then(|| {
+            Tensor::from_slice(&kept.iter().map(|&k| k as i64).collect::<Vec<_>>()).to_device(device)
+        });
         Ok(Featurizer {
             visual,
             orientation_table,
@@ -543,6 +561,8 @@ impl Featurizer {
             zero_row: count as i64,
             device,
             half_table,
+            kept,
+            kept_index,
         })
     }
 
@@ -553,7 +573,7 @@ impl Featurizer {
             FeatureNoise::Elementwise { seed, p } => ((*p > 0.0).then_some((*seed, 1.0 - p)), None),
             FeatureNoise::Mask(mask) => {
                 assert_eq!(mask.values.len(), self.dim, "environment mask of the wrong size");
-                (None, Some(mask.clone()))
+                (None, Some(mask.sparing(&self.kept)))
             }
         };
         NoiseState { dropout, environment }
@@ -562,6 +582,29 @@ impl Featurizer {
     /// Visual feature size D.
     pub fn dim(&self) -> usize {
         self.dim
+    }
+
+    /// The channels no dropout touches (the store's `keep` groups).
+    pub fn kept_channels(&self) -> &[usize] {
+        &self.kept
+    }
+
+    /// Copies the kept channels of source rows `index` back over `out` (`[index.len(),
+    /// D]`), undoing a feature dropout mask there.
+    fn restore_kept(&self, host: &HostTable, index: &[i64], out: &mut [f32]) {
+        let mut view = vec![0.0f32; 1];
+        for (i, &row) in index.iter().enumerate() {
+            let target = &mut out[i * self.dim..(i + 1) * self.dim];
+            match host.start(row as usize, self.dim) {
+                None => self.kept.iter().for_each(|&k| target[k] = 0.0),
+                Some(start) => {
+                    for &k in &self.kept {
+                        host.store.read_flat(start + k, &mut view);
+                        target[k] = view[0];
+                    }
+                }
+            }
+        }
     }
 
     /// The device the features (and so the policy's inputs) live on.
@@ -609,6 +652,10 @@ impl Featurizer {
                         environment.as_ref().map(|m| m.values()),
                         out,
                     );
+                    // The environment mask spares kept channels already (multiplier 1).
+                    if dropout.is_some() && !self.kept.is_empty() {
+                        self.restore_kept(host, index, out);
+                    }
                 }
                 noise.dropout = state;
                 rows.to_device(self.device)
@@ -617,8 +664,11 @@ impl Featurizer {
                 let index = Tensor::from_slice(index).to_device(self.device);
                 let mut rows = table.index_select(0, &index).to_kind(Kind::Float);
                 if let Some((mut state, keep)) = dropout {
-                    let mask = dropout_mask(&mut state, keep, index.numel() * self.dim);
+                    let mut mask = dropout_mask(&mut state, keep, index.numel() * self.dim);
                     noise.dropout = Some((state, keep));
+                    for row in mask.chunks_exact_mut(self.dim) {
+                        self.kept.iter().for_each(|&k| row[k] = 1.0);
+                    }
                     rows *= Tensor::from_slice(&mask)
                         .view([n, self.dim as i64])
                         .to_device(self.device);
@@ -641,6 +691,11 @@ impl Featurizer {
         };
         let dropout = noise.dropout;
         let environment = &noise.environment;
+        // Rows read in place carry one scale for every kept value: a mask that spares
+        // some channels (multiplier 1 beside 1/keep) needs the f32 path.
+        if !self.kept.is_empty() && (dropout.is_some() || environment.is_some()) {
+            return None;
+        }
         let mut state = dropout;
         let bits = keep_bits(
             index.len() * self.dim,
@@ -701,7 +756,9 @@ impl Featurizer {
         let how = if applied {
             VisualDropout::Applied
         } else {
-            VisualDropout::FromNoise
+            VisualDropout::FromNoise {
+                kept: self.kept_index.as_ref().map(Tensor::shallow_clone),
+            }
         };
         (panorama, candidates, how)
     }
@@ -791,6 +848,7 @@ impl Featurizer {
             ),
             lengths,
             dropout_applied: applied,
+            kept: self.kept_index.as_ref().map(Tensor::shallow_clone),
         })
     }
 
@@ -928,6 +986,106 @@ mod tests {
                 assert!(read.iter().zip(&fused).all(|(r, f)| r == f));
             }
         }
+    }
+
+    /// A store over the fixture building whose channels 0–1 are a kept `geometry` group
+    /// and 2–5 an `objects` group; every value nonzero.
+    fn kept_store(f16: bool) -> (tempfile::TempDir, World, FeatureStore) {
+        let dir = tempfile::tempdir().unwrap();
+        sim::fixture::write_dataset(dir.path()).unwrap();
+        let world = World::load(dir.path()).unwrap();
+        let keys = world.keys();
+        let dim = 6;
+        let data: Vec<f32> = (0..keys.len() * VIEWS * dim)
+            .map(|i| 1.0 + (i % 7) as f32 * 0.25)
+            .collect();
+        let store = if f16 {
+            FeatureStore::from_f16(keys, dim, data.iter().map(|&x| half::f16::from_f32(x)).collect())
+        } else {
+            FeatureStore::from_f32(keys, dim, data)
+        }
+        .unwrap();
+        let group = |name: &str, start, len, keep| sim::features::ChannelGroup {
+            name: name.into(),
+            start,
+            len,
+            keep,
+            names: vec![],
+            about: String::new(),
+        };
+        let channels = sim::features::Channels {
+            groups: vec![group("geometry", 0, 2, true), group("objects", 2, 4, false)],
+        };
+        (dir, world, store.with_channels(channels).unwrap())
+    }
+
+    #[test]
+    fn dropout_never_touches_kept_channels_and_env_drop_removes_a_class_everywhere() {
+        for (f16, on_device) in [(false, false), (true, false), (true, true)] {
+            let (_dir, world, store) = kept_store(f16);
+            let mut featurizer = Featurizer::new(&store, &world, 4, Device::Cpu).unwrap();
+            if on_device {
+                featurizer = featurizer.on_device_table();
+            }
+            assert_eq!(featurizer.kept_channels(), [0, 1]);
+            let all: Vec<i64> = (0..=featurizer.zero_row).collect();
+            let (clean, _) = featurizer.visual_rows(&all, &mut NoiseState::clean());
+            let clean = Vec::<f32>::try_from(clean.view([-1])).unwrap();
+            let mut removed = 0;
+            for seed in 0..20u64 {
+                let mut noise = featurizer.noise(&FeatureNoise::Mask(EnvDropMask::new(seed, 0.5, 6)));
+                assert!(featurizer.visual_rows_half(&all[..36], 36, &mut noise).is_none());
+                let (rows, applied) = featurizer.visual_rows(&all, &mut noise);
+                assert!(applied);
+                let rows = Vec::<f32>::try_from(rows.view([-1])).unwrap();
+                for c in 0..6 {
+                    let column: Vec<(f32, f32)> = rows
+                        .iter()
+                        .zip(&clean)
+                        .skip(c)
+                        .step_by(6)
+                        .map(|(a, b)| (*a, *b))
+                        .collect();
+                    if c < 2 {
+                        assert!(
+                            column.iter().all(|(a, b)| a == b),
+                            "seed {seed}: kept channel {c} changed"
+                        );
+                    } else if column.iter().all(|(a, _)| *a == 0.0) {
+                        // A dropped class is gone from every view of every viewpoint.
+                        removed += 1;
+                    } else {
+                        assert!(
+                            column.iter().all(|(a, b)| *a == 2.0 * b),
+                            "seed {seed}: channel {c} partly dropped"
+                        );
+                    }
+                }
+                let mut noise = featurizer.noise(&FeatureNoise::Elementwise { seed, p: 0.5 });
+                let (rows, _) = featurizer.visual_rows(&all, &mut noise);
+                let rows = Vec::<f32>::try_from(rows.view([-1])).unwrap();
+                for (i, (a, b)) in rows.iter().zip(&clean).enumerate() {
+                    if i % 6 < 2 {
+                        assert_eq!(a, b, "feature dropout touched kept value {i}");
+                    } else {
+                        assert!(*a == 0.0 || *a == 2.0 * b);
+                    }
+                }
+                assert!(
+                    rows.iter().zip(&clean).any(|(a, b)| a != b),
+                    "feature dropout dropped nothing"
+                );
+            }
+            assert!((20..60).contains(&removed), "{removed} of 80 class draws removed");
+        }
+        // The model's own dropout spares them too.
+        let x = Tensor::ones([3, 5, 6], (Kind::Float, Device::Cpu));
+        let noise = Noise::new(3);
+        let kept = Tensor::from_slice(&[0i64, 1]);
+        let y = crate::layers::spare(noise.dropout(&x, 0.5), &x, Some(&kept));
+        assert!(y.narrow(2, 0, 2).equal(&x.narrow(2, 0, 2)));
+        let rest = Vec::<f32>::try_from(y.narrow(2, 2, 4).contiguous().view([-1])).unwrap();
+        assert!(rest.contains(&0.0) && rest.iter().all(|&v| v == 0.0 || v == 2.0));
     }
 
     #[test]

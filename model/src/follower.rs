@@ -217,8 +217,9 @@ pub struct StepInput {
 /// Feature dropout of a step's visual features (training steps only; evaluation ignores it).
 #[derive(Debug)]
 pub enum VisualDropout {
-    /// Draw it from the step's [`Noise`].
-    FromNoise,
+    /// Draw it from the step's [`Noise`], sparing the channels `kept` (an index tensor
+    /// of the store's never-dropped channels).
+    FromNoise { kept: Option<Tensor> },
     /// The featurizer has applied it (or an environment mask, which replaces it).
     Applied,
 }
@@ -353,8 +354,10 @@ impl Follower {
     /// Feature dropout on visual features, unless the featurizer has applied it.
     fn drop_visual(&self, visual: &Visual, how: &VisualDropout, noise: Option<&Noise>) -> Visual {
         match (noise, how) {
-            (Some(n), VisualDropout::FromNoise) => {
-                Visual::Dense(n.dropout(&visual.dense(), self.config.feature_dropout))
+            (Some(n), VisualDropout::FromNoise { kept }) => {
+                let x = visual.dense();
+                let dropped = n.dropout(&x, self.config.feature_dropout);
+                Visual::Dense(crate::layers::spare(dropped, &x, kept.as_ref()))
             }
             _ => visual.shallow_clone(),
         }

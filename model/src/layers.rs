@@ -197,6 +197,18 @@ pub(crate) fn drop(x: &Tensor, p: f64, noise: Option<&Noise>) -> Tensor {
     }
 }
 
+/// `dropped` with the last-dimension channels `kept` put back from `x` (feature dropout
+/// that spares a store's never-dropped channels).
+pub(crate) fn spare(dropped: Tensor, x: &Tensor, kept: Option<&Tensor>) -> Tensor {
+    match kept {
+        Some(k) => {
+            let last = x.dim() as i64 - 1;
+            dropped.index_copy(last, k, &x.index_select(last, k))
+        }
+        None => dropped,
+    }
+}
+
 /// Dot-product attention scores `keys · (W query)`: `[B, N]`.
 pub(crate) fn scores(keys: &Tensor, projected_query: &Tensor) -> Tensor {
     keys.bmm(&projected_query.unsqueeze(2)).squeeze_dim(2)

@@ -89,6 +89,9 @@ pub struct RouteInput {
     /// Feature dropout or an environment mask was applied when the features were built,
     /// so the speaker draws none of its own (the released code's `already_dropfeat`).
     pub dropout_applied: bool,
+    /// The store's never-dropped channels as an index tensor, which the speaker's own
+    /// feature dropout spares.
+    pub kept: Option<Tensor>,
 }
 
 /// The encoded route: context states `[B, T, H]` and their padding `[B, T]`.
@@ -220,7 +223,11 @@ impl Speaker {
         if route.dropout_applied {
             visual.shallow_clone()
         } else {
-            drop(visual, self.config.feature_dropout, noise)
+            crate::layers::spare(
+                drop(visual, self.config.feature_dropout, noise),
+                visual,
+                route.kept.as_ref(),
+            )
         }
     }
 

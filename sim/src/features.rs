@@ -667,6 +667,13 @@ impl FeatureStore {
         self.read_range(row as usize * VIEWS * self.dim, out);
     }
 
+    /// Copies `out.len()` values starting at flat offset `start` (row·36·D + view·D +
+    /// channel) into `out`, converting to f32.
+    #[inline]
+    pub fn read_flat(&self, start: usize, out: &mut [f32]) {
+        self.read_range(start, out);
+    }
+
     #[inline]
     fn read_range(&self, start: usize, out: &mut [f32]) {
         match self.dtype {
