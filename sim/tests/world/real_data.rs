@@ -159,3 +159,128 @@ fn real_annotations_are_consistent_with_the_graphs() {
     }
     let _ = ViewIndex::start(0.0);
 }
+
+/// Two training buildings of the real folder: object, caption and concatenated stores
+/// from the released annotations, every viewpoint a row, every REVERIE name mapped.
+#[test]
+fn semantic_features_of_two_training_buildings() {
+    let Some(data) = shared_data() else { return };
+    let semantics = data.join("semantics");
+    let scans: Vec<String> =
+        Split::scans_in(&data.join("R2R_devtrain.json")).expect("devtrain")[..2].to_vec();
+    let world = World::load_scans(&data, &scans).expect("scans load");
+    let dir = tempfile::tempdir().unwrap();
+    let objects = dir.path().join("objects.r2rf");
+    let options = sim::semantic::ObjectsOptions {
+        classes: sim::semantic::Classes::Mpcat40,
+        combine: sim::semantic::Combine::Union,
+        transform: sim::semantic::Transform::Share,
+        training_scans: scans.clone(),
+        classes_from: None,
+        dtype: sim::Dtype::F16,
+    };
+    let report = sim::semantic::write_objects(
+        &world,
+        &semantics.join("reverie_bbox"),
+        &semantics.join("category_mapping.tsv"),
+        &objects,
+        &options,
+    )
+    .expect("objects");
+    assert_eq!(report.viewpoints, world.keys().len());
+    assert_eq!(report.missing_files, 0, "the release has a file per viewpoint");
+    assert_eq!(report.unmapped_objects, 0, "{:?}", report.unmapped_names);
+    assert!(report.objects > 100, "{} objects", report.objects);
+    assert_eq!(report.dim, 42, "void, 40 classes, unlabeled");
+    let store = sim::FeatureStore::open(&objects).unwrap();
+    let chair = report.classes.iter().position(|c| c == "chair").unwrap();
+    let mut row = vec![0.0f32; 36 * report.dim];
+    let mut chairs = 0;
+    for (scan, vp) in world.keys() {
+        store.read_row(store.row_of(&scan, &vp).unwrap(), &mut row);
+        assert!(row.iter().all(|&x| (0.0..=1.0).contains(&x)));
+        chairs += row
+            .iter()
+            .skip(chair)
+            .step_by(report.dim)
+            .filter(|&&x| x > 0.0)
+            .count();
+    }
+    assert!(chairs > 0, "no view of either building shows a chair");
+
+    let observations = semantics.join("navgpt/observations_list");
+    let vocab = sim::semantic::caption_vocab(&observations, &scans, 128).expect("vocab");
+    assert_eq!(vocab.len(), 128);
+    let captions = dir.path().join("captions.r2rf");
+    let report =
+        sim::semantic::write_captions(&world, &observations, vocab, &captions, sim::Dtype::F16).unwrap();
+    assert_eq!(report.missing_viewpoints, 0);
+    assert!(report.word_coverage > 0.8, "coverage {}", report.word_coverage);
+
+    let geometry = dir.path().join("geometry.r2rf");
+    sim::geometry::write_geometry_store(&world, &geometry, 16, sim::Dtype::F32).unwrap();
+    let all = dir.path().join("all.r2rf");
+    sim::semantic::concat(
+        &[geometry, objects, captions],
+        &all,
+        &["geometry".into()],
+        sim::Dtype::F16,
+    )
+    .unwrap();
+    let store = sim::FeatureStore::open(&all).unwrap();
+    assert_eq!(store.dim(), 16 + 42 + 128);
+    assert_eq!(store.kept_channels(), (0..16).collect::<Vec<_>>());
+    let names: Vec<&str> = store
+        .channels()
+        .unwrap()
+        .groups
+        .iter()
+        .map(|g| g.name.as_str())
+        .collect();
+    assert_eq!(names, ["geometry", "objects", "captions"]);
+}
+
+/// The view → caption-sector mapping agrees with REVERIE's view indices: an object that
+/// NavGPT's objects list puts in sector s is, in REVERIE's file of the same viewpoint, seen
+/// from a view that the mapping sends to s (and a mirrored mapping, counter-clockwise,
+/// does not agree).
+#[test]
+fn caption_sectors_agree_with_reverie_views() {
+    let Some(data) = shared_data() else { return };
+    let semantics = data.join("semantics");
+    let scans: Vec<String> =
+        Split::scans_in(&data.join("R2R_devtrain.json")).expect("devtrain")[..2].to_vec();
+    let (mut total, mut agree, mut mirrored) = (0usize, 0usize, 0usize);
+    for scan in &scans {
+        let path = semantics.join(format!("navgpt/objects_list/{scan}.json"));
+        let list: HashMap<String, Vec<HashMap<String, serde_json::Value>>> =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        for (vp, sectors) in &list {
+            let file = sim::semantic::bbox_path(&semantics.join("reverie_bbox"), scan, vp);
+            let Some(objects) = sim::semantic::read_objects(&file, vp).unwrap() else {
+                continue;
+            };
+            let mut seen: HashMap<String, Vec<usize>> = HashMap::new();
+            for o in objects {
+                let sectors = seen.entry(sim::semantic::normalise_name(&o.name)).or_default();
+                sectors.extend(o.boxes.iter().map(|(v, _)| sim::semantic::caption_of_view(*v).0));
+            }
+            for (s, names) in sectors.iter().enumerate() {
+                for name in names.keys() {
+                    if let Some(from) = seen.get(&sim::semantic::normalise_name(name)) {
+                        total += 1;
+                        agree += usize::from(from.contains(&s));
+                        mirrored += usize::from(from.contains(&((8 - s) % 8)));
+                    }
+                }
+            }
+        }
+    }
+    assert!(total > 100, "{total} objects both releases name");
+    let (agree, mirrored) = (agree as f64 / total as f64, mirrored as f64 / total as f64);
+    eprintln!("caption sectors: {total} objects, {agree:.3} agree, {mirrored:.3} with a mirrored mapping");
+    assert!(
+        agree > 0.95 && mirrored < 0.7,
+        "agree {agree}, mirrored {mirrored}"
+    );
+}
