@@ -249,7 +249,7 @@ pub struct Spoken {
 }
 
 /// The scans that `splits` of `data_dir` use, loaded.
-pub(crate) fn world_of(data_dir: &Path, splits: &[String]) -> Result<World> {
+pub fn world_of(data_dir: &Path, splits: &[String]) -> Result<World> {
     let mut scans = Vec::new();
     for s in splits {
         scans.extend(Split::scans_in(&sim::world::split_path(data_dir, s))?);

@@ -128,22 +128,39 @@ fn bench_data(preset: Preset, shared_data: Option<&Path>, scratch: &Path) -> Res
     })
 }
 
-/// Runs the benchmark. `shared_data` is the real dataset folder when there is one.
+/// Runs the benchmark. `shared_data` is the real dataset folder when there is one;
+/// `features`, a store of it that the paper preset uses instead of random 2048-d values.
 pub fn run(
     preset: Preset,
     mode: BenchMode,
     shared_data: Option<&Path>,
+    features: Option<&Path>,
     threads: i32,
     actors: BenchActors,
 ) -> Result<BenchReport> {
     tch::set_num_threads(threads);
     tch::manual_seed(0);
     let scratch = std::env::temp_dir().join(format!("learner-bench-{}", std::process::id()));
-    let (data_dir, data) = bench_data(preset, shared_data, &scratch)?;
+    let (data_dir, mut data) = bench_data(preset, shared_data, &scratch)?;
     let world = World::load(&data_dir)?;
-    let store = match preset {
-        Preset::Paper => sim::bench::random_store(&world, 2048, 0),
-        Preset::Synth => FeatureStore::open(&data_dir.join("features/default.r2rf"))?,
+    let store = match (preset, features) {
+        (Preset::Paper, Some(f)) => {
+            if shared_data.is_none() {
+                anyhow::bail!("--features needs the real dataset folder (--data-dir)");
+            }
+            let store = FeatureStore::open(f)?;
+            data = format!(
+                "{} (train), features {} ({}-d {:?})",
+                data_dir.display(),
+                f.display(),
+                store.dim(),
+                store.dtype()
+            );
+            store
+        }
+        (Preset::Paper, None) => sim::bench::random_store(&world, 2048, 0),
+        (Preset::Synth, Some(_)) => anyhow::bail!("--features applies to --preset paper"),
+        (Preset::Synth, None) => FeatureStore::open(&data_dir.join("features/default.r2rf"))?,
     };
     let split = Split::load(&data_dir, "train", &world)?;
     let vocab = Vocab::build(split.episodes.iter().map(|e| e.instruction.as_str()), 5);
@@ -153,9 +170,10 @@ pub fn run(
             anyhow::bail!("--actors applies to the follower's modes (ilrl, bt)");
         }
         // Actors read the same store from a file.
-        let features = match preset {
-            Preset::Synth => data_dir.join("features/default.r2rf"),
-            Preset::Paper => {
+        let features = match (preset, features) {
+            (_, Some(f)) => f.to_owned(),
+            (Preset::Synth, None) => data_dir.join("features/default.r2rf"),
+            (Preset::Paper, None) => {
                 std::fs::create_dir_all(&scratch)?;
                 let f = scratch.join("bench-features.r2rf");
                 store.write(&f, sim::features::Dtype::F16)?;

@@ -18,6 +18,7 @@
 
 pub mod ablation;
 pub mod bench;
+pub mod compare;
 pub mod curve;
 pub mod metrics;
 pub mod remote;

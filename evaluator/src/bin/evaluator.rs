@@ -192,6 +192,10 @@ struct SpeakArgs {
     /// R2R-format output file (one split) or folder [default: the checkpoint folder].
     #[arg(long, value_name = "PATH")]
     out: Option<PathBuf>,
+    /// No speaker: for each route, a random human instruction of this split (the
+    /// random-training-instruction baseline; --seed draws them; no --checkpoint needed).
+    #[arg(long, value_name = "SPLIT")]
+    random_from: Option<String>,
 }
 
 /// Prints one JSON object keyed by split.
@@ -347,7 +351,53 @@ fn navigate(a: RunArgs) -> Result<()> {
     Ok(())
 }
 
+/// BLEU-4 of random human instructions of `from` against each split's routes.
+fn random_baseline(c: &Common, from: &str, seed: u64) -> Result<()> {
+    let mut names = vec![from.to_owned()];
+    names.extend(c.splits.iter().cloned());
+    let world = evaluator::world_of(&c.data_dir, &names)?;
+    let pool: Vec<String> = sim::dataset::Split::load(&c.data_dir, from, &world)?
+        .routes
+        .into_iter()
+        .flat_map(|r| r.instructions)
+        .collect();
+    anyhow::ensure!(
+        !pool.is_empty(),
+        "--random-from {from}: the split has no instructions"
+    );
+    let mut state = seed;
+    let mut rows = Vec::new();
+    for name in &c.splits {
+        let split = sim::dataset::Split::load(&c.data_dir, name, &world)?;
+        let candidates: Vec<Vec<String>> = split
+            .routes
+            .iter()
+            .map(|_| {
+                let pick = (model::batch::splitmix(&mut state) % pool.len() as u64) as usize;
+                sim::dataset::words(&pool[pick]).collect()
+            })
+            .collect();
+        let bleu = actor::speak::bleu_against(&split, &candidates);
+        rows.push((name.clone(), serde_json::json!({"bleu": bleu.bleu, "paths": split.routes.len(), "baseline": format!("a random instruction of {from}")})));
+    }
+    if c.json {
+        print_json(rows.into_iter());
+    } else {
+        for (name, v) in rows {
+            println!(
+                "{name:<14} {:>7.4} {:>6}   random instructions of {from}",
+                v["bleu"].as_f64().unwrap_or(0.0),
+                v["paths"]
+            );
+        }
+    }
+    Ok(())
+}
+
 fn speak(a: SpeakArgs) -> Result<()> {
+    if let Some(from) = &a.random_from {
+        return random_baseline(&a.common, from, a.seed);
+    }
     let c = a.common;
     tch::set_num_threads(c.threads);
     anyhow::ensure!(a.temperature > 0.0, "--temperature must be positive");

@@ -32,6 +32,23 @@ enum Command {
         #[arg(long, value_name = "DIR")]
         dir: PathBuf,
     },
+    /// A table (OUT.md, OUT.json) and SR curves (OUT.png) of runs side by side, each run's
+    /// best evaluation chosen on --select.
+    Compare {
+        /// A run: LABEL=DIR (its metrics.jsonl), or DIR; repeat for each.
+        #[arg(long = "run", value_name = "LABEL=DIR", required = true)]
+        runs: Vec<learner::compare::Arm>,
+        /// Splits of the table, seen first (the gap is the first minus the second).
+        #[arg(long, value_delimiter = ',', default_value = "val_seen,val_unseen")]
+        splits: Vec<String>,
+        #[arg(long, default_value = "val_unseen")]
+        select: String,
+        /// Output path without extension.
+        #[arg(long, value_name = "PATH")]
+        out: PathBuf,
+        #[arg(long, default_value = "Runs compared")]
+        title: String,
+    },
     /// Run as a rollout actor of a learner elsewhere (the `actor` binary's flags).
     Actor(transport::worker::ActorOptions),
     /// Exit 0 when a service's grpc.health.v1.Health reports SERVING (container probes).
@@ -49,6 +66,10 @@ enum Command {
         /// $ENVDROP_SHARED/data when present).
         #[arg(long, value_name = "DIR")]
         data_dir: Option<PathBuf>,
+        /// The paper preset on this feature store of the real folder instead of random
+        /// 2048-d features (e.g. a semantic store against the geometry store).
+        #[arg(long, value_name = "FILE")]
+        features: Option<PathBuf>,
         #[arg(long, default_value_t = 2)]
         threads: i32,
         /// Rollouts in N local actor processes (0: in-process).
@@ -77,6 +98,17 @@ fn main() -> std::process::ExitCode {
 
 fn run(cli: Cli) -> Result<()> {
     cli::init_tracing();
+    if let Some(Command::Compare {
+        runs,
+        splits,
+        select,
+        out,
+        title,
+    }) = &cli.command
+    {
+        print!("{}", learner::compare::write(runs, splits, select, out, title)?);
+        return Ok(());
+    }
     if let Some(Command::Ablation { dir }) = &cli.command {
         print!("{}", learner::ablation::write(dir)?);
         return Ok(());
@@ -92,6 +124,7 @@ fn run(cli: Cli) -> Result<()> {
         preset,
         mode,
         data_dir,
+        features,
         threads,
         actors,
         transport,
@@ -124,7 +157,14 @@ fn run(cli: Cli) -> Result<()> {
                 "no real dataset folder (../shared/data): benchmarking on the synthetic world instead"
             );
         }
-        let report = learner::bench::run(preset, mode, shared.as_deref(), threads, actors)?;
+        let report = learner::bench::run(
+            preset,
+            mode,
+            shared.as_deref(),
+            features.as_deref(),
+            threads,
+            actors,
+        )?;
         let text = serde_json::to_string(&report)?;
         if json {
             println!("{text}");

@@ -1,0 +1,184 @@
+#!/usr/bin/env bash
+# The real-data table from one command (issue 19): semantic views of the real training
+# buildings, IL+RL with each feature set, the speaker, and the back-translation ablation.
+#
+#   bash scripts/real.sh [--out DIR] [--minutes M] [--data-dir D] [--stages features,ilrl,speaker,ablation]
+#
+# Data: D (default ../shared/data or $ENVDROP_SHARED/data), trained on devtrain, selected
+# on devunseen (the 6 held-out buildings), reported on devval_seen and devunseen.
+#
+# 1. features: geometry (16 numbers per view), objects (REVERIE's boxes, the share of the
+#    view each mpcat40 class covers, square-rooted), objects-raw (names seen 50 times in
+#    devtrain, then mpcat40), captions (NavGPT's BLIP-2 captions, 512 words of devtrain's
+#    captions); each semantic store is concatenated after geometry, whose channels are kept
+#    (never dropped by environmental or feature dropout).
+# 2. ilrl: IL+RL from scratch on each store for M minutes (two at a time, one libtorch
+#    thread each: this 2-core machine is full), then `learner compare` → DIR/ilrl.md|png.
+# 3. speaker: on the store of the best IL+RL run, the speaker for SPEAKER_ITERS iterations;
+#    greedy BLEU-4 on devval_seen and devunseen (`evaluator speak`) → DIR/speaker/bleu.json.
+# 4. ablation: from the best IL+RL run's best/ checkpoint, M minutes each: IL+RL continued,
+#    BT (no dropout), BT + feature dropout, BT + env drop untied, BT + env drop tied, and
+#    pre-exploration (tied, routes sampled in devunseen, instructions by the speaker)
+#    → DIR/ablation.md|png. ABLATION_ARMS picks arms (default: all six).
+#
+# docs/results/real.md is written from DIR at the end (with the commands). A stage whose
+# outputs exist is skipped: running again with the same --out finishes what is missing.
+set -euo pipefail
+. "$(dirname "${BASH_SOURCE[0]}")/setup.sh" || exit 1
+cd "$ENVDROP_ROOT"
+
+OUT=runs/real
+MINUTES=60
+DATA="${ENVDROP_SHARED:-$ENVDROP_ROOT/../shared}/data"
+STAGES=features,ilrl,speaker,ablation
+while [ "$#" -gt 0 ]; do
+  case "$1" in
+    --out) OUT="$2"; shift 2 ;;
+    --minutes) MINUTES="$2"; shift 2 ;;
+    --data-dir) DATA="$2"; shift 2 ;;
+    --stages) STAGES="$2"; shift 2 ;;
+    *) echo "real.sh: unknown argument $1 (expected --out DIR, --minutes M, --data-dir D, --stages a,b)" >&2; exit 2 ;;
+  esac
+done
+[ -d "$DATA/connectivity" ] || { echo "real.sh: $DATA has no connectivity/ (give --data-dir)" >&2; exit 1; }
+SEM="$DATA/semantics"
+SPEAKER_ITERS="${SPEAKER_ITERS:-1500}"
+ABLATION_ARMS="${ABLATION_ARMS:-ilrl,bt-none,bt-feat,bt-untied,bt-tied,preexplore}"
+EVAL_EVERY="${EVAL_EVERY:-200}"
+has() { [[ ",$STAGES," == *",$1,"* ]]; }
+
+cargo build --release --bins
+mkdir -p "$OUT/bin" "$OUT/features"
+for b in r2r learner evaluator; do cp target/release/$b "$OUT/bin/$b"; done
+BIN="$OUT/bin"
+F="$OUT/features"
+COMMON=(--data-dir "$DATA" --train-split devtrain --eval-splits devval_seen,devunseen --select-split devunseen --threads 1 --eval-every "$EVAL_EVERY")
+SPLITS=(--splits devval_seen,devunseen --select devunseen)
+
+if has features; then
+  started=$SECONDS
+  [ -f "$F/geometry.r2rf" ] || "$BIN/r2r" features geometry --data-dir "$DATA" --output "$F/geometry.r2rf"
+  [ -f "$F/objects40.r2rf" ] || "$BIN/r2r" features objects --data-dir "$DATA" --bbox "$SEM/reverie_bbox" \
+    --mapping "$SEM/category_mapping.tsv" --transform sqrt --output "$F/objects40.r2rf"
+  [ -f "$F/objects-raw.r2rf" ] || "$BIN/r2r" features objects --data-dir "$DATA" --bbox "$SEM/reverie_bbox" \
+    --mapping "$SEM/category_mapping.tsv" --transform sqrt --classes raw --min-count 50 --train-split devtrain \
+    --output "$F/objects-raw.r2rf"
+  [ -f "$F/captions512.r2rf" ] || "$BIN/r2r" features captions --data-dir "$DATA" \
+    --observations "$SEM/navgpt/observations_list" --vocab-size 512 --train-split devtrain --output "$F/captions512.r2rf"
+  cat_store() { # output, inputs...
+    local out="$1"; shift
+    local args=()
+    for i in "$@"; do args+=(--input "$i"); done
+    [ -f "$out" ] || "$BIN/r2r" features concat "${args[@]}" --envdrop-keep geometry --output "$out"
+  }
+  cat_store "$F/geo+objects.r2rf" "$F/geometry.r2rf" "$F/objects40.r2rf"
+  cat_store "$F/geo+objects-raw.r2rf" "$F/geometry.r2rf" "$F/objects-raw.r2rf"
+  cat_store "$F/geo+captions.r2rf" "$F/geometry.r2rf" "$F/captions512.r2rf"
+  cat_store "$F/geo+objects+captions.r2rf" "$F/geometry.r2rf" "$F/objects40.r2rf" "$F/captions512.r2rf"
+  echo "real.sh: features in $((SECONDS - started)) s" >&2
+fi
+
+# Runs the commands of a list two at a time; each line is a learner invocation's arguments.
+pairs() { # name:args lines on stdin
+  local pids=() n=0
+  while IFS= read -r line; do
+    local name="${line%%:*}" args="${line#*:}"
+    [ -f "$OUT/$name/done" ] && continue
+    # shellcheck disable=SC2086
+    ( "$BIN/learner" $args --out "$OUT/$name" >"$OUT/$name.log" 2>&1 && touch "$OUT/$name/done" ) &
+    pids+=($!); n=$((n + 1))
+    if [ "$n" -eq 2 ]; then wait "${pids[@]}" || true; pids=(); n=0; fi
+  done
+  [ "${#pids[@]}" -eq 0 ] || wait "${pids[@]}" || true
+}
+
+ILRL_ARMS=(geometry geo+objects geo+objects-raw geo+captions geo+objects+captions)
+if has ilrl; then
+  for arm in "${ILRL_ARMS[@]}"; do
+    echo "ilrl-$arm:--mode ilrl --features $F/$arm.r2rf --iters 1000000 --minutes $MINUTES --force ${COMMON[*]}"
+  done | pairs
+  runs=()
+  for arm in "${ILRL_ARMS[@]}"; do [ -f "$OUT/ilrl-$arm/metrics.jsonl" ] && runs+=(--run "$arm=$OUT/ilrl-$arm"); done
+  "$BIN/learner" compare "${runs[@]}" "${SPLITS[@]}" --title "IL+RL from scratch, $MINUTES min each" --out "$OUT/ilrl"
+fi
+
+# The best IL+RL run on devunseen: its store is the one the speaker and the ablation use.
+best_arm() {
+  local best="" sr=-1
+  for arm in "${ILRL_ARMS[@]}"; do
+    local f="$OUT/ilrl-$arm/metrics.jsonl"
+    [ -f "$f" ] || continue
+    local s
+    s=$(grep -o '"devunseen":{[^}]*"sr":[0-9.e-]*' "$f" | sed 's/.*"sr"://' | sort -g | tail -1)
+    if [ -n "$s" ] && awk "BEGIN{exit !($s > $sr)}"; then best=$arm; sr=$s; fi
+  done
+  echo "$best"
+}
+BEST=$(best_arm)
+[ -n "$BEST" ] || { echo "real.sh: no IL+RL run to build on (run the ilrl stage)" >&2; exit 1; }
+STORE="$F/$BEST.r2rf"
+echo "real.sh: best IL+RL features: $BEST" >&2
+
+if has speaker && [ ! -f "$OUT/speaker/bleu.json" ]; then
+  "$BIN/learner" speaker --data-dir "$DATA" --features "$STORE" --train-split devtrain \
+    --eval-splits devval_seen,devunseen --select-split devval_seen --iters "$SPEAKER_ITERS" --eval-every 500 \
+    --threads 2 --force --out "$OUT/speaker" >"$OUT/speaker.log" 2>&1
+  "$BIN/evaluator" speak --checkpoint "$OUT/speaker/best" --data-dir "$DATA" --features "$STORE" \
+    --split devval_seen --split devunseen --threads 2 --out "$OUT/speaker" --json >"$OUT/speaker/bleu.json.tmp"
+  mv "$OUT/speaker/bleu.json.tmp" "$OUT/speaker/bleu.json"
+fi
+
+if has ablation; then
+  [ -f "$DATA/R2R_devtrain.json" ] || exit 1
+  [ -f "$OUT/R2R_aug_devtrain.json" ] || "$BIN/r2r" routes --data-dir "$DATA" --split devtrain --per-scan 100 --out "$OUT/R2R_aug_devtrain.json"
+  [ -f "$OUT/R2R_explore_devunseen.json" ] || "$BIN/r2r" routes --data-dir "$DATA" --split devunseen --per-scan 100 --seed 1 \
+    --out "$OUT/R2R_explore_devunseen.json"
+  INIT="$OUT/ilrl-$BEST/best"
+  BT="--mode bt --init $INIT --speaker $OUT/speaker/best --features $STORE --iters 1000000 --minutes $MINUTES --force ${COMMON[*]}"
+  for arm in ${ABLATION_ARMS//,/ }; do
+    case "$arm" in
+      ilrl)
+        # IL+RL continued from the same best/ the BT arms start from: a copy of the run
+        # whose last/ is its best/, resumed (its metrics.jsonl is cut back to best/'s iteration).
+        if [ ! -d "$OUT/ablation-ilrl" ]; then
+          cp -r "$OUT/ilrl-$BEST" "$OUT/ablation-ilrl"
+          rm -rf "$OUT/ablation-ilrl/last" "$OUT/ablation-ilrl/done"
+          cp -r "$OUT/ablation-ilrl/best" "$OUT/ablation-ilrl/last"
+        fi
+        echo "ablation-ilrl:--resume --iters 1000000 --minutes $MINUTES --threads 1" ;;
+      bt-none|bt-feat|bt-untied|bt-tied) echo "ablation-$arm:$BT --aug-split $OUT/R2R_aug_devtrain.json --envdrop ${arm#bt-}" ;;
+      preexplore) echo "ablation-preexplore:$BT --aug-split $OUT/R2R_explore_devunseen.json --envdrop tied" ;;
+      *) echo "real.sh: unknown ablation arm $arm" >&2; exit 2 ;;
+    esac
+  done | pairs
+  runs=()
+  for arm in ${ABLATION_ARMS//,/ }; do [ -f "$OUT/ablation-$arm/metrics.jsonl" ] && runs+=(--run "$arm=$OUT/ablation-$arm"); done
+  "$BIN/learner" compare "${runs[@]}" "${SPLITS[@]}" --title "From the best IL+RL checkpoint ($BEST), $MINUTES min each" --out "$OUT/ablation"
+fi
+
+# docs/results/real.md from what DIR holds.
+{
+  echo "# Real R2R with semantic views (issue 19)"
+  echo
+  echo "Written by \`bash scripts/real.sh --out $OUT --minutes $MINUTES\` ($(date -u +%Y-%m-%d), $(git rev-parse --short HEAD))."
+  echo "Data: devtrain → devunseen (6 held-out buildings, selection) and devval_seen; one libtorch thread per run, two runs at a time on 2 cores."
+  echo
+  for part in ilrl ablation; do
+    [ -f "$OUT/$part.md" ] || continue
+    sed '1s/^# /## /' "$OUT/$part.md"
+    echo
+    echo "![$part]($part.png)"
+    echo
+    cp "$OUT/$part.png" "docs/results/real-$part.png"
+  done
+  if [ -f "$OUT/speaker/bleu.json" ]; then
+    echo "## Speaker ($BEST features, $SPEAKER_ITERS iterations, greedy)"
+    echo
+    echo '```json'
+    cat "$OUT/speaker/bleu.json"
+    echo '```'
+  fi
+} > docs/results/real.md.tmp
+sed 's/!\[\(.*\)\](\(.*\)\.png)/![\1](real-\2.png)/' docs/results/real.md.tmp > docs/results/real.md
+rm docs/results/real.md.tmp
+echo "real.sh: docs/results/real.md written" >&2
