@@ -152,7 +152,14 @@ if has ablation; then
     esac
   done | pairs
   runs=()
-  for arm in ${ABLATION_ARMS//,/ }; do [ -f "$OUT/ablation-$arm/metrics.jsonl" ] && runs+=(--run "$arm=$OUT/ablation-$arm"); done
+  # IL+RL continued keeps the evaluations of the run it was copied from: count only its own
+  # (after best/'s iteration); the BT arms number their iterations from 0.
+  START=$(sed -n 's/.*"iteration": *\([0-9]*\).*/\1/p' "$INIT/manifest.json" | head -n 1)
+  for arm in ${ABLATION_ARMS//,/ }; do
+    after=0
+    [ "$arm" = ilrl ] && after="${START:-0}"
+    [ -f "$OUT/ablation-$arm/metrics.jsonl" ] && runs+=(--run "$arm=$OUT/ablation-$arm,after=$after")
+  done
   "$BIN/learner" compare "${runs[@]}" "${SPLITS[@]}" --title "From the best IL+RL checkpoint ($BEST), $MINUTES min each" --out "$OUT/ablation"
 fi
 

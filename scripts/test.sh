@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# The whole test suite, as CI runs it: set-up (libtorch into .venv, once), lints,
-# release build of every binary, every test in release mode, then the deployment's
-# checks (manifests, the image, the cluster test). Arguments go to `cargo test` and skip
-# the deployment's checks.
+# The whole test suite, as CI runs it: set-up (libtorch into .venv, once), formatting, one
+# release build of every target with clippy's lints, every test in release mode, then the
+# deployment's checks (manifests, the image, the cluster test). Arguments go to `cargo test`
+# and skip the deployment's checks.
 set -euo pipefail
 started=$SECONDS
 phase_start=$SECONDS
@@ -22,10 +22,19 @@ if cargo tree -p records -e normal,build --prefix none | grep -qE '^(tonic|prost
   echo "test.sh: records depends on the wire" >&2; exit 1
 fi
 phase "fmt and dependency checks"
-cargo clippy --release --all-targets -- -D warnings
-phase clippy
-cargo build --release --bins
-phase "release build"
+# Clippy lints inside the one release build: clippy-driver is the workspace crates' compiler
+# (it runs clippy's lints, then compiles as rustc does), with `-D warnings` as `cargo clippy --
+# -D warnings` passes it. The same lints on the same targets as `cargo clippy --release
+# --all-targets`, without compiling every dependency once more in check mode. Exported, so the
+# tests and the image's build below reuse these artifacts (the wrapper is part of cargo's
+# fingerprint). Dependencies are compiled by plain rustc, as under `cargo clippy`.
+CLIPPY_DRIVER="$(dirname "$(rustup which cargo 2>/dev/null || command -v cargo)")/clippy-driver"
+[ -x "$CLIPPY_DRIVER" ] || CLIPPY_DRIVER="$(command -v clippy-driver || true)"
+[ -n "$CLIPPY_DRIVER" ] || { echo "test.sh: clippy-driver not found (rustup component add clippy)" >&2; exit 1; }
+export RUSTC_WORKSPACE_WRAPPER="$CLIPPY_DRIVER"
+export CLIPPY_ARGS="-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__"
+cargo build --release --all-targets
+phase "clippy and release build of every target"
 cargo test --release --no-run "$@"
 phase "test build"
 cargo test --release "$@"

@@ -16,12 +16,25 @@ use crate::EvalRecord;
 pub struct Arm {
     pub label: String,
     pub dir: PathBuf,
+    /// Only evaluations after this iteration: a run continued from another's checkpoint
+    /// counts its own, not those its `metrics.jsonl` kept from the run it was copied from.
+    pub after: u64,
 }
 
 impl std::str::FromStr for Arm {
     type Err = String;
-    /// `label=DIR`, or `DIR` (labelled by its folder name).
+    /// `label=DIR`, or `DIR` (labelled by its folder name), optionally followed by
+    /// `,after=N`.
     fn from_str(s: &str) -> Result<Arm, String> {
+        let (s, after) = match s.rsplit_once(",after=") {
+            Some((rest, n)) => {
+                let n = n
+                    .parse()
+                    .map_err(|_| format!("`{n}`: after= takes an iteration"))?;
+                (rest, n)
+            }
+            None => (s, 0),
+        };
         let (label, dir) = match s.split_once('=') {
             Some((l, d)) => (l.to_owned(), PathBuf::from(d)),
             None => {
@@ -36,7 +49,7 @@ impl std::str::FromStr for Arm {
         if label.is_empty() {
             return Err(format!("`{s}`: expected LABEL=DIR or DIR"));
         }
-        Ok(Arm { label, dir })
+        Ok(Arm { label, dir, after })
     }
 }
 
@@ -52,6 +65,12 @@ pub struct ArmResult {
     pub last: EvalRecord,
 }
 
+/// An arm's evaluations after its `after` iteration.
+fn records_of(arm: &Arm) -> Result<Vec<EvalRecord>> {
+    let records: Vec<EvalRecord> = crate::run::read_metrics(&arm.dir.join("metrics.jsonl"))?;
+    Ok(records.into_iter().filter(|r| r.iter > arm.after).collect())
+}
+
 /// Reads each arm's `metrics.jsonl` and picks its best evaluation on `select`.
 pub fn collect(arms: &[Arm], select: &str) -> Result<Vec<ArmResult>> {
     if arms.is_empty() {
@@ -60,7 +79,7 @@ pub fn collect(arms: &[Arm], select: &str) -> Result<Vec<ArmResult>> {
     arms.iter()
         .map(|arm| {
             let path = arm.dir.join("metrics.jsonl");
-            let records: Vec<EvalRecord> = crate::run::read_metrics(&path)?;
+            let records = records_of(arm)?;
             let sr = |r: &EvalRecord| r.splits.get(select).map(|s| s.sr);
             let best = records
                 .iter()
@@ -71,7 +90,13 @@ pub fn collect(arms: &[Arm], select: &str) -> Result<Vec<ArmResult>> {
                         .expect("SR is a number")
                         .then(b.iter.cmp(&a.iter))
                 })
-                .with_context(|| format!("{}: no evaluation on {select}", path.display()))?
+                .with_context(|| match arm.after {
+                    0 => format!("{}: no evaluation on {select}", path.display()),
+                    n => format!(
+                        "{}: no evaluation on {select} after iteration {n}",
+                        path.display()
+                    ),
+                })?
                 .clone();
             let last = records.last().expect("a best implies a last").clone();
             Ok(ArmResult {
@@ -144,8 +169,7 @@ pub fn write(arms: &[Arm], splits: &[String], select: &str, out: &Path, title: &
     let series: Vec<(String, Vec<(f64, f64)>)> = arms
         .iter()
         .map(|arm| {
-            let records: Vec<EvalRecord> = crate::run::read_metrics(&arm.dir.join("metrics.jsonl"))?;
-            let points = records
+            let points = records_of(arm)?
                 .iter()
                 .filter_map(|r| r.splits.get(select).map(|m| (r.iter as f64, 100.0 * m.sr)))
                 .collect();
@@ -192,6 +216,20 @@ mod tests {
             "{md}"
         );
         assert!(out.with_extension("png").is_file() && out.with_extension("json").is_file());
+        // A continued run counts only its own evaluations.
+        let after = |n: u64| {
+            vec![
+                format!("geometry={},after={n}", a.display())
+                    .parse::<Arm>()
+                    .unwrap(),
+            ]
+        };
+        let md = write(&after(400), &splits, "devunseen", &out, "t").unwrap();
+        assert!(md.contains("| geometry | 600 | 600 | 60.0 |"), "{md}");
+        let arms = after(600);
+        let e = write(&arms, &splits, "devunseen", &out, "t").unwrap_err();
+        assert!(format!("{e:#}").contains("after iteration 600"), "{e:#}");
+        assert!("x=y,after=z".parse::<Arm>().is_err());
         std::fs::write(a.join("metrics.jsonl"), "{\"iter\": 1}\nnot json\n").unwrap();
         let e = write(&arms, &splits, "devunseen", &out, "t").unwrap_err();
         assert!(format!("{e:#}").contains("metrics.jsonl:2"), "{e:#}");

@@ -35,7 +35,8 @@ enum Command {
     /// A table (OUT.md, OUT.json) and SR curves (OUT.png) of runs side by side, each run's
     /// best evaluation chosen on --select.
     Compare {
-        /// A run: LABEL=DIR (its metrics.jsonl), or DIR; repeat for each.
+        /// A run: LABEL=DIR (its metrics.jsonl), or DIR, optionally with ,after=N (only
+        /// its evaluations after iteration N); repeat for each.
         #[arg(long = "run", value_name = "LABEL=DIR", required = true)]
         runs: Vec<learner::compare::Arm>,
         /// Splits of the table, seen first (the gap is the first minus the second).
