@@ -127,6 +127,12 @@ if has speaker && [ ! -f "$OUT/speaker/bleu.json" ]; then
     --split devval_seen --split devunseen --threads 2 --out "$OUT/speaker" --json >"$OUT/speaker/bleu.json.tmp"
   mv "$OUT/speaker/bleu.json.tmp" "$OUT/speaker/bleu.json"
 fi
+# The baseline a speaker has to beat: each route given a random human instruction of devtrain.
+if has speaker && [ ! -f "$OUT/speaker/random.json" ]; then
+  "$BIN/evaluator" speak --random-from devtrain --data-dir "$DATA" --split devval_seen --split devunseen \
+    --json >"$OUT/speaker/random.json.tmp"
+  mv "$OUT/speaker/random.json.tmp" "$OUT/speaker/random.json"
+fi
 
 if has ablation; then
   [ -f "$DATA/R2R_devtrain.json" ] || exit 1
@@ -181,9 +187,27 @@ fi
   if [ -f "$OUT/speaker/bleu.json" ]; then
     echo "## Speaker ($BEST features, $SPEAKER_ITERS iterations, greedy)"
     echo
-    echo '```json'
-    cat "$OUT/speaker/bleu.json"
-    echo '```'
+    echo
+    echo "Corpus BLEU-4 (released convention) of one greedy instruction per route, against a random"
+    echo "devtrain instruction per route (\`evaluator speak --random-from devtrain\`), and how many"
+    echo "distinct instructions the speaker wrote:"
+    echo
+    python3 - "$OUT/speaker" <<'PY'
+import collections, json, sys
+d = sys.argv[1]
+bleu = json.load(open(f"{d}/bleu.json"))
+try:
+    rand = json.load(open(f"{d}/random.json"))
+except FileNotFoundError:
+    rand = {}
+print("| split | routes | speaker BLEU-4 | random instruction BLEU-4 | distinct instructions |")
+print("|---|---|---|---|---|")
+for split, b in bleu.items():
+    gen = json.load(open(f"{d}/R2R_{split}_speaker.json"))
+    texts = {(r["instructions"][0] if isinstance(r["instructions"], list) else r["instructions"]) for r in gen}
+    r = rand.get(split, {}).get("bleu")
+    print(f"| {split} | {b['paths']} | {b['bleu']:.3f} | {'–' if r is None else f'{r:.3f}'} | {len(texts)} |")
+PY
   fi
 } > docs/results/real.md.tmp
 sed 's/!\[\(.*\)\](\(.*\)\.png)/![\1](real-\2.png)/' docs/results/real.md.tmp > docs/results/real.md

@@ -54,10 +54,20 @@ pub fn plot_series(
     let text = font_available();
     let root = BitMapBackend::new(path, (800, 500)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| e.to_string())?;
-    let max_iter = series
-        .iter()
-        .flat_map(|(_, points)| points.iter().map(|p| p.0))
-        .fold(1.0, f64::max);
+    let points = || series.iter().flat_map(|(_, points)| points.iter());
+    let max_iter = points().map(|p| p.0).fold(1.0, f64::max);
+    // The value axis spans the data (to the next multiple of 5, within 0..100), so curves a
+    // few points apart stay apart.
+    let lo = points().map(|p| p.1).fold(f64::INFINITY, f64::min);
+    let hi = points().map(|p| p.1).fold(f64::NEG_INFINITY, f64::max);
+    let (lo, hi) = if lo <= hi {
+        (
+            ((lo - 2.0) / 5.0).floor().max(0.0) * 5.0,
+            ((hi + 2.0) / 5.0).ceil().min(20.0) * 5.0,
+        )
+    } else {
+        (0.0, 100.0)
+    };
     let mut builder = ChartBuilder::on(&root);
     builder
         .margin(20)
@@ -67,7 +77,7 @@ pub fn plot_series(
         builder.caption(caption, ("sans-serif", 22));
     }
     let mut chart = builder
-        .build_cartesian_2d(0f64..max_iter, 0f64..100f64)
+        .build_cartesian_2d(0f64..max_iter, lo..hi)
         .map_err(|e| e.to_string())?;
     if text {
         chart
@@ -86,6 +96,9 @@ pub fn plot_series(
     }
     for (i, (split, points)) in series.iter().enumerate() {
         let color = Palette99::pick(i).to_rgba();
+        chart
+            .draw_series(points.iter().map(|&p| Circle::new(p, 3, color.filled())))
+            .map_err(|e| e.to_string())?;
         let drawn = chart
             .draw_series(LineSeries::new(points.iter().copied(), color.stroke_width(2)))
             .map_err(|e| e.to_string())?;
