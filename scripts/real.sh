@@ -187,7 +187,6 @@ fi
   if [ -f "$OUT/speaker/bleu.json" ]; then
     echo "## Speaker ($BEST features, $SPEAKER_ITERS iterations, greedy)"
     echo
-    echo
     echo "Corpus BLEU-4 (released convention) of one greedy instruction per route, against a random"
     echo "devtrain instruction per route (\`evaluator speak --random-from devtrain\`), and how many"
     echo "distinct instructions the speaker wrote:"
