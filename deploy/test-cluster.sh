@@ -13,12 +13,22 @@
 #   5. the speaker service restarted during back translation: no iteration fails;
 #   6. everything made here (containers, network, volume, image: labelled) is removed,
 #      pass or fail.
-# Prints the wall time of each step. `bash deploy/test-cluster.sh` (scripts/test.sh runs it).
+# Prints the wall time of each step. `bash deploy/test-cluster.sh [--image TAG]`: with
+# --image, an image that deploy/build-image.sh already built for this test (scripts/test.sh
+# builds it while the unit tests run) is used instead of building one; either way the test
+# removes the image when it ends.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 run_id="$$-$(date +%s)"
 label="org.envdrop.test=cluster-$run_id"
 image="envdrop-cluster-test:$run_id"
+prebuilt=
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --image) image="$2"; prebuilt=1; shift 2 ;;
+    *) echo "test-cluster.sh: unknown argument $1 (expected --image TAG)" >&2; exit 2 ;;
+  esac
+done
 net="envdrop-cluster-$run_id"
 vol="envdrop-cluster-$run_id"
 tmp="$(mktemp -d)"
@@ -57,9 +67,11 @@ if ! command -v docker >/dev/null || ! docker info >/dev/null 2>&1; then
   exit 0
 fi
 
-bash "$root/deploy/build-image.sh" --tag "$image"
-docker image inspect "$image" >/dev/null
-step "image built"
+if [ -z "$prebuilt" ]; then
+  bash "$root/deploy/build-image.sh" --tag "$image"
+  step "image built"
+fi
+docker image inspect "$image" >/dev/null || fail "no image $image"
 
 # The image's binaries run (and say their version).
 docker run --rm --label "$label" --network none "$image" learner --version | grep -q '^learner ' ||

@@ -23,6 +23,11 @@
 #
 # docs/results/real.md is written from DIR at the end (with the commands). A stage whose
 # outputs exist is skipped: running again with the same --out finishes what is missing.
+#
+# Environment: SEED (the runs' seed, default 0), ILRL_ARMS (stores of the ilrl stage, default
+# all five), BEST (the store the speaker and the ablation use, default the best IL+RL run's),
+# SPEAKER_ITERS (1500), SPEAKER_THREADS (2), ABLATION_ARMS, EVAL_EVERY (200), PARALLEL (runs
+# at a time, 2), REPORT (the page's name under docs/results/, default real).
 set -euo pipefail
 . "$(dirname "${BASH_SOURCE[0]}")/setup.sh" || exit 1
 cd "$ENVDROP_ROOT"
@@ -42,17 +47,27 @@ while [ "$#" -gt 0 ]; do
 done
 [ -d "$DATA/connectivity" ] || { echo "real.sh: $DATA has no connectivity/ (give --data-dir)" >&2; exit 1; }
 SEM="$DATA/semantics"
+# The settings given in the environment, written into the report's command line.
+GIVEN=""
+for v in SEED ILRL_ARMS BEST SPEAKER_ITERS SPEAKER_THREADS ABLATION_ARMS EVAL_EVERY PARALLEL REPORT; do
+  [ -n "${!v+x}" ] && GIVEN+="$v=${!v} "
+done
 SPEAKER_ITERS="${SPEAKER_ITERS:-1500}"
+SPEAKER_THREADS="${SPEAKER_THREADS:-2}"
+SEED="${SEED:-0}"
+PARALLEL="${PARALLEL:-2}"
+REPORT="${REPORT:-real}"
 ABLATION_ARMS="${ABLATION_ARMS:-ilrl,bt-none,bt-feat,bt-untied,bt-tied,preexplore}"
 EVAL_EVERY="${EVAL_EVERY:-200}"
 has() { [[ ",$STAGES," == *",$1,"* ]]; }
 
 cargo build --release --bins
 mkdir -p "$OUT/bin" "$OUT/features"
-for b in r2r learner evaluator; do cp target/release/$b "$OUT/bin/$b"; done
+# Replaced by a rename, so that a real.sh already running from the same DIR keeps its copy.
+for b in r2r learner evaluator; do cp target/release/$b "$OUT/bin/$b.new" && mv -f "$OUT/bin/$b.new" "$OUT/bin/$b"; done
 BIN="$OUT/bin"
 F="$OUT/features"
-COMMON=(--data-dir "$DATA" --train-split devtrain --eval-splits devval_seen,devunseen --select-split devunseen --threads 1 --eval-every "$EVAL_EVERY")
+COMMON=(--data-dir "$DATA" --train-split devtrain --eval-splits devval_seen,devunseen --select-split devunseen --threads 1 --eval-every "$EVAL_EVERY" --seed "$SEED")
 SPLITS=(--splits devval_seen,devunseen --select devunseen)
 
 if has features; then
@@ -78,7 +93,7 @@ if has features; then
   echo "real.sh: features in $((SECONDS - started)) s" >&2
 fi
 
-# Runs the commands of a list two at a time; each line is a learner invocation's arguments.
+# Runs the commands of a list PARALLEL at a time; each line is a learner invocation's arguments.
 pairs() { # name:args lines on stdin
   local pids=() n=0
   while IFS= read -r line; do
@@ -87,12 +102,13 @@ pairs() { # name:args lines on stdin
     # shellcheck disable=SC2086
     ( "$BIN/learner" $args --out "$OUT/$name" >"$OUT/$name.log" 2>&1 && touch "$OUT/$name/done" ) &
     pids+=($!); n=$((n + 1))
-    if [ "$n" -eq 2 ]; then wait "${pids[@]}" || true; pids=(); n=0; fi
+    if [ "$n" -ge "$PARALLEL" ]; then wait "${pids[@]}" || true; pids=(); n=0; fi
   done
   [ "${#pids[@]}" -eq 0 ] || wait "${pids[@]}" || true
 }
 
-ILRL_ARMS=(geometry geo+objects geo+objects-raw geo+captions geo+objects+captions)
+read -r -a ILRL_ARMS <<<"${ILRL_ARMS:-geometry geo+objects geo+objects-raw geo+captions geo+objects+captions}"
+ILRL_ARMS=(${ILRL_ARMS[@]//,/ })
 if has ilrl; then
   for arm in "${ILRL_ARMS[@]}"; do
     echo "ilrl-$arm:--mode ilrl --features $F/$arm.r2rf --iters 1000000 --minutes $MINUTES --force ${COMMON[*]}"
@@ -114,7 +130,7 @@ best_arm() {
   done
   echo "$best"
 }
-BEST=$(best_arm)
+BEST="${BEST:-$(best_arm)}"
 [ -n "$BEST" ] || { echo "real.sh: no IL+RL run to build on (run the ilrl stage)" >&2; exit 1; }
 STORE="$F/$BEST.r2rf"
 echo "real.sh: best IL+RL features: $BEST" >&2
@@ -122,9 +138,9 @@ echo "real.sh: best IL+RL features: $BEST" >&2
 if has speaker && [ ! -f "$OUT/speaker/bleu.json" ]; then
   "$BIN/learner" speaker --data-dir "$DATA" --features "$STORE" --train-split devtrain \
     --eval-splits devval_seen,devunseen --select-split devval_seen --iters "$SPEAKER_ITERS" --eval-every 500 \
-    --threads 2 --force --out "$OUT/speaker" >"$OUT/speaker.log" 2>&1
+    --threads "$SPEAKER_THREADS" --seed "$SEED" --force --out "$OUT/speaker" >"$OUT/speaker.log" 2>&1
   "$BIN/evaluator" speak --checkpoint "$OUT/speaker/best" --data-dir "$DATA" --features "$STORE" \
-    --split devval_seen --split devunseen --threads 2 --out "$OUT/speaker" --json >"$OUT/speaker/bleu.json.tmp"
+    --split devval_seen --split devunseen --threads "$SPEAKER_THREADS" --out "$OUT/speaker" --json >"$OUT/speaker/bleu.json.tmp"
   mv "$OUT/speaker/bleu.json.tmp" "$OUT/speaker/bleu.json"
 fi
 # The baseline a speaker has to beat: each route given a random human instruction of devtrain.
@@ -169,11 +185,11 @@ if has ablation; then
   "$BIN/learner" compare "${runs[@]}" "${SPLITS[@]}" --title "From the best IL+RL checkpoint ($BEST), $MINUTES min each" --out "$OUT/ablation"
 fi
 
-# docs/results/real.md from what DIR holds.
+# docs/results/$REPORT.md from what DIR holds.
 {
   echo "# Real R2R with semantic views (issue 19)"
   echo
-  echo "Written by \`bash scripts/real.sh --out $OUT --minutes $MINUTES\` ($(date -u +%Y-%m-%d), $(git rev-parse --short HEAD))."
+  echo "Written by \`${GIVEN}bash scripts/real.sh --out $OUT --minutes $MINUTES\` ($(date -u +%Y-%m-%d), $(git rev-parse --short HEAD))."
   echo "Data: devtrain → devunseen (6 held-out buildings, selection) and devval_seen; one libtorch thread per run, two runs at a time on 2 cores."
   echo
   for part in ilrl ablation; do
@@ -182,7 +198,7 @@ fi
     echo
     echo "![$part]($part.png)"
     echo
-    cp "$OUT/$part.png" "docs/results/real-$part.png"
+    cp "$OUT/$part.png" "docs/results/$REPORT-$part.png"
   done
   if [ -f "$OUT/speaker/bleu.json" ]; then
     echo "## Speaker ($BEST features, $SPEAKER_ITERS iterations, greedy)"
@@ -208,7 +224,7 @@ for split, b in bleu.items():
     print(f"| {split} | {b['paths']} | {b['bleu']:.3f} | {'–' if r is None else f'{r:.3f}'} | {len(texts)} |")
 PY
   fi
-} > docs/results/real.md.tmp
-sed 's/!\[\(.*\)\](\(.*\)\.png)/![\1](real-\2.png)/' docs/results/real.md.tmp > docs/results/real.md
-rm docs/results/real.md.tmp
-echo "real.sh: docs/results/real.md written" >&2
+} > "docs/results/$REPORT.md.tmp"
+sed "s/!\[\(.*\)\](\(.*\)\.png)/![\1]($REPORT-\2.png)/" "docs/results/$REPORT.md.tmp" > "docs/results/$REPORT.md"
+rm "docs/results/$REPORT.md.tmp"
+echo "real.sh: docs/results/$REPORT.md written" >&2
