@@ -128,8 +128,9 @@ impl Search {
     }
 }
 
-/// Dijkstra over a small adjacency map; the path from `from` to `to`, both included.
-fn shortest_path(graph: &HashMap<u32, Vec<(u32, f64)>>, from: u32, to: u32) -> Option<Vec<u32>> {
+/// Dijkstra over a small adjacency map; the path from `from` to `to`, both included (the
+/// walk between two popped hypotheses goes over the edges seen so far).
+pub fn shortest_path(graph: &HashMap<u32, Vec<(u32, f64)>>, from: u32, to: u32) -> Option<Vec<u32>> {
     let mut dist: HashMap<u32, f64> = HashMap::from([(from, 0.0)]);
     let mut previous: HashMap<u32, u32> = HashMap::new();
     let mut done: HashSet<u32> = HashSet::new();
@@ -408,31 +409,4 @@ fn choose(
         .max_by(|&a, &b| score(a).total_cmp(&score(b)).then(b.cmp(&a)))
         .expect("finished routes");
     routes.into_iter().nth(best).expect("in range")
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// The walk between popped hypotheses follows the seen edges by length, not by hops.
-    #[test]
-    fn walks_go_the_shortest_way_over_seen_edges() {
-        let mut g: HashMap<u32, Vec<(u32, f64)>> = HashMap::new();
-        for (a, b, w) in [(0, 1, 1.0), (1, 2, 1.0), (0, 2, 3.0), (2, 3, 0.5)] {
-            g.entry(a).or_default().push((b, w));
-            g.entry(b).or_default().push((a, w));
-        }
-        assert_eq!(
-            shortest_path(&g, 0, 3),
-            Some(vec![0, 1, 2, 3]),
-            "2 m beats the 3 m edge"
-        );
-        assert_eq!(shortest_path(&g, 3, 0), Some(vec![3, 2, 1, 0]));
-        assert_eq!(shortest_path(&g, 2, 2), Some(vec![2]));
-        assert_eq!(
-            shortest_path(&g, 0, 9),
-            None,
-            "an unseen viewpoint has no way there"
-        );
-    }
 }

@@ -2,11 +2,14 @@
 //! episode's start and is a walk on the graph (the search's exploration, the way back,
 //! then the chosen route); a wider beam starts as a narrower one and walks further than
 //! greedy; the speaker at weight 0 changes
-//! nothing; flags that cannot go together are refused.
+//! nothing; flags that cannot go together are refused; the walk between two popped
+//! hypotheses is the shortest over the edges seen.
 
+use std::collections::HashMap;
 use std::path::Path;
 
 use e2e::{run_ok, train};
+use evaluator::beam::shortest_path;
 use sim::World;
 use sim::dataset::Split;
 
@@ -144,4 +147,26 @@ fn beam_search_walks_the_graph_and_the_speaker_rescores() {
         "1.5",
     ]);
     assert!(err.contains("--speaker-weight"), "{err}");
+}
+
+/// The walk between popped hypotheses follows the seen edges by length, not by hops.
+#[test]
+fn walks_go_the_shortest_way_over_seen_edges() {
+    let mut g: HashMap<u32, Vec<(u32, f64)>> = HashMap::new();
+    for (a, b, w) in [(0, 1, 1.0), (1, 2, 1.0), (0, 2, 3.0), (2, 3, 0.5)] {
+        g.entry(a).or_default().push((b, w));
+        g.entry(b).or_default().push((a, w));
+    }
+    assert_eq!(
+        shortest_path(&g, 0, 3),
+        Some(vec![0, 1, 2, 3]),
+        "2 m beats the 3 m edge"
+    );
+    assert_eq!(shortest_path(&g, 3, 0), Some(vec![3, 2, 1, 0]));
+    assert_eq!(shortest_path(&g, 2, 2), Some(vec![2]));
+    assert_eq!(
+        shortest_path(&g, 0, 9),
+        None,
+        "an unseen viewpoint has no way there"
+    );
 }

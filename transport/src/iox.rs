@@ -34,11 +34,12 @@ use crate::link::{ActorLink, Hello, LinkError, Welcome};
 use crate::snapshot::{Snapshot, SnapshotView};
 
 const MAGIC: [u8; 4] = *b"EDRP";
-const HEADER: usize = 4 + 1 + 8 + 4;
+/// Bytes before a frame's body: magic, kind, token, body length.
+pub const HEADER: usize = 4 + 1 + 8 + 4;
 const MAX_ACTORS: usize = 64;
 
 /// Message kinds.
-mod kind {
+pub mod kind {
     pub const REGISTER: u8 = 1;
     pub const NEXT_ORDER: u8 = 2;
     pub const SUBMIT: u8 = 3;
@@ -49,7 +50,8 @@ mod kind {
     pub const ERROR: u8 = 0xff;
 }
 
-fn frame(kind: u8, token: u64, body: &[u8]) -> Vec<u8> {
+/// One message on the iceoryx2 link: magic, kind, token (little endian), body length, body.
+pub fn frame(kind: u8, token: u64, body: &[u8]) -> Vec<u8> {
     let mut out = Vec::with_capacity(HEADER + body.len());
     out.extend_from_slice(&MAGIC);
     out.push(kind);
@@ -60,7 +62,7 @@ fn frame(kind: u8, token: u64, body: &[u8]) -> Vec<u8> {
 }
 
 /// (kind, token, body) of a framed message, or why it is not one.
-fn unframe(bytes: &[u8]) -> Result<(u8, u64, &[u8]), String> {
+pub fn unframe(bytes: &[u8]) -> Result<(u8, u64, &[u8]), String> {
     if bytes.len() < HEADER || bytes[..4] != MAGIC {
         return Err(format!("not a framed message ({} bytes)", bytes.len()));
     }
@@ -72,7 +74,8 @@ fn unframe(bytes: &[u8]) -> Result<(u8, u64, &[u8]), String> {
     Ok((bytes[4], token, body))
 }
 
-fn error_body(e: &LinkError) -> Vec<u8> {
+/// The body of an ERROR reply: the error's code and its message.
+pub fn error_body(e: &LinkError) -> Vec<u8> {
     let (code, message) = match e {
         LinkError::Refused(m) => (1u8, m.clone()),
         LinkError::StaleRun => (2, String::new()),
@@ -85,7 +88,8 @@ fn error_body(e: &LinkError) -> Vec<u8> {
     body
 }
 
-fn error_of(body: &[u8]) -> LinkError {
+/// The error an ERROR reply's body carries (an unknown code reads as unavailable).
+pub fn error_of(body: &[u8]) -> LinkError {
     let message = String::from_utf8_lossy(body.get(1..).unwrap_or_default()).into_owned();
     match body.first() {
         Some(1) => LinkError::Refused(message),
@@ -548,30 +552,5 @@ impl ActorLink for IoxLink {
         Ok(v1::SubmitReply::decode(reply.as_slice())
             .map_err(invalid)?
             .duplicate)
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn frames_round_trip_and_bad_ones_are_named() {
-        let f = frame(kind::SUBMIT, 42, b"body");
-        assert_eq!(f.len(), HEADER + 4);
-        assert_eq!(unframe(&f).unwrap(), (kind::SUBMIT, 42, &b"body"[..]));
-        assert!(unframe(&f[..10]).unwrap_err().contains("not a framed message"));
-        let mut short = f.clone();
-        short.truncate(HEADER + 2);
-        assert!(unframe(&short).unwrap_err().contains("past the end"));
-        for e in [
-            LinkError::Refused("x".into()),
-            LinkError::StaleRun,
-            LinkError::Invalid("y".into()),
-            LinkError::Finished,
-            LinkError::Unavailable("z".into()),
-        ] {
-            assert_eq!(error_of(&error_body(&e)), e);
-        }
     }
 }

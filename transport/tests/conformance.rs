@@ -8,6 +8,7 @@ use actor::{EpisodeRecord, Feedback, RolloutSeeds, Trajectory};
 use tch::{Device, Kind, Tensor, nn};
 use transport::grpc::GrpcLink;
 use transport::inproc::InProcLink;
+use transport::iox::{HEADER, error_body, error_of, frame, kind, unframe};
 use transport::{ActorLink, Hello, Intake, LinkError, OrderEpisode, RunInfo, Snapshot, WorkOrder};
 
 fn info() -> RunInfo {
@@ -338,4 +339,26 @@ fn a_snapshot_request_from_another_run_is_refused() {
         let chunk = stream.message().await.unwrap().expect("a chunk");
         assert_eq!(chunk.version, 0);
     });
+}
+
+/// The iceoryx2 link's framing: a frame round-trips, a short or foreign one is refused by
+/// what is wrong with it, and every link error survives an ERROR reply.
+#[test]
+fn frames_round_trip_and_bad_ones_are_named() {
+    let f = frame(kind::SUBMIT, 42, b"body");
+    assert_eq!(f.len(), HEADER + 4);
+    assert_eq!(unframe(&f).unwrap(), (kind::SUBMIT, 42, &b"body"[..]));
+    assert!(unframe(&f[..10]).unwrap_err().contains("not a framed message"));
+    let mut short = f.clone();
+    short.truncate(HEADER + 2);
+    assert!(unframe(&short).unwrap_err().contains("past the end"));
+    for e in [
+        LinkError::Refused("x".into()),
+        LinkError::StaleRun,
+        LinkError::Invalid("y".into()),
+        LinkError::Finished,
+        LinkError::Unavailable("z".into()),
+    ] {
+        assert_eq!(error_of(&error_body(&e)), e);
+    }
 }
