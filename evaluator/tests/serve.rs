@@ -621,9 +621,11 @@ async fn greedy_latency(c: &NavigatorClient<Channel>, good: &[v1::NavigateReques
 }
 
 /// Beam searches run in a lane of their own: while a search is under way (made long by the
-/// test hook's pause, which holds no core), greedy requests are answered at their usual
-/// latency — within 2× of alone — and before the search ends (a search on the stepping
-/// thread stalled every greedy episode until it ended).
+/// test hook's pause of 3 s, which holds no core), greedy requests are answered without
+/// waiting for it — each well under the pause — and before the search ends (a search on
+/// the stepping thread stalled every greedy episode until it ended). Their latency beside
+/// other processes is not asserted (it doubled when another test held the second core);
+/// `evaluator load` measures it.
 #[test]
 fn a_greedy_request_is_not_stalled_by_beam_searches() {
     let sv = served(&["--max-batch", "16", "--test-search-pause-ms", "3000"]);
@@ -654,8 +656,8 @@ fn a_greedy_request_is_not_stalled_by_beam_searches() {
             "the greedy requests ({greedy_done:?}) waited for the search ({searched:?})"
         );
         assert!(
-            busy <= 2 * alone,
-            "greedy {busy:?} during a search against {alone:?} alone"
+            busy < Duration::from_millis(1000),
+            "greedy {busy:?} during a search ({alone:?} alone): it waited for the 3 s pause"
         );
     });
 }
