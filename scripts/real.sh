@@ -107,8 +107,8 @@ pairs() { # name:args lines on stdin
   [ "${#pids[@]}" -eq 0 ] || wait "${pids[@]}" || true
 }
 
-read -r -a ILRL_ARMS <<<"${ILRL_ARMS:-geometry geo+objects geo+objects-raw geo+captions geo+objects+captions}"
-ILRL_ARMS=(${ILRL_ARMS[@]//,/ })
+ILRL_LIST="${ILRL_ARMS:-geometry geo+objects geo+objects-raw geo+captions geo+objects+captions}"
+read -r -a ILRL_ARMS <<<"${ILRL_LIST//,/ }"
 if has ilrl; then
   for arm in "${ILRL_ARMS[@]}"; do
     echo "ilrl-$arm:--mode ilrl --features $F/$arm.r2rf --iters 1000000 --minutes $MINUTES --force ${COMMON[*]}"
@@ -190,7 +190,7 @@ fi
   echo "# Real R2R with semantic views (issue 19)"
   echo
   echo "Written by \`${GIVEN}bash scripts/real.sh --out $OUT --minutes $MINUTES\` ($(date -u +%Y-%m-%d), $(git rev-parse --short HEAD))."
-  echo "Data: devtrain → devunseen (6 held-out buildings, selection) and devval_seen; one libtorch thread per run, two runs at a time on 2 cores."
+  echo "Data: devtrain → devunseen (6 held-out buildings, selection) and devval_seen; one libtorch thread per run, $PARALLEL run(s) at a time on 2 cores."
   echo
   for part in ilrl ablation; do
     [ -f "$OUT/$part.md" ] || continue
