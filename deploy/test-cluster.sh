@@ -174,8 +174,22 @@ wait_log learner "evaluation iter=2 " 120
 docker kill "actor1-$run_id" >/dev/null
 step "2. actor1 killed at iteration 2"
 wait_log learner "evaluation iter=4 " 120
+# Cut actor2 off while it holds an order: paused, its log says what it holds (an order taken,
+# "took order=N", and not yet submitted); otherwise let it go on and look again. Actors take
+# orders when they ask, so an idle actor cut off has nothing to reassign.
+held=
+for _ in $(seq 1 150); do
+  docker pause "actor2-$run_id" >/dev/null
+  last=$(grep -E "(took|submitted) order=" <<<"$(logs actor2)" | tail -1)
+  if [[ "$last" == *"took order="* ]]; then held=${last##*order=}; break; fi
+  docker unpause "actor2-$run_id" >/dev/null
+  sleep 0.1
+done
+[ -n "$held" ] || fail "actor2 was never seen holding an order"
 docker network disconnect "$net" "actor2-$run_id"
-wait_log learner "reassign" 60
+docker unpause "actor2-$run_id" >/dev/null
+# The learner's own line (its closing summary's "reassigned=0" must not match).
+wait_log learner "work order reassigned" 60
 reconnected=$(date -u +%Y-%m-%dT%H:%M:%SZ)
 docker network connect --alias actor2 "$net" "actor2-$run_id"
 wait_log actor2 "submitted|registered" 60 "$reconnected"

@@ -31,6 +31,9 @@ fn learner_args(world: &Path, out: &Path, iters: u32, extra: &[&str]) -> Vec<Str
         "1",
         "--min-count",
         "1",
+        // The paper's architecture at 32/64-d: these tests are about processes, not sizes.
+        "--model",
+        "small",
         "--out",
         &s(out),
     ]

@@ -23,6 +23,16 @@ fn ok(out: Output) -> Output {
     out
 }
 
+/// The width and height of a PNG file (its signature and IHDR chunk checked).
+fn png_size(path: &Path) -> (u32, u32) {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    assert!(bytes.len() > 33, "{}: too short for a PNG", path.display());
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{}: PNG signature", path.display());
+    assert_eq!(&bytes[12..16], b"IHDR", "{}: IHDR first", path.display());
+    let be = |i: usize| u32::from_be_bytes(bytes[i..i + 4].try_into().unwrap());
+    (be(16), be(20))
+}
+
 fn s(p: &Path) -> String {
     p.display().to_string()
 }
@@ -30,6 +40,14 @@ fn s(p: &Path) -> String {
 /// A tiny synthetic world: 2 training and 1 held-out building, 16-d features.
 fn world(dir: &Path) -> String {
     s(&e2e::tiny_world(dir, "2"))
+}
+
+/// The small model (`--model small`: the paper's architecture at 32/64-d; the tests are about
+/// runs, not sizes) unless a test names one.
+fn small_unless_named<'a>(args: &mut Vec<&'a str>, extra: &[&str]) {
+    if !extra.contains(&"--model") {
+        args.extend(["--model", "small"]);
+    }
 }
 
 fn learner(world: &str, out: &Path, iters: &str, extra: &[&str]) -> Output {
@@ -49,6 +67,7 @@ fn learner(world: &str, out: &Path, iters: &str, extra: &[&str]) -> Output {
     ];
     let out_s = s(out);
     args.extend(["--out", out_s.as_str()]);
+    small_unless_named(&mut args, extra);
     args.extend_from_slice(extra);
     run("learner", &args)
 }
@@ -60,6 +79,15 @@ fn resumed_run_continues_bit_exactly() {
     let (a, b) = (dir.path().join("a"), dir.path().join("b"));
     ok(learner(&w, &a, "4", &[]));
     ok(learner(&w, &b, "2", &[]));
+    // A checkpoint keeps its sizes: continuing it as another model is refused, naming the
+    // flag, and loses nothing (the resume below is still bit-exact).
+    let out = run(
+        "learner",
+        &["--resume", "--iters", "4", "--threads", "1", "--model", "paper", "--out", &s(&b)],
+    );
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--model paper: the checkpoint's follower has other sizes"), "{err}");
     ok(run(
         "learner",
         &["--resume", "--iters", "4", "--threads", "1", "--out", &s(&b)],
@@ -79,7 +107,7 @@ fn resumed_run_continues_bit_exactly() {
     for f in ["model.safetensors", "optimizer.safetensors", "manifest.json"] {
         assert!(b.join("best").join(f).is_file(), "best/{f}");
     }
-    assert!(a.join("curve.png").is_file());
+    assert_eq!(png_size(&a.join("curve.png")), (800, 500));
     // An existing run is never overwritten without --resume or --force.
     let out = learner(&w, &a, "2", &[]);
     assert!(!out.status.success());
@@ -92,7 +120,8 @@ fn evaluator_reproduces_the_learner_and_r2r_score_reproduces_the_evaluator() {
     let dir = tempfile::tempdir().unwrap();
     let w = world(dir.path());
     let r = dir.path().join("run");
-    ok(learner(&w, &r, "2", &["--mode", "il"]));
+    // The paper's sizes here (every other test trains the small model).
+    ok(learner(&w, &r, "2", &["--mode", "il", "--model", "paper"]));
     let metrics = std::fs::read_to_string(r.join("metrics.jsonl")).unwrap();
     let last: serde_json::Value = serde_json::from_str(metrics.lines().last().unwrap()).unwrap();
     let results = dir.path().join("results");
@@ -307,6 +336,7 @@ fn speaker(world: &str, out: &Path, iters: &str, extra: &[&str]) -> Output {
         "--out",
         out_s.as_str(),
     ];
+    small_unless_named(&mut args, extra);
     args.extend_from_slice(extra);
     run("learner", &args)
 }
@@ -320,6 +350,13 @@ fn speaker_trains_resumes_and_speaks() {
     let (a, b) = (dir.path().join("spk-a"), dir.path().join("spk-b"));
     ok(speaker(&w, &a, "4", &[]));
     ok(speaker(&w, &b, "2", &[]));
+    let out = run(
+        "learner",
+        &["speaker", "--resume", "--iters", "4", "--model", "paper", "--out", &s(&b)],
+    );
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--model paper: the checkpoint's speaker has other sizes"), "{err}");
     ok(run(
         "learner",
         &[
@@ -653,4 +690,30 @@ fn services_refuse_empty_tokens_and_open_addresses_at_start_up() {
         ],
     );
     assert_eq!(out.status.code(), Some(1), "a closed port is not healthy");
+}
+
+/// `RUST_LOG` filters by level and by target; a value that cannot be read is reported and
+/// logging stays at info (the binary still runs).
+#[test]
+fn rust_log_filters_by_target_and_a_bad_value_is_reported() {
+    let dir = tempfile::tempdir().unwrap();
+    let synth = |rust_log: &str, out: &str| {
+        let out = Command::new(binary("r2r"))
+            .args(["synth", "--buildings", "1", "--unseen-buildings", "1"])
+            .args(["--feature-dim", "16", "--train-routes", "2"])
+            .args(["--val-seen-routes", "1", "--val-unseen-routes", "1", "--out"])
+            .arg(dir.path().join(out))
+            .env("RUST_LOG", rust_log)
+            .output()
+            .expect("r2r runs");
+        String::from_utf8_lossy(&ok(out).stderr).into_owned()
+    };
+    let wrote = "wrote the synthetic world";
+    assert!(!synth("warn", "a").contains(wrote));
+    assert!(synth("warn,r2r=info", "b").contains(wrote));
+    assert!(!synth("info,r2r=error", "c").contains(wrote));
+    let bad = synth("r2r=loudly", "d");
+    assert!(bad.contains("RUST_LOG not understood"), "{bad}");
+    assert!(bad.contains("\"r2r=loudly\""), "{bad}");
+    assert!(bad.contains(wrote), "{bad}");
 }

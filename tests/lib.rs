@@ -184,6 +184,9 @@ pub fn train(what: &str, world: &std::path::Path, out: &std::path::Path, iters: 
         "1",
         "--min-count",
         "1",
+        // The paper's architecture at 32/64-d (the tests are about processes, not sizes).
+        "--model",
+        "small",
         "--out",
     ] {
         args.push(a.into());

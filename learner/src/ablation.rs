@@ -160,49 +160,54 @@ pub fn write(dir: &Path) -> Result<String> {
 /// Success rate on val_seen and val_unseen per row, as grouped bars.
 fn plot(path: &Path, bars: &[(String, [f64; 2])]) -> Result<(), String> {
     let text = crate::curve::font_available();
-    let root = BitMapBackend::new(path, (1000, 520)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| e.to_string())?;
-    let n = bars.len().max(1) as f64;
-    let mut builder = ChartBuilder::on(&root);
-    builder
-        .margin(20)
-        .x_label_area_size(if text { 40 } else { 5 })
-        .y_label_area_size(if text { 50 } else { 5 });
-    if text {
-        builder.caption(
-            "success rate: val_seen (blue), val_unseen (red)",
-            ("sans-serif", 20),
-        );
-    }
-    let mut chart = builder
-        .build_cartesian_2d(0f64..n, 0f64..100f64)
-        .map_err(|e| e.to_string())?;
-    let labels: Vec<String> = bars.iter().map(|b| b.0.clone()).collect();
-    let mut mesh = chart.configure_mesh();
-    mesh.disable_x_mesh().y_desc("SR (%)").x_labels(bars.len() + 1);
-    let label = |x: &f64| {
-        let i = x.floor() as usize;
-        if (x - x.floor()).abs() < 1e-9 {
-            labels.get(i).cloned().unwrap_or_default()
-        } else {
-            String::new()
+    const SIZE: (u32, u32) = (1000, 520);
+    let mut rgb = crate::curve::canvas(SIZE);
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, SIZE).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| e.to_string())?;
+        let n = bars.len().max(1) as f64;
+        let mut builder = ChartBuilder::on(&root);
+        builder
+            .margin(20)
+            .x_label_area_size(if text { 40 } else { 5 })
+            .y_label_area_size(if text { 50 } else { 5 });
+        if text {
+            builder.caption(
+                "success rate: val_seen (blue), val_unseen (red)",
+                ("sans-serif", 20),
+            );
         }
-    };
-    mesh.x_label_formatter(&label);
-    if !text {
-        mesh.disable_x_axis().disable_y_axis();
-    }
-    mesh.draw().map_err(|e| e.to_string())?;
-    for (i, (_, sr)) in bars.iter().enumerate() {
-        for (k, color) in [BLUE.mix(0.8), RED.mix(0.8)].into_iter().enumerate() {
-            let x0 = i as f64 + 0.1 + 0.4 * k as f64;
-            chart
-                .draw_series(std::iter::once(Rectangle::new(
-                    [(x0, 0.0), (x0 + 0.38, 100.0 * sr[k])],
-                    color.filled(),
-                )))
-                .map_err(|e| e.to_string())?;
+        let mut chart = builder
+            .build_cartesian_2d(0f64..n, 0f64..100f64)
+            .map_err(|e| e.to_string())?;
+        let labels: Vec<String> = bars.iter().map(|b| b.0.clone()).collect();
+        let mut mesh = chart.configure_mesh();
+        mesh.disable_x_mesh().y_desc("SR (%)").x_labels(bars.len() + 1);
+        let label = |x: &f64| {
+            let i = x.floor() as usize;
+            if (x - x.floor()).abs() < 1e-9 {
+                labels.get(i).cloned().unwrap_or_default()
+            } else {
+                String::new()
+            }
+        };
+        mesh.x_label_formatter(&label);
+        if !text {
+            mesh.disable_x_axis().disable_y_axis();
         }
+        mesh.draw().map_err(|e| e.to_string())?;
+        for (i, (_, sr)) in bars.iter().enumerate() {
+            for (k, color) in [BLUE.mix(0.8), RED.mix(0.8)].into_iter().enumerate() {
+                let x0 = i as f64 + 0.1 + 0.4 * k as f64;
+                chart
+                    .draw_series(std::iter::once(Rectangle::new(
+                        [(x0, 0.0), (x0 + 0.38, 100.0 * sr[k])],
+                        color.filled(),
+                    )))
+                    .map_err(|e| e.to_string())?;
+            }
+        }
+        root.present().map_err(|e| e.to_string())?;
     }
-    root.present().map_err(|e| e.to_string())
+    crate::curve::write_png(path, SIZE, &rgb)
 }

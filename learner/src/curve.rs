@@ -25,6 +25,23 @@ pub(crate) fn font_available() -> bool {
     })
 }
 
+/// An RGB canvas of `size` pixels for `BitMapBackend::with_buffer`.
+pub(crate) fn canvas(size: (u32, u32)) -> Vec<u8> {
+    vec![0; size.0 as usize * size.1 as usize * 3]
+}
+
+/// Writes an RGB canvas of `size` pixels to `path` as an 8-bit PNG.
+pub(crate) fn write_png(path: &Path, size: (u32, u32), rgb: &[u8]) -> Result<(), String> {
+    let fail = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
+    let file = std::fs::File::create(path).map_err(|e| fail(&e))?;
+    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), size.0, size.1);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    let mut writer = encoder.write_header().map_err(|e| fail(&e))?;
+    writer.write_image_data(rgb).map_err(|e| fail(&e))?;
+    writer.finish().map_err(|e| fail(&e))
+}
+
 /// Draws the success-rate curves of `records` into `path`.
 pub fn plot(path: &Path, records: &[EvalRecord]) -> Result<(), String> {
     let splits: Vec<&String> = records
@@ -52,69 +69,74 @@ pub fn plot_series(
     series: &[(String, Vec<(f64, f64)>)],
 ) -> Result<(), String> {
     let text = font_available();
-    let root = BitMapBackend::new(path, (800, 500)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| e.to_string())?;
-    let points = || series.iter().flat_map(|(_, points)| points.iter());
-    let max_iter = points().map(|p| p.0).fold(1.0, f64::max);
-    // The value axis spans the data (to the next multiple of 5, within 0..100), so curves a
-    // few points apart stay apart.
-    let lo = points().map(|p| p.1).fold(f64::INFINITY, f64::min);
-    let hi = points().map(|p| p.1).fold(f64::NEG_INFINITY, f64::max);
-    let (lo, hi) = if lo <= hi {
-        (
-            ((lo - 2.0) / 5.0).floor().max(0.0) * 5.0,
-            ((hi + 2.0) / 5.0).ceil().min(20.0) * 5.0,
-        )
-    } else {
-        (0.0, 100.0)
-    };
-    let mut builder = ChartBuilder::on(&root);
-    builder
-        .margin(20)
-        .x_label_area_size(if text { 40 } else { 5 })
-        .y_label_area_size(if text { 50 } else { 5 });
-    if text {
-        builder.caption(caption, ("sans-serif", 22));
-    }
-    let mut chart = builder
-        .build_cartesian_2d(0f64..max_iter, lo..hi)
-        .map_err(|e| e.to_string())?;
-    if text {
-        chart
-            .configure_mesh()
-            .x_desc("iteration")
-            .y_desc(y_desc)
-            .draw()
-            .map_err(|e| e.to_string())?;
-    } else {
-        chart
-            .configure_mesh()
-            .disable_x_axis()
-            .disable_y_axis()
-            .draw()
-            .map_err(|e| e.to_string())?;
-    }
-    for (i, (split, points)) in series.iter().enumerate() {
-        let color = Palette99::pick(i).to_rgba();
-        chart
-            .draw_series(points.iter().map(|&p| Circle::new(p, 3, color.filled())))
-            .map_err(|e| e.to_string())?;
-        let drawn = chart
-            .draw_series(LineSeries::new(points.iter().copied(), color.stroke_width(2)))
+    const SIZE: (u32, u32) = (800, 500);
+    let mut rgb = crate::curve::canvas(SIZE);
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, SIZE).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| e.to_string())?;
+        let points = || series.iter().flat_map(|(_, points)| points.iter());
+        let max_iter = points().map(|p| p.0).fold(1.0, f64::max);
+        // The value axis spans the data (to the next multiple of 5, within 0..100), so curves a
+        // few points apart stay apart.
+        let lo = points().map(|p| p.1).fold(f64::INFINITY, f64::min);
+        let hi = points().map(|p| p.1).fold(f64::NEG_INFINITY, f64::max);
+        let (lo, hi) = if lo <= hi {
+            (
+                ((lo - 2.0) / 5.0).floor().max(0.0) * 5.0,
+                ((hi + 2.0) / 5.0).ceil().min(20.0) * 5.0,
+            )
+        } else {
+            (0.0, 100.0)
+        };
+        let mut builder = ChartBuilder::on(&root);
+        builder
+            .margin(20)
+            .x_label_area_size(if text { 40 } else { 5 })
+            .y_label_area_size(if text { 50 } else { 5 });
+        if text {
+            builder.caption(caption, ("sans-serif", 22));
+        }
+        let mut chart = builder
+            .build_cartesian_2d(0f64..max_iter, lo..hi)
             .map_err(|e| e.to_string())?;
         if text {
-            drawn
-                .label(split.clone())
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
+            chart
+                .configure_mesh()
+                .x_desc("iteration")
+                .y_desc(y_desc)
+                .draw()
+                .map_err(|e| e.to_string())?;
+        } else {
+            chart
+                .configure_mesh()
+                .disable_x_axis()
+                .disable_y_axis()
+                .draw()
+                .map_err(|e| e.to_string())?;
         }
+        for (i, (split, points)) in series.iter().enumerate() {
+            let color = Palette99::pick(i).to_rgba();
+            chart
+                .draw_series(points.iter().map(|&p| Circle::new(p, 3, color.filled())))
+                .map_err(|e| e.to_string())?;
+            let drawn = chart
+                .draw_series(LineSeries::new(points.iter().copied(), color.stroke_width(2)))
+                .map_err(|e| e.to_string())?;
+            if text {
+                drawn
+                    .label(split.clone())
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
+            }
+        }
+        if text {
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .draw()
+                .map_err(|e| e.to_string())?;
+        }
+        root.present().map_err(|e| e.to_string())?;
     }
-    if text {
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()
-            .map_err(|e| e.to_string())?;
-    }
-    root.present().map_err(|e| e.to_string())
+    crate::curve::write_png(path, SIZE, &rgb)
 }

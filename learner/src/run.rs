@@ -22,7 +22,7 @@ use sim::env::EnvConfig;
 use sim::features::FeatureStore;
 use tch::{Tensor, nn};
 
-use crate::settings::{self, RunRecord, Settings};
+use crate::settings::{self, ModelSize, RunRecord, Settings};
 use crate::trainer::{IterationReport, Mix, Trainer};
 use crate::{EvalRecord, ORIENTATION, curve, dataset_hash, metrics, remote};
 
@@ -264,7 +264,12 @@ struct Inputs {
     config: FollowerConfig,
 }
 
-fn load_inputs(record: &RunRecord, resumed: Option<&Manifest>, init: Option<&Manifest>) -> Result<Inputs> {
+fn load_inputs(
+    record: &RunRecord,
+    model: (ModelSize, bool),
+    resumed: Option<&Manifest>,
+    init: Option<&Manifest>,
+) -> Result<Inputs> {
     let world = World::load(&record.data_dir)?;
     let store = FeatureStore::open(&record.features)?;
     let train_file = sim::world::split_path(&record.data_dir, &record.train_split);
@@ -294,9 +299,22 @@ fn load_inputs(record: &RunRecord, resumed: Option<&Manifest>, init: Option<&Man
             record.min_count,
         ),
     };
+    // A checkpoint's follower keeps its sizes; a --model given with it must name them.
+    let (size, given) = model;
+    let new = size.follower(vocab.len() as i64, store.dim() as i64);
     let config = match resumed.or(init) {
-        Some(m) => m.follower.clone(),
-        None => FollowerConfig::paper(vocab.len() as i64, store.dim() as i64),
+        Some(m) => {
+            if given && m.follower != new {
+                bail!(
+                    "--model {}: the checkpoint's follower has other sizes (hidden {}, words {}); drop --model to keep them",
+                    format!("{size:?}").to_lowercase(),
+                    m.follower.hidden,
+                    m.follower.word_embedding
+                );
+            }
+            m.follower.clone()
+        }
+        None => new,
     };
     Ok(Inputs {
         world,
@@ -329,7 +347,8 @@ pub fn train(settings: &Settings, stop: &Arc<AtomicBool>) -> Result<Option<EvalR
         ),
         _ => None,
     };
-    let inputs = load_inputs(&record, resumed.as_ref(), init.as_ref())?;
+    let model = (settings.model, settings.explicit.model.is_some());
+    let inputs = load_inputs(&record, model, resumed.as_ref(), init.as_ref())?;
     let mut vs = nn::VarStore::new(settings.device);
     tch::manual_seed(record.seed as i64);
     let follower = Follower::new(&vs.root(), inputs.config.clone());

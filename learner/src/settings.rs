@@ -53,6 +53,34 @@ pub struct BackTranslationRecord {
     pub aug_lambda: f64,
 }
 
+/// `--model`: the sizes of a new follower or speaker (a checkpoint keeps its own).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum ModelSize {
+    /// The paper's: 256-d words, a 2×256 encoder, a 512-d decoder (the speaker: 256, 512).
+    #[default]
+    Paper,
+    /// 32-d words, a 2×32 encoder, a 64-d decoder (the speaker: 32, 64): tests and quick
+    /// trials.
+    Small,
+}
+
+impl ModelSize {
+    pub fn follower(self, vocab_size: i64, feature_dim: i64) -> model::FollowerConfig {
+        match self {
+            ModelSize::Paper => model::FollowerConfig::paper(vocab_size, feature_dim),
+            ModelSize::Small => model::FollowerConfig::small(vocab_size, feature_dim),
+        }
+    }
+
+    pub fn speaker(self, vocab_size: i64, feature_dim: i64) -> model::speaker::SpeakerConfig {
+        match self {
+            ModelSize::Paper => model::speaker::SpeakerConfig::paper(vocab_size, feature_dim),
+            ModelSize::Small => model::speaker::SpeakerConfig::small(vocab_size, feature_dim),
+        }
+    }
+}
+
 /// The reward of RL rollouts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -139,6 +167,10 @@ pub struct Options {
     /// RL reward: paper (±3, distance decrease) or released (±2, ±1) [default: paper].
     #[arg(long, value_enum)]
     pub reward: Option<Reward>,
+    /// Sizes of a new follower: paper, or small (32-d words, 2×32 encoder, 64-d decoder:
+    /// tests and quick trials). --resume and --init keep the checkpoint's [default: paper].
+    #[arg(long, value_enum)]
+    pub model: Option<ModelSize>,
     /// --mode bt: the follower checkpoint to fine-tune (e.g. an IL+RL run's best/).
     #[arg(long, value_name = "DIR")]
     pub init: Option<PathBuf>,
@@ -288,6 +320,7 @@ impl Options {
             min_count: self.min_count.or(base.min_count),
             max_steps: self.max_steps.or(base.max_steps),
             reward: self.reward.or(base.reward),
+            model: self.model.or(base.model),
             init: self.init.or(base.init),
             speaker: self.speaker.or(base.speaker),
             aug_split: self.aug_split.or(base.aug_split),
@@ -352,6 +385,7 @@ impl Options {
             min_count: self.min_count.unwrap_or(5),
             max_steps: self.max_steps.unwrap_or(35),
             reward: self.reward.unwrap_or_default(),
+            model: self.model.unwrap_or_default(),
             back_translation: None,
             distributed: None,
             save_every: self.save_every.unwrap_or(200),
@@ -522,6 +556,8 @@ pub struct Settings {
     pub min_count: usize,
     pub max_steps: u16,
     pub reward: Reward,
+    /// Sizes of a new follower (a resumed or fine-tuned one keeps its checkpoint's).
+    pub model: ModelSize,
     /// --mode bt's settings (none for other modes, and when resuming: then the run's).
     pub back_translation: Option<BackTranslationRecord>,
     /// Actor processes (none: rollouts in-process).

@@ -15,7 +15,7 @@ use anyhow::{Context, Result, bail};
 use model::adam::Adam;
 use model::batch::{FeatureNoise, Featurizer, Noise, NoiseState, pad_tokens};
 use model::checkpoint::{self, SpeakerManifest};
-use model::speaker::{Decoding, RouteWalk, Speaker, SpeakerConfig};
+use model::speaker::{Decoding, RouteWalk, Speaker};
 use model::vocab::Vocab;
 use serde::{Deserialize, Serialize};
 use sim::World;
@@ -71,6 +71,10 @@ pub struct SpeakerOptions {
     /// cpu or cuda.
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Sizes of a new speaker: paper (256-d words, 512-d LSTM) or small (32, 64: tests and
+    /// quick trials). --resume keeps the checkpoint's [default: paper].
+    #[arg(long, value_enum)]
+    pub model: Option<crate::settings::ModelSize>,
     /// Continue the run in --out from its last/ checkpoint.
     #[arg(long, conflicts_with = "force")]
     pub resume: bool,
@@ -244,7 +248,18 @@ pub fn train(options: &SpeakerOptions, stop: &AtomicBool) -> Result<Option<Speak
     };
     let run = speaker_run(options, resumed.as_ref())?;
     let data = SpeakerData::load(&run, resumed.as_ref())?;
-    let config = SpeakerConfig::paper(data.vocab.len() as i64, data.store.dim() as i64);
+    let size = options.model.unwrap_or_default();
+    let new = size.speaker(data.vocab.len() as i64, data.store.dim() as i64);
+    let config = match &resumed {
+        Some(m) if options.model.is_some() && m.speaker != new => anyhow::bail!(
+            "--model {}: the checkpoint's speaker has other sizes (hidden {}, words {}); drop --model to keep them",
+            format!("{size:?}").to_lowercase(),
+            m.speaker.hidden,
+            m.speaker.word_embedding
+        ),
+        Some(m) => m.speaker.clone(),
+        None => new,
+    };
     let mut vs = nn::VarStore::new(device);
     tch::manual_seed(run.seed as i64);
     let speaker = Speaker::new(&vs.root(), config.clone());

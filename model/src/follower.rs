@@ -51,6 +51,18 @@ pub struct FollowerConfig {
 }
 
 impl FollowerConfig {
+    /// Small sizes, for tests and quick trials: 32-d words, a 2×32 encoder, a 64-d decoder,
+    /// 16-d actions; the paper's architecture, orientation features and dropouts.
+    pub fn small(vocab_size: i64, feature_dim: i64) -> FollowerConfig {
+        FollowerConfig {
+            word_embedding: 32,
+            encoder_hidden: 32,
+            hidden: 64,
+            action_embedding: 16,
+            ..FollowerConfig::paper(vocab_size, feature_dim)
+        }
+    }
+
     /// The paper's sizes for a vocabulary and a visual feature size.
     pub fn paper(vocab_size: i64, feature_dim: i64) -> FollowerConfig {
         FollowerConfig {

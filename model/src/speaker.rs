@@ -41,6 +41,16 @@ pub struct SpeakerConfig {
 }
 
 impl SpeakerConfig {
+    /// Small sizes, for tests and quick trials: 32-d words, a 64-d LSTM; the paper's
+    /// architecture, orientation features, dropouts and instruction length.
+    pub fn small(vocab_size: i64, feature_dim: i64) -> SpeakerConfig {
+        SpeakerConfig {
+            word_embedding: 32,
+            hidden: 64,
+            ..SpeakerConfig::paper(vocab_size, feature_dim)
+        }
+    }
+
     /// The paper's sizes for a vocabulary and a visual feature size.
     pub fn paper(vocab_size: i64, feature_dim: i64) -> SpeakerConfig {
         SpeakerConfig {

@@ -165,7 +165,10 @@ pub fn run(
                 break 'session;
             }
             let order = match link.next_order(options.wait) {
-                Ok(Some(o)) => o,
+                Ok(Some(o)) => {
+                    tracing::debug!(order = o.id, "took");
+                    o
+                }
                 Ok(None) => continue,
                 Err(LinkError::Finished) => break 'session,
                 Err(LinkError::StaleRun) => continue 'session,
