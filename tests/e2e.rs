@@ -44,7 +44,7 @@ fn world(dir: &Path) -> String {
 
 /// The small model (`--model small`: the paper's architecture at 32/64-d; the tests are about
 /// runs, not sizes) unless a test names one.
-fn small_unless_named<'a>(args: &mut Vec<&'a str>, extra: &[&str]) {
+fn small_unless_named(args: &mut Vec<&str>, extra: &[&str]) {
     if !extra.contains(&"--model") {
         args.extend(["--model", "small"]);
     }
