@@ -27,7 +27,12 @@ fn ok(out: Output) -> Output {
 fn png_size(path: &Path) -> (u32, u32) {
     let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     assert!(bytes.len() > 33, "{}: too short for a PNG", path.display());
-    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{}: PNG signature", path.display());
+    assert_eq!(
+        &bytes[..8],
+        b"\x89PNG\r\n\x1a\n",
+        "{}: PNG signature",
+        path.display()
+    );
     assert_eq!(&bytes[12..16], b"IHDR", "{}: IHDR first", path.display());
     let be = |i: usize| u32::from_be_bytes(bytes[i..i + 4].try_into().unwrap());
     (be(16), be(20))
@@ -83,11 +88,24 @@ fn resumed_run_continues_bit_exactly() {
     // flag, and loses nothing (the resume below is still bit-exact).
     let out = run(
         "learner",
-        &["--resume", "--iters", "4", "--threads", "1", "--model", "paper", "--out", &s(&b)],
+        &[
+            "--resume",
+            "--iters",
+            "4",
+            "--threads",
+            "1",
+            "--model",
+            "paper",
+            "--out",
+            &s(&b),
+        ],
     );
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("--model paper: the checkpoint's follower has other sizes"), "{err}");
+    assert!(
+        err.contains("--model paper: the checkpoint's follower has other sizes"),
+        "{err}"
+    );
     ok(run(
         "learner",
         &["--resume", "--iters", "4", "--threads", "1", "--out", &s(&b)],
@@ -352,11 +370,23 @@ fn speaker_trains_resumes_and_speaks() {
     ok(speaker(&w, &b, "2", &[]));
     let out = run(
         "learner",
-        &["speaker", "--resume", "--iters", "4", "--model", "paper", "--out", &s(&b)],
+        &[
+            "speaker",
+            "--resume",
+            "--iters",
+            "4",
+            "--model",
+            "paper",
+            "--out",
+            &s(&b),
+        ],
     );
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("--model paper: the checkpoint's speaker has other sizes"), "{err}");
+    assert!(
+        err.contains("--model paper: the checkpoint's speaker has other sizes"),
+        "{err}"
+    );
     ok(run(
         "learner",
         &[
