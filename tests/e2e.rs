@@ -727,11 +727,10 @@ fn services_refuse_empty_tokens_and_open_addresses_at_start_up() {
 #[test]
 fn rust_log_filters_by_target_and_a_bad_value_is_reported() {
     let dir = tempfile::tempdir().unwrap();
-    let synth = |rust_log: &str, out: &str| {
+    // `r2r demo` into a new folder logs that it wrote the world (target `r2r`, info).
+    let demo = |rust_log: &str, out: &str| {
         let out = Command::new(binary("r2r"))
-            .args(["synth", "--buildings", "1", "--unseen-buildings", "1"])
-            .args(["--feature-dim", "16", "--train-routes", "2"])
-            .args(["--val-seen-routes", "1", "--val-unseen-routes", "1", "--out"])
+            .args(["demo", "--out"])
             .arg(dir.path().join(out))
             .env("RUST_LOG", rust_log)
             .output()
@@ -739,10 +738,10 @@ fn rust_log_filters_by_target_and_a_bad_value_is_reported() {
         String::from_utf8_lossy(&ok(out).stderr).into_owned()
     };
     let wrote = "wrote the synthetic world";
-    assert!(!synth("warn", "a").contains(wrote));
-    assert!(synth("warn,r2r=info", "b").contains(wrote));
-    assert!(!synth("info,r2r=error", "c").contains(wrote));
-    let bad = synth("r2r=loudly", "d");
+    assert!(!demo("warn", "a").contains(wrote));
+    assert!(demo("warn,r2r=info", "b").contains(wrote));
+    assert!(!demo("info,r2r=error", "c").contains(wrote));
+    let bad = demo("r2r=loudly", "d");
     assert!(bad.contains("RUST_LOG not understood"), "{bad}");
     assert!(bad.contains("\"r2r=loudly\""), "{bad}");
     assert!(bad.contains(wrote), "{bad}");
