@@ -91,7 +91,8 @@ chmod a+r "$tmp"/tls/* "$tmp"/other/* # the containers run as uid 10001
 docker network create --label "$label" "$net" >/dev/null
 docker volume create --label "$label" "$vol" >/dev/null
 mounts=(-v "$tmp/world:/world:ro" -v "$tmp/tls:/tls:ro" -v "$tmp/other:/other:ro" -v "$vol:/data")
-small=(--data-dir /world --eval-every 2 --batch 6 --threads 1 --min-count 1)
+# The small model (the paper's architecture at 32/64-d): this test is about the cluster.
+small=(--data-dir /world --eval-every 2 --batch 6 --threads 1 --min-count 1 --model small)
 
 # Runs a one-off container to its end.
 once() { docker run --rm --label "$label" --network none "${mounts[@]}" "$image" "$@" >/dev/null 2>"$tmp/once.log" ||
@@ -125,7 +126,9 @@ actor() { # index, extra flags (default: the good client credentials)
   local i=$1; shift
   local creds=("${client_tls[@]}")
   [ $# -gt 0 ] && creds=("$@")
-  start "actor$i" -e RUST_LOG=info,transport::worker=debug actor --learner grpcs://learner:50051 --data-dir /world --threads 1 --name "actor$i" "${creds[@]}"
+  # --retry-max 0.5: an actor cut off and reconnected (3.) is back well before the short run ends.
+  start "actor$i" -e RUST_LOG=info,transport::worker=debug actor --learner grpcs://learner:50051 --data-dir /world --threads 1 \
+    --name "actor$i" --retry-max 0.5 "${creds[@]}"
 }
 # A container's log so far (read whole: `docker logs | grep -q` would end docker logs with
 # SIGPIPE, a failed pipeline under pipefail).

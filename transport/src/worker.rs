@@ -50,6 +50,9 @@ pub struct WorkerOptions {
     pub wait: Duration,
     /// Stop after this many submitted records (tests).
     pub max_orders: Option<u64>,
+    /// The longest wait between two attempts to reach a learner that went away (the wait
+    /// doubles from 100 ms up to this).
+    pub retry_max: Duration,
     /// TLS and the token for the speaker service (the learner's link has its own).
     pub security: serving::security::ClientSecurity,
 }
@@ -110,12 +113,12 @@ pub fn order_spec(order: &WorkOrder, version: u64) -> RolloutSpec {
     }
 }
 
-fn backoff_sleep(backoff: &mut Duration, stop: &AtomicBool) {
+fn backoff_sleep(backoff: &mut Duration, max: Duration, stop: &AtomicBool) {
     let until = std::time::Instant::now() + *backoff;
     while std::time::Instant::now() < until && !stop.load(Ordering::Relaxed) {
         std::thread::sleep(Duration::from_millis(20));
     }
-    *backoff = (*backoff * 2).min(Duration::from_secs(5));
+    *backoff = (*backoff * 2).min(max);
 }
 
 /// Runs orders from `link` until `stop` is raised (or `max_orders` are done).
@@ -135,7 +138,7 @@ pub fn run(
         feature_hash: crate::fingerprint::store_hash(store),
     };
     let mut report = WorkerReport::default();
-    let mut backoff = Duration::from_millis(100);
+    let mut backoff = Duration::from_millis(100).min(options.retry_max);
     let vocab = Vocab::from_words(Vec::new());
     let mut timings = RolloutTimings::default();
     'session: while !stop.load(Ordering::Relaxed) {
@@ -145,11 +148,11 @@ pub fn run(
             Err(LinkError::Finished) => break,
             Err(e) => {
                 tracing::info!("waiting for the learner: {e}");
-                backoff_sleep(&mut backoff, stop);
+                backoff_sleep(&mut backoff, options.retry_max, stop);
                 continue;
             }
         };
-        backoff = Duration::from_millis(100);
+        backoff = Duration::from_millis(100).min(options.retry_max);
         report.registrations += 1;
         let config: ActorConfig =
             serde_json::from_str(&welcome.config_json).context("the learner's actor configuration")?;
@@ -174,7 +177,7 @@ pub fn run(
                 Err(LinkError::StaleRun) => continue 'session,
                 Err(e) => {
                     tracing::warn!("lost the learner: {e}");
-                    backoff_sleep(&mut backoff, stop);
+                    backoff_sleep(&mut backoff, options.retry_max, stop);
                     continue 'session;
                 }
             };
@@ -193,7 +196,7 @@ pub fn run(
                     Err(LinkError::StaleRun) => continue 'session,
                     Err(e) => {
                         tracing::warn!("snapshot: {e}");
-                        backoff_sleep(&mut backoff, stop);
+                        backoff_sleep(&mut backoff, options.retry_max, stop);
                         continue 'session;
                     }
                 }
@@ -260,7 +263,7 @@ pub fn run(
                 Err(LinkError::StaleRun) => continue 'session,
                 Err(e) => {
                     tracing::warn!(order = order.id, "submitting: {e}");
-                    backoff_sleep(&mut backoff, stop);
+                    backoff_sleep(&mut backoff, options.retry_max, stop);
                     continue 'session;
                 }
             }
@@ -292,6 +295,10 @@ pub struct ActorOptions {
     /// Name in the learner's logs (default: host:pid).
     #[arg(long)]
     pub name: Option<String>,
+    /// The longest wait, in seconds, between two attempts to reach a learner that went
+    /// away or is not up yet (the wait doubles from 0.1 s up to this).
+    #[arg(long, value_name = "SECONDS", default_value_t = 5.0)]
+    pub retry_max: f64,
     /// Exit when the process that started this one is gone (local actors of a learner).
     #[arg(long, hide = true)]
     pub exit_with_parent: bool,
@@ -317,6 +324,9 @@ pub fn main(options: &ActorOptions) -> Result<()> {
             }
             stop.store(true, Ordering::Relaxed);
         });
+    }
+    if !(options.retry_max > 0.0 && options.retry_max <= 3600.0) {
+        bail!("--retry-max must be a number of seconds in (0, 3600]");
     }
     let security = serving::security::ClientSecurity::load(&options.security)?;
     let world = World::load(&options.data_dir)?;
@@ -344,6 +354,7 @@ pub fn main(options: &ActorOptions) -> Result<()> {
         threads: options.threads,
         wait: Duration::from_secs(1),
         max_orders: None,
+        retry_max: Duration::from_secs_f64(options.retry_max),
         security,
     };
     let report = run(link.as_mut(), &world, &store, &worker, &stop)?;
