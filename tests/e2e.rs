@@ -14,6 +14,15 @@ fn run(name: &str, args: &[&str]) -> Output {
         .expect("binary runs")
 }
 
+/// A failed run whose stderr says `why`.
+fn refused(out: Output, why: &str) {
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains(why),
+        "expected a refusal saying {why:?}: {err}"
+    );
+}
+
 fn ok(out: Output) -> Output {
     assert!(
         out.status.success(),
@@ -100,12 +109,7 @@ fn resumed_run_continues_bit_exactly() {
             &s(&b),
         ],
     );
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        err.contains("--model paper: the checkpoint's follower has other sizes"),
-        "{err}"
-    );
+    refused(out, "--model paper: the checkpoint's follower has other sizes");
     ok(run(
         "learner",
         &["--resume", "--iters", "4", "--threads", "1", "--out", &s(&b)],
@@ -381,12 +385,7 @@ fn speaker_trains_resumes_and_speaks() {
             &s(&b),
         ],
     );
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        err.contains("--model paper: the checkpoint's speaker has other sizes"),
-        "{err}"
-    );
+    refused(out, "--model paper: the checkpoint's speaker has other sizes");
     ok(run(
         "learner",
         &[
