@@ -2,7 +2,7 @@
 //! the exit status of a run that failed. Must stay free of the world and the models.
 
 use anyhow::Result;
-pub use tracing_subscriber::filter::{LevelFilter, Targets};
+use tracing_subscriber::filter::{LevelFilter, Targets};
 
 /// Logs to stderr (`RUST_LOG` filters, default info), coloured only on a terminal: the
 /// set-up every binary of the workspace shares. A closed stderr loses the log, never the
@@ -26,7 +26,7 @@ pub fn init_tracing() {
 
 /// The log filter of a `RUST_LOG` value (info where unset or empty), and why a value was
 /// refused (then info).
-pub fn log_filter(value: Option<&str>) -> (Targets, Option<String>) {
+fn log_filter(value: Option<&str>) -> (Targets, Option<String>) {
     let info = || Targets::new().with_default(LevelFilter::INFO);
     match value.map(str::trim).filter(|v| !v.is_empty()) {
         None => (info(), None),

@@ -160,13 +160,9 @@ pub fn write(dir: &Path) -> Result<String> {
 /// Success rate on val_seen and val_unseen per row, as grouped bars.
 fn plot(path: &Path, bars: &[(String, [f64; 2])]) -> Result<(), String> {
     let text = crate::curve::font_available();
-    const SIZE: (u32, u32) = (1000, 520);
-    let mut rgb = crate::curve::canvas(SIZE);
-    {
-        let root = BitMapBackend::with_buffer(&mut rgb, SIZE).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| e.to_string())?;
+    crate::curve::draw_png(path, (1000, 520), |root| {
         let n = bars.len().max(1) as f64;
-        let mut builder = ChartBuilder::on(&root);
+        let mut builder = ChartBuilder::on(root);
         builder
             .margin(20)
             .x_label_area_size(if text { 40 } else { 5 })
@@ -207,7 +203,6 @@ fn plot(path: &Path, bars: &[(String, [f64; 2])]) -> Result<(), String> {
                     .map_err(|e| e.to_string())?;
             }
         }
-        root.present().map_err(|e| e.to_string())?;
-    }
-    crate::curve::write_png(path, SIZE, &rgb)
+        Ok(())
+    })
 }

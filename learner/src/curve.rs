@@ -2,6 +2,7 @@
 
 use std::path::Path;
 
+use plotters::coord::Shift;
 use plotters::prelude::*;
 
 use crate::EvalRecord;
@@ -25,13 +26,24 @@ pub(crate) fn font_available() -> bool {
     })
 }
 
-/// An RGB canvas of `size` pixels for `BitMapBackend::with_buffer`.
-pub(crate) fn canvas(size: (u32, u32)) -> Vec<u8> {
-    vec![0; size.0 as usize * size.1 as usize * 3]
+/// Draws with `draw` on a white canvas of `size` pixels and writes it to `path` as a PNG.
+pub(crate) fn draw_png(
+    path: &Path,
+    size: (u32, u32),
+    draw: impl FnOnce(&DrawingArea<BitMapBackend<'_>, Shift>) -> Result<(), String>,
+) -> Result<(), String> {
+    let mut rgb = vec![0; size.0 as usize * size.1 as usize * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, size).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| e.to_string())?;
+        draw(&root)?;
+        root.present().map_err(|e| e.to_string())?;
+    }
+    write_png(path, size, &rgb)
 }
 
 /// Writes an RGB canvas of `size` pixels to `path` as an 8-bit PNG.
-pub(crate) fn write_png(path: &Path, size: (u32, u32), rgb: &[u8]) -> Result<(), String> {
+fn write_png(path: &Path, size: (u32, u32), rgb: &[u8]) -> Result<(), String> {
     let fail = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
     let file = std::fs::File::create(path).map_err(|e| fail(&e))?;
     let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), size.0, size.1);
@@ -69,11 +81,7 @@ pub fn plot_series(
     series: &[(String, Vec<(f64, f64)>)],
 ) -> Result<(), String> {
     let text = font_available();
-    const SIZE: (u32, u32) = (800, 500);
-    let mut rgb = crate::curve::canvas(SIZE);
-    {
-        let root = BitMapBackend::with_buffer(&mut rgb, SIZE).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| e.to_string())?;
+    crate::curve::draw_png(path, (800, 500), |root| {
         let points = || series.iter().flat_map(|(_, points)| points.iter());
         let max_iter = points().map(|p| p.0).fold(1.0, f64::max);
         // The value axis spans the data (to the next multiple of 5, within 0..100), so curves a
@@ -88,7 +96,7 @@ pub fn plot_series(
         } else {
             (0.0, 100.0)
         };
-        let mut builder = ChartBuilder::on(&root);
+        let mut builder = ChartBuilder::on(root);
         builder
             .margin(20)
             .x_label_area_size(if text { 40 } else { 5 })
@@ -136,7 +144,6 @@ pub fn plot_series(
                 .draw()
                 .map_err(|e| e.to_string())?;
         }
-        root.present().map_err(|e| e.to_string())?;
-    }
-    crate::curve::write_png(path, SIZE, &rgb)
+        Ok(())
+    })
 }

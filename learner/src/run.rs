@@ -266,7 +266,7 @@ struct Inputs {
 
 fn load_inputs(
     record: &RunRecord,
-    model: (ModelSize, bool),
+    model: Option<ModelSize>,
     resumed: Option<&Manifest>,
     init: Option<&Manifest>,
 ) -> Result<Inputs> {
@@ -299,23 +299,14 @@ fn load_inputs(
             record.min_count,
         ),
     };
-    // A checkpoint's follower keeps its sizes; a --model given with it must name them.
-    let (size, given) = model;
-    let new = size.follower(vocab.len() as i64, store.dim() as i64);
-    let config = match resumed.or(init) {
-        Some(m) => {
-            if given && m.follower != new {
-                bail!(
-                    "--model {}: the checkpoint's follower has other sizes (hidden {}, words {}); drop --model to keep them",
-                    format!("{size:?}").to_lowercase(),
-                    m.follower.hidden,
-                    m.follower.word_embedding
-                );
-            }
-            m.follower.clone()
-        }
-        None => new,
-    };
+    let config = ModelSize::sizes(
+        model,
+        resumed.or(init).map(|m| m.follower.clone()),
+        model
+            .unwrap_or_default()
+            .follower(vocab.len() as i64, store.dim() as i64),
+        "follower",
+    )?;
     Ok(Inputs {
         world,
         store,
@@ -347,8 +338,7 @@ pub fn train(settings: &Settings, stop: &Arc<AtomicBool>) -> Result<Option<EvalR
         ),
         _ => None,
     };
-    let model = (settings.model, settings.explicit.model.is_some());
-    let inputs = load_inputs(&record, model, resumed.as_ref(), init.as_ref())?;
+    let inputs = load_inputs(&record, settings.explicit.model, resumed.as_ref(), init.as_ref())?;
     let mut vs = nn::VarStore::new(settings.device);
     tch::manual_seed(record.seed as i64);
     let follower = Follower::new(&vs.root(), inputs.config.clone());

@@ -79,6 +79,19 @@ impl ModelSize {
             ModelSize::Small => model::speaker::SpeakerConfig::small(vocab_size, feature_dim),
         }
     }
+
+    /// The sizes a run builds: a checkpoint's own (`saved`), which a `--model` given with it
+    /// must name, else `new` (those of `given`, or the paper's).
+    pub fn sizes<T: PartialEq>(given: Option<ModelSize>, saved: Option<T>, new: T, what: &str) -> Result<T> {
+        match saved {
+            Some(saved) if given.is_some() && saved != new => bail!(
+                "--model {}: the checkpoint's {what} has other sizes; drop --model to keep them",
+                format!("{:?}", given.unwrap_or_default()).to_lowercase()
+            ),
+            Some(saved) => Ok(saved),
+            None => Ok(new),
+        }
+    }
 }
 
 /// The reward of RL rollouts.
@@ -385,7 +398,6 @@ impl Options {
             min_count: self.min_count.unwrap_or(5),
             max_steps: self.max_steps.unwrap_or(35),
             reward: self.reward.unwrap_or_default(),
-            model: self.model.unwrap_or_default(),
             back_translation: None,
             distributed: None,
             save_every: self.save_every.unwrap_or(200),
@@ -556,8 +568,6 @@ pub struct Settings {
     pub min_count: usize,
     pub max_steps: u16,
     pub reward: Reward,
-    /// Sizes of a new follower (a resumed or fine-tuned one keeps its checkpoint's).
-    pub model: ModelSize,
     /// --mode bt's settings (none for other modes, and when resuming: then the run's).
     pub back_translation: Option<BackTranslationRecord>,
     /// Actor processes (none: rollouts in-process).

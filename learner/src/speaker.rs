@@ -248,18 +248,15 @@ pub fn train(options: &SpeakerOptions, stop: &AtomicBool) -> Result<Option<Speak
     };
     let run = speaker_run(options, resumed.as_ref())?;
     let data = SpeakerData::load(&run, resumed.as_ref())?;
-    let size = options.model.unwrap_or_default();
-    let new = size.speaker(data.vocab.len() as i64, data.store.dim() as i64);
-    let config = match &resumed {
-        Some(m) if options.model.is_some() && m.speaker != new => anyhow::bail!(
-            "--model {}: the checkpoint's speaker has other sizes (hidden {}, words {}); drop --model to keep them",
-            format!("{size:?}").to_lowercase(),
-            m.speaker.hidden,
-            m.speaker.word_embedding
-        ),
-        Some(m) => m.speaker.clone(),
-        None => new,
-    };
+    let config = crate::settings::ModelSize::sizes(
+        options.model,
+        resumed.as_ref().map(|m| m.speaker.clone()),
+        options
+            .model
+            .unwrap_or_default()
+            .speaker(data.vocab.len() as i64, data.store.dim() as i64),
+        "speaker",
+    )?;
     let mut vs = nn::VarStore::new(device);
     tch::manual_seed(run.seed as i64);
     let speaker = Speaker::new(&vs.root(), config.clone());

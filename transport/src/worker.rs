@@ -138,7 +138,8 @@ pub fn run(
         feature_hash: crate::fingerprint::store_hash(store),
     };
     let mut report = WorkerReport::default();
-    let mut backoff = Duration::from_millis(100).min(options.retry_max);
+    let first_backoff = Duration::from_millis(100).min(options.retry_max);
+    let mut backoff = first_backoff;
     let vocab = Vocab::from_words(Vec::new());
     let mut timings = RolloutTimings::default();
     'session: while !stop.load(Ordering::Relaxed) {
@@ -152,7 +153,7 @@ pub fn run(
                 continue;
             }
         };
-        backoff = Duration::from_millis(100).min(options.retry_max);
+        backoff = first_backoff;
         report.registrations += 1;
         let config: ActorConfig =
             serde_json::from_str(&welcome.config_json).context("the learner's actor configuration")?;
