@@ -13,7 +13,8 @@
 #   5. the speaker service restarted during back translation: no iteration fails;
 #   6. everything made here (containers, network, volume, image: labelled) is removed,
 #      pass or fail.
-# Prints the wall time of each step. `bash deploy/test-cluster.sh [--image TAG]`: with
+# Prints the wall time of each step. `bash deploy/test-cluster.sh [--image TAG] [--profile P]`:
+# the binaries of cargo profile P (release by default; scripts/test.sh's are `ci`); with
 # --image, an image that deploy/build-image.sh already built for this test (scripts/test.sh
 # builds it while the unit tests run) is used instead of building one; either way the test
 # removes the image when it ends.
@@ -23,10 +24,12 @@ run_id="$$-$(date +%s)"
 label="org.envdrop.test=cluster-$run_id"
 image="envdrop-cluster-test:$run_id"
 prebuilt=
+profile=release
 while [ $# -gt 0 ]; do
   case "$1" in
     --image) image="$2"; prebuilt=1; shift 2 ;;
-    *) echo "test-cluster.sh: unknown argument $1 (expected --image TAG)" >&2; exit 2 ;;
+    --profile) profile="$2"; shift 2 ;;
+    *) echo "test-cluster.sh: unknown argument $1 (expected --image TAG or --profile P)" >&2; exit 2 ;;
   esac
 done
 net="envdrop-cluster-$run_id"
@@ -68,7 +71,7 @@ if ! command -v docker >/dev/null || ! docker info >/dev/null 2>&1; then
 fi
 
 if [ -z "$prebuilt" ]; then
-  bash "$root/deploy/build-image.sh" --tag "$image"
+  bash "$root/deploy/build-image.sh" --profile "$profile" --tag "$image"
   step "image built"
 fi
 docker image inspect "$image" >/dev/null || fail "no image $image"
@@ -82,7 +85,7 @@ docker run --rm --label "$label" --network none "$image" actor --version >/dev/n
 docker run --rm --label "$label" --network none -e LD_LIBRARY_PATH= "$image" evaluator --version >/dev/null
 
 # A tiny world (2 training buildings, 1 held out, 16-d features), certificates, tokens.
-"$root/target/release/r2r" synth --seed 2 --out "$tmp/world" --buildings 2 --unseen-buildings 1 \
+"$root/target/$([ "$profile" = dev ] && echo debug || echo "$profile")/r2r" synth --seed 2 --out "$tmp/world" --buildings 2 --unseen-buildings 1 \
   --feature-dim 16 --train-routes 12 --val-seen-routes 3 --val-unseen-routes 6 >/dev/null
 bash "$root/deploy/tls/dev-certs.sh" "$tmp/tls" >/dev/null
 bash "$root/deploy/tls/dev-certs.sh" "$tmp/other" >/dev/null # another CA, another token

@@ -1,5 +1,7 @@
 //! Compiles `csrc/half_rows.cpp` (the f16 feature-row products with their autograd
-//! backward) against the libtorch that torch-sys found, with torch-sys's own flags.
+//! backward) against the libtorch that torch-sys found, with torch-sys's own flags, at the
+//! profile's optimisation level (-O3 in release; the test suite's `ci` profile: -O1, 25 s
+//! instead of 37 s for this one file, most of it libtorch's headers).
 
 fn main() {
     println!("cargo:rerun-if-changed=csrc/half_rows.cpp");
@@ -24,7 +26,6 @@ fn main() {
         .flag("-DGLOG_USE_GLOG_EXPORT")
         // at::parallel_for is OpenMP inline code; the binary links libtorch's own libgomp.
         .flag("-fopenmp")
-        .opt_level(3)
         .file("csrc/half_rows.cpp")
         .compile("envdrop_half_rows");
 }

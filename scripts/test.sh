@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The whole test suite, as CI runs it: set-up (libtorch into .venv, once), formatting, one
-# release build of every target with clippy's lints, every test in release mode, then the
-# deployment's checks (manifests, the image, the cluster test). Arguments go to the test
+# build of every target with clippy's lints in the `ci` profile (the release profile at -O1:
+# Cargo.toml), every test from that build, then the deployment's checks (manifests, the
+# image, the cluster test). Arguments go to the test
 # runner (`cargo nextest run`, or `cargo test` where nextest is not installed) and skip the
 # deployment's checks.
 set -euo pipefail
@@ -51,9 +52,9 @@ if cargo tree -p records -e normal,build --prefix none | grep -qE '^(tonic|prost
   echo "test.sh: records depends on the wire" >&2; exit 1
 fi
 phase "fmt and dependency checks"
-# Clippy lints inside the one release build: clippy-driver is the workspace crates' compiler
+# Clippy lints inside the one build: clippy-driver is the workspace crates' compiler
 # (it runs clippy's lints, then compiles as rustc does), with `-D warnings` as `cargo clippy --
-# -D warnings` passes it. The same lints on the same targets as `cargo clippy --release
+# -D warnings` passes it. The same lints on the same targets as `cargo clippy --profile ci
 # --all-targets`, without compiling every dependency once more in check mode. Exported, so the
 # tests and the image's build below reuse these artifacts (the wrapper is part of cargo's
 # fingerprint). Dependencies are compiled by plain rustc, as under `cargo clippy`.
@@ -62,21 +63,21 @@ CLIPPY_DRIVER="$(dirname "$(rustup which cargo 2>/dev/null || command -v cargo)"
 [ -n "$CLIPPY_DRIVER" ] || { echo "test.sh: clippy-driver not found (rustup component add clippy)" >&2; exit 1; }
 export RUSTC_WORKSPACE_WRAPPER="$CLIPPY_DRIVER"
 export CLIPPY_ARGS="-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__"
-cargo build --release --all-targets
-phase "clippy and release build of every target"
+cargo build --profile ci --all-targets
+phase "clippy and build of every target"
 if [ -n "$deploy_checks" ] && command -v docker >/dev/null && docker info >/dev/null 2>&1; then
   image_built=1
-  bash deploy/build-image.sh --tag "$image" >target/image.log 2>&1 &
+  bash deploy/build-image.sh --profile ci --tag "$image" >target/image.log 2>&1 &
   image_pid=$!; bg_pids+=("$image_pid")
 fi
 # cargo-nextest runs every test in its own process, as many at once as there are cores,
 # across all test binaries (`cargo test` runs the binaries one after another); the same
 # tests from the same build. Where it is not installed, `cargo test`.
 if cargo nextest --version >/dev/null 2>&1; then
-  cargo nextest run --release --no-fail-fast "$@"
+  cargo nextest run --cargo-profile ci --no-fail-fast "$@"
 else
   echo "test.sh: cargo-nextest not installed: running the tests with cargo test (slower)" >&2
-  cargo test --release --no-fail-fast "$@"
+  cargo test --profile ci --no-fail-fast "$@"
 fi
 phase tests
 # The deployment: manifests and Compose file validated offline, then the image built and
@@ -86,10 +87,10 @@ if [ -n "$deploy_checks" ]; then
   if [ -n "$image_built" ]; then
     wait_bg "$image_pid" target/image.log "the cluster test's image build"
     phase "waiting for deploy validation and the image (built in the background)"
-    bash deploy/test-cluster.sh --image "$image"
+    bash deploy/test-cluster.sh --profile ci --image "$image"
   else
     phase "waiting for deploy validation (in the background)"
-    bash deploy/test-cluster.sh
+    bash deploy/test-cluster.sh --profile ci
   fi
   image_built=
   phase "cluster test"

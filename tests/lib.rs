@@ -19,7 +19,7 @@ pub fn binary(name: &str) -> PathBuf {
     let path = profile_dir.join(name);
     assert!(
         path.is_file(),
-        "{} is missing: build the binaries first (`cargo build --release --bins`)",
+        "{} is missing: build the binaries first (`cargo build --profile ci --bins`, or `--release` for `cargo test --release`)",
         path.display()
     );
     path

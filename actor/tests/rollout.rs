@@ -306,24 +306,42 @@ fn il_on_a_tiny_world_reaches_full_success_on_its_training_episodes() {
     let follower = Follower::new(&vs.root(), small_config(&t.vocab, 0.1));
     let featurizer = Featurizer::new(&t.store, &t.world, 16, Device::Cpu).unwrap();
     let mut optimizer = RmsProp::new(vs.variables(), 3e-3);
+    // At most 150 iterations, checked every 10: the test is that IL gets there, not when.
+    let mut successes = 0;
     for i in 0..150 {
         let (loss, _) = il_rollout(&t, &follower, &featurizer, true, i);
         optimizer.zero_grad();
         follower.backward(&loss);
         model::follower::clip_gradients(&mut optimizer, 40.0);
         optimizer.step();
+        if (i + 1) % 10 == 0 {
+            successes = greedy_successes(&t, &follower, &featurizer);
+            if successes == t.split.episodes.len() {
+                break;
+            }
+        }
     }
+    assert_eq!(
+        successes,
+        t.split.episodes.len(),
+        "greedy success on the training episodes"
+    );
+}
+
+/// How many training episodes a greedy rollout ends at its goal, by the official scorer;
+/// the rollout's own record must agree with it episode by episode.
+fn greedy_successes(t: &Tiny, follower: &Follower, featurizer: &Featurizer) -> usize {
     let mut env = BatchEnv::new(&t.world, EnvConfig::default());
     let policy = Policy {
-        follower: &follower,
-        featurizer: &featurizer,
+        follower,
+        featurizer,
         vocab: &t.vocab,
     };
     let out = tch::no_grad(|| {
         rollout(
             policy,
             &mut env,
-            &inputs(&t),
+            &inputs(t),
             RolloutSpec::greedy(),
             &mut RolloutTimings::default(),
         )
@@ -339,11 +357,7 @@ fn il_on_a_tiny_world_reaches_full_success_on_its_training_episodes() {
             "the record agrees with the scorer"
         );
     }
-    assert_eq!(
-        successes,
-        t.split.episodes.len(),
-        "greedy success on the training episodes"
-    );
+    successes
 }
 
 /// A sampled training rollout (dropout and feature dropout on), sent as JSON and replayed

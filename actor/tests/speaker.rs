@@ -243,6 +243,9 @@ fn the_speaker_reproduces_a_tiny_worlds_training_instructions() {
     let speaker = Speaker::new(&vs.root(), small(&t.vocab, 0.1));
     let featurizer = Featurizer::new(&t.store, &t.world, 16, Device::Cpu).unwrap();
     let mut optimizer = Adam::new(vs.variables(), 5e-3);
+    let routes: Vec<RouteWalk> = t.split.routes.iter().map(RouteWalk::from).collect();
+    // At most 250 iterations, checked every 50: the test is that it gets there, not when.
+    let mut written = Vec::new();
     for i in 0..250 {
         let loss = teacher_loss(
             &t,
@@ -255,9 +258,13 @@ fn the_speaker_reproduces_a_tiny_worlds_training_instructions() {
         loss.backward();
         speaker::clip_gradients(&mut optimizer, 40.0);
         optimizer.step();
+        if (i + 1) % 50 == 0 {
+            written = clean(&speaker, &featurizer, &t.world, &routes, Decoding::Greedy, 4);
+            if split_bleu(&t.vocab, &t.split, &written).bleu >= 0.9 {
+                break;
+            }
+        }
     }
-    let routes: Vec<RouteWalk> = t.split.routes.iter().map(RouteWalk::from).collect();
-    let written = clean(&speaker, &featurizer, &t.world, &routes, Decoding::Greedy, 4);
     let bleu = split_bleu(&t.vocab, &t.split, &written);
     assert!(bleu.bleu >= 0.9, "BLEU {bleu:?}");
     // Beam search of width 1 is greedy decoding, word for word.

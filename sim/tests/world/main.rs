@@ -11,4 +11,5 @@ mod malformed;
 mod metrics;
 mod real_data;
 mod routes;
+mod semantic;
 mod synth;
