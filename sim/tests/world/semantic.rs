@@ -20,6 +20,18 @@ const MAPPING: &str = "index\traw_category\tcategory\tcount\tmpcat40index\tmpcat
     3\tpicture\tpicture\t9\t6\tpicture\n\
     4\twall\twall\t9\t1\twall\n";
 
+/// mpcat40 classes, the union of each class's boxes as a share of the image, f32.
+fn mpcat40_shares() -> ObjectsOptions {
+    ObjectsOptions {
+        classes: Classes::Mpcat40,
+        combine: Combine::Union,
+        transform: Transform::Share,
+        training_scans: vec![],
+        classes_from: None,
+        dtype: Dtype::F32,
+    }
+}
+
 fn write_bbox(dir: &Path, vp: &str, objects: serde_json::Value) {
     std::fs::create_dir_all(dir).unwrap();
     std::fs::write(
@@ -64,14 +76,7 @@ fn object_features_are_the_hand_computed_shares() {
     );
     write_bbox(&bbox, fixture::B, serde_json::json!({}));
     let out = dir.path().join("objects.r2rf");
-    let options = ObjectsOptions {
-        classes: Classes::Mpcat40,
-        combine: Combine::Union,
-        transform: Transform::Share,
-        training_scans: vec![],
-        classes_from: None,
-        dtype: Dtype::F32,
-    };
+    let options = mpcat40_shares();
     let report = write_objects(&w, &bbox, &mapping, &out, &options).unwrap();
     assert_eq!(report.dim, 41);
     assert_eq!((report.objects, report.unmapped_objects), (4, 1));
@@ -146,14 +151,7 @@ fn bad_object_files_are_refused_naming_the_file() {
     let w = world(dir.path());
     let (bbox, mapping) = (dir.path().join("bbox"), dir.path().join("map.tsv"));
     std::fs::write(&mapping, MAPPING).unwrap();
-    let options = ObjectsOptions {
-        classes: Classes::Mpcat40,
-        combine: Combine::Union,
-        transform: Transform::Share,
-        training_scans: vec![],
-        classes_from: None,
-        dtype: Dtype::F32,
-    };
+    let options = mpcat40_shares();
     let out = dir.path().join("o.r2rf");
     let check = |expect: &str| {
         let e = write_objects(&w, &bbox, &mapping, &out, &options)
