@@ -83,13 +83,13 @@ impl ModelSize {
     /// The sizes a run builds: a checkpoint's own (`saved`), which a `--model` given with it
     /// must name, else `new` (those of `given`, or the paper's).
     pub fn sizes<T: PartialEq>(given: Option<ModelSize>, saved: Option<T>, new: T, what: &str) -> Result<T> {
-        match saved {
-            Some(saved) if given.is_some() && saved != new => bail!(
+        match (given, saved) {
+            (Some(given), Some(saved)) if saved != new => bail!(
                 "--model {}: the checkpoint's {what} has other sizes; drop --model to keep them",
-                format!("{:?}", given.unwrap_or_default()).to_lowercase()
+                format!("{given:?}").to_lowercase()
             ),
-            Some(saved) => Ok(saved),
-            None => Ok(new),
+            (_, Some(saved)) => Ok(saved),
+            (_, None) => Ok(new),
         }
     }
 }
