@@ -24,7 +24,8 @@
 # docs/results/real.md is written from DIR at the end (with the commands). A stage whose
 # outputs exist is skipped: running again with the same --out finishes what is missing.
 #
-# Environment: SEED (the runs' seed, default 0), ILRL_ARMS (stores of the ilrl stage, default
+# Environment: SEED (the runs' seed, default 0; IL+RL continued takes it with --resume --seed, so
+# a second seed of the ablation forks the same start), ILRL_ARMS (stores of the ilrl stage, default
 # all five), BEST (the store the speaker and the ablation use, default the best IL+RL run's),
 # SPEAKER_ITERS (1500), SPEAKER_THREADS (2), ABLATION_ARMS, EVAL_EVERY (200), PARALLEL (runs
 # at a time, 2), REPORT (the page's name under docs/results/, default real).
@@ -167,7 +168,7 @@ if has ablation; then
           rm -rf "$OUT/ablation-ilrl/last" "$OUT/ablation-ilrl/done"
           cp -r "$OUT/ablation-ilrl/best" "$OUT/ablation-ilrl/last"
         fi
-        echo "ablation-ilrl:--resume --iters 1000000 --minutes $MINUTES --threads 1" ;;
+        echo "ablation-ilrl:--resume --iters 1000000 --minutes $MINUTES --threads 1 --seed $SEED" ;;
       bt-none|bt-feat|bt-untied|bt-tied) echo "ablation-$arm:$BT --aug-split $OUT/R2R_aug_devtrain.json --envdrop ${arm#bt-}" ;;
       preexplore) echo "ablation-preexplore:$BT --aug-split $OUT/R2R_explore_devunseen.json --envdrop tied" ;;
       *) echo "real.sh: unknown ablation arm $arm" >&2; exit 2 ;;

@@ -130,6 +130,45 @@ fn resumed_run_continues_bit_exactly() {
         assert!(b.join("best").join(f).is_file(), "best/{f}");
     }
     assert_eq!(png_size(&a.join("curve.png")), (800, 500));
+    // A run may be continued with another seed (a second seed of a continuation): it keeps
+    // the evaluations up to its checkpoint, records the new seed, and trains differently.
+    let c = dir.path().join("c");
+    ok(learner(&w, &c, "2", &[]));
+    ok(run(
+        "learner",
+        &[
+            "--resume",
+            "--iters",
+            "4",
+            "--threads",
+            "1",
+            "--seed",
+            "7",
+            "--out",
+            &s(&c),
+        ],
+    ));
+    let mc = std::fs::read_to_string(c.join("metrics.jsonl")).unwrap();
+    assert_eq!(mc.lines().count(), 2);
+    assert_eq!(
+        mc.lines().next(),
+        ma.lines().next(),
+        "iteration 2 is the checkpoint's"
+    );
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(c.join("last/manifest.json")).unwrap()).unwrap();
+    assert_eq!(
+        (
+            manifest["iteration"].as_u64(),
+            manifest["training"]["seed"].as_u64()
+        ),
+        (Some(4), Some(7))
+    );
+    assert_ne!(
+        std::fs::read(c.join("last/model.safetensors")).unwrap(),
+        std::fs::read(b.join("last/model.safetensors")).unwrap(),
+        "iterations 3-4 drawn from seed 7 train other weights than from seed 0"
+    );
     // An existing run is never overwritten without --resume or --force.
     let out = learner(&w, &a, "2", &[]);
     assert!(!out.status.success());

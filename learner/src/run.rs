@@ -605,11 +605,22 @@ fn run_record(settings: &Settings, resumed: Option<&Manifest>) -> Result<RunReco
     let out = &settings.out;
     Ok(match resumed {
         Some(m) => {
-            let record: RunRecord = serde_json::from_value(m.training.clone())
+            let mut record: RunRecord = serde_json::from_value(m.training.clone())
                 .context("--resume: the checkpoint lacks its run settings")?;
             record
                 .check_resume(&settings.explicit)
                 .with_context(|| format!("continuing {}", out.display()))?;
+            if let Some(seed) = settings.explicit.seed
+                && seed != record.seed
+            {
+                tracing::info!(
+                    "continuing {} with --seed {seed} (the run had {}): iterations after {} draw from the new seed",
+                    out.display(),
+                    record.seed,
+                    m.iteration
+                );
+                record.seed = seed;
+            }
             record
         }
         None => {

@@ -165,7 +165,8 @@ pub struct Options {
     #[arg(long)]
     #[serde(default)]
     pub force: bool,
-    /// Run seed [default: 0].
+    /// Run seed [default: 0]. With --resume, another seed than the run's continues it
+    /// with that seed (the iterations after the checkpoint draw from it).
     #[arg(long)]
     pub seed: Option<u64>,
     /// libtorch threads [default: 2].
@@ -606,7 +607,9 @@ pub struct RunRecord {
 
 impl RunRecord {
     /// Every flag given with `--resume` must agree with the run being continued: the
-    /// first that does not is named.
+    /// first that does not is named. `--seed` is the exception: a run may be continued
+    /// with another seed (a fork of it, e.g. a second seed of a continuation from one
+    /// checkpoint), which draws the iterations after the checkpoint from the new seed.
     pub fn check_resume(&self, given: &Options) -> Result<()> {
         fn differs<T: PartialEq + std::fmt::Debug>(flag: &str, given: &Option<T>, saved: &T) -> Result<()> {
             match given {
@@ -650,7 +653,6 @@ impl RunRecord {
             &given.select_split.clone().map(Some),
             &self.select_split,
         )?;
-        differs("--seed", &given.seed, &self.seed)?;
         differs("--min-count", &given.min_count, &self.min_count)?;
         differs("--max-steps", &given.max_steps, &self.max_steps)?;
         differs("--reward", &given.reward, &self.reward)?;
