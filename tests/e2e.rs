@@ -86,6 +86,15 @@ fn learner(world: &str, out: &Path, iters: &str, extra: &[&str]) -> Output {
     run("learner", &args)
 }
 
+/// `learner --resume` of the run in `out` to iteration 4, one thread, with `extra` flags.
+fn resume_to_4(out: &Path, extra: &[&str]) -> Output {
+    let out = s(out);
+    let mut args = vec!["--resume", "--iters", "4", "--threads", "1"];
+    args.extend_from_slice(extra);
+    args.extend(["--out", &out]);
+    run("learner", &args)
+}
+
 #[test]
 fn resumed_run_continues_bit_exactly() {
     let dir = tempfile::tempdir().unwrap();
@@ -95,25 +104,11 @@ fn resumed_run_continues_bit_exactly() {
     ok(learner(&w, &b, "2", &[]));
     // A checkpoint keeps its sizes: continuing it as another model is refused, naming the
     // flag, and loses nothing (the resume below is still bit-exact).
-    let out = run(
-        "learner",
-        &[
-            "--resume",
-            "--iters",
-            "4",
-            "--threads",
-            "1",
-            "--model",
-            "paper",
-            "--out",
-            &s(&b),
-        ],
+    refused(
+        resume_to_4(&b, &["--model", "paper"]),
+        "--model paper: the checkpoint's follower has other sizes",
     );
-    refused(out, "--model paper: the checkpoint's follower has other sizes");
-    ok(run(
-        "learner",
-        &["--resume", "--iters", "4", "--threads", "1", "--out", &s(&b)],
-    ));
+    ok(resume_to_4(&b, &[]));
     let (ma, mb) = (
         std::fs::read_to_string(a.join("metrics.jsonl")).unwrap(),
         std::fs::read_to_string(b.join("metrics.jsonl")).unwrap(),
@@ -134,20 +129,7 @@ fn resumed_run_continues_bit_exactly() {
     // the evaluations up to its checkpoint, records the new seed, and trains differently.
     let c = dir.path().join("c");
     ok(learner(&w, &c, "2", &[]));
-    ok(run(
-        "learner",
-        &[
-            "--resume",
-            "--iters",
-            "4",
-            "--threads",
-            "1",
-            "--seed",
-            "7",
-            "--out",
-            &s(&c),
-        ],
-    ));
+    ok(resume_to_4(&c, &["--seed", "7"]));
     let mc = std::fs::read_to_string(c.join("metrics.jsonl")).unwrap();
     assert_eq!(mc.lines().count(), 2);
     assert_eq!(
