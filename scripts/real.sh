@@ -28,7 +28,9 @@
 # a second seed of the ablation forks the same start), ILRL_ARMS (stores of the ilrl stage, default
 # all five), BEST (the store the speaker and the ablation use, default the best IL+RL run's),
 # SPEAKER_ITERS (1500), SPEAKER_THREADS (2), ABLATION_ARMS, EVAL_EVERY (200), PARALLEL (runs
-# at a time, 2), REPORT (the page's name under docs/results/, default real).
+# at a time, 2), REPORT (the page's name under docs/results/, default real), ILRL_LR (the
+# learning rate of the ilrl stage's runs and of the ablation's BT arms, default 1e-4, the
+# paper's; IL+RL continued keeps its run's: give the ablation the rate of the run it starts from).
 set -euo pipefail
 . "$(dirname "${BASH_SOURCE[0]}")/setup.sh" || exit 1
 cd "$ENVDROP_ROOT"
@@ -50,7 +52,7 @@ done
 SEM="$DATA/semantics"
 # The settings given in the environment, written into the report's command line.
 GIVEN=""
-for v in SEED ILRL_ARMS BEST SPEAKER_ITERS SPEAKER_THREADS ABLATION_ARMS EVAL_EVERY PARALLEL REPORT; do
+for v in SEED ILRL_ARMS ILRL_LR BEST SPEAKER_ITERS SPEAKER_THREADS ABLATION_ARMS EVAL_EVERY PARALLEL REPORT; do
   [ -n "${!v+x}" ] && GIVEN+="$v=${!v} "
 done
 SPEAKER_ITERS="${SPEAKER_ITERS:-1500}"
@@ -60,6 +62,7 @@ PARALLEL="${PARALLEL:-2}"
 REPORT="${REPORT:-real}"
 ABLATION_ARMS="${ABLATION_ARMS:-ilrl,bt-none,bt-feat,bt-untied,bt-tied,preexplore}"
 EVAL_EVERY="${EVAL_EVERY:-200}"
+ILRL_LR="${ILRL_LR:-1e-4}"
 has() { [[ ",$STAGES," == *",$1,"* ]]; }
 
 cargo build --release --bins
@@ -112,7 +115,7 @@ ILRL_LIST="${ILRL_ARMS:-geometry geo+objects geo+objects-raw geo+captions geo+ob
 read -r -a ILRL_ARMS <<<"${ILRL_LIST//,/ }"
 if has ilrl; then
   for arm in "${ILRL_ARMS[@]}"; do
-    echo "ilrl-$arm:--mode ilrl --features $F/$arm.r2rf --iters 1000000 --minutes $MINUTES --force ${COMMON[*]}"
+    echo "ilrl-$arm:--mode ilrl --features $F/$arm.r2rf --lr $ILRL_LR --iters 1000000 --minutes $MINUTES --force ${COMMON[*]}"
   done | pairs
   runs=()
   for arm in "${ILRL_ARMS[@]}"; do [ -f "$OUT/ilrl-$arm/metrics.jsonl" ] && runs+=(--run "$arm=$OUT/ilrl-$arm"); done
@@ -157,7 +160,7 @@ if has ablation; then
   [ -f "$OUT/R2R_explore_devunseen.json" ] || "$BIN/r2r" routes --data-dir "$DATA" --split devunseen --per-scan 100 --seed 1 \
     --out "$OUT/R2R_explore_devunseen.json"
   INIT="$OUT/ilrl-$BEST/best"
-  BT="--mode bt --init $INIT --speaker $OUT/speaker/best --features $STORE --iters 1000000 --minutes $MINUTES --force ${COMMON[*]}"
+  BT="--mode bt --init $INIT --speaker $OUT/speaker/best --features $STORE --lr $ILRL_LR --iters 1000000 --minutes $MINUTES --force ${COMMON[*]}"
   for arm in ${ABLATION_ARMS//,/ }; do
     case "$arm" in
       ilrl)
