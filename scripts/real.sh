@@ -30,7 +30,7 @@
 # SPEAKER_ITERS (1500), SPEAKER_THREADS (2), ABLATION_ARMS, EVAL_EVERY (200), PARALLEL (runs
 # at a time, 2), REPORT (the page's name under docs/results/, default real), ILRL_LR (the
 # learning rate of the ilrl stage's runs, default 1e-4, the paper's; every ablation arm trains at
-# the rate of the run it starts from, read from its checkpoint).
+# the rate of the run it starts from, its checkpoint's).
 set -euo pipefail
 . "$(dirname "${BASH_SOURCE[0]}")/setup.sh" || exit 1
 cd "$ENVDROP_ROOT"
@@ -160,10 +160,9 @@ if has ablation; then
   [ -f "$OUT/R2R_explore_devunseen.json" ] || "$BIN/r2r" routes --data-dir "$DATA" --split devunseen --per-scan 100 --seed 1 \
     --out "$OUT/R2R_explore_devunseen.json"
   INIT="$OUT/ilrl-$BEST/best"
-  # The start's learning rate: IL+RL continued keeps it (--resume), the BT arms are given it.
-  START_LR=$(sed -n 's/^  "lr": *\([0-9.e+-]*\).*/\1/p' "$INIT/manifest.json")
-  [ -n "$START_LR" ] || { echo "real.sh: $INIT/manifest.json names no lr" >&2; exit 1; }
-  BT="--mode bt --init $INIT --speaker $OUT/speaker/best --features $STORE --lr $START_LR --iters 1000000 --minutes $MINUTES --force ${COMMON[*]}"
+  # No --lr: IL+RL continued keeps the start's learning rate (--resume), and so do the BT
+  # arms (--init without --lr trains at the checkpoint's rate).
+  BT="--mode bt --init $INIT --speaker $OUT/speaker/best --features $STORE --iters 1000000 --minutes $MINUTES --force ${COMMON[*]}"
   for arm in ${ABLATION_ARMS//,/ }; do
     case "$arm" in
       ilrl)

@@ -475,14 +475,15 @@ fn speaker_trains_resumes_and_speaks() {
     }
 }
 
-/// `learner --mode bt` fine-tunes a follower with a speaker's instructions, resumes
-/// bit-exactly, and refuses a speaker of another vocabulary by its manifest.
+/// `learner --mode bt` fine-tunes a follower with a speaker's instructions at its
+/// checkpoint's learning rate (unless `--lr` says another), resumes bit-exactly, and
+/// refuses a speaker of another vocabulary by its manifest.
 #[test]
 fn back_translation_fine_tunes_and_resumes_bit_exactly() {
     let dir = tempfile::tempdir().unwrap();
     let w = world(dir.path());
     let init = dir.path().join("init");
-    ok(learner(&w, &init, "2", &["--mode", "ilrl"]));
+    ok(learner(&w, &init, "2", &["--mode", "ilrl", "--lr", "0.0003"]));
     let spk = dir.path().join("spk");
     ok(speaker(&w, &spk, "2", &[]));
     let bt = |out: &Path, iters: &str, extra: &[&str]| {
@@ -501,6 +502,17 @@ fn back_translation_fine_tunes_and_resumes_bit_exactly() {
     let ma = std::fs::read_to_string(a.join("metrics.jsonl")).unwrap();
     assert_eq!(ma.lines().count(), 2);
     assert_eq!(ma, std::fs::read_to_string(b.join("metrics.jsonl")).unwrap());
+    let lr = |run: &Path| -> f64 {
+        let text = std::fs::read_to_string(run.join("last/manifest.json")).unwrap();
+        serde_json::from_str::<serde_json::Value>(&text).unwrap()["lr"]
+            .as_f64()
+            .unwrap()
+    };
+    assert_eq!(lr(&a), 3e-4, "the rate of the --init checkpoint");
+    assert_eq!(lr(&b), 3e-4, "kept through --resume");
+    let given = dir.path().join("bt-lr");
+    ok(bt(&given, "1", &["--lr", "0.0002"]));
+    assert_eq!(lr(&given), 2e-4, "--lr wins over the checkpoint's");
     // A contradicting flag on resume is named.
     let out = run(
         "learner",

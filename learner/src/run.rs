@@ -330,7 +330,7 @@ pub fn train(settings: &Settings, stop: &Arc<AtomicBool>) -> Result<Option<EvalR
     } else {
         None
     };
-    let record = run_record(settings, resumed.as_ref())?;
+    let mut record = run_record(settings, resumed.as_ref())?;
     // Back translation fine-tunes a follower: its weights, vocabulary and optimizer state.
     let init: Option<Manifest> = match (&record.back_translation, &resumed) {
         (Some(bt), None) => Some(
@@ -338,6 +338,10 @@ pub fn train(settings: &Settings, stop: &Arc<AtomicBool>) -> Result<Option<EvalR
         ),
         _ => None,
     };
+    // ... and, unless --lr says otherwise, its learning rate, as a resumed run keeps its own.
+    if let (Some(m), None) = (&init, settings.explicit.lr) {
+        record.lr = m.lr;
+    }
     let inputs = load_inputs(&record, settings.explicit.model, resumed.as_ref(), init.as_ref())?;
     let mut vs = nn::VarStore::new(settings.device);
     tch::manual_seed(record.seed as i64);

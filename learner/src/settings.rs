@@ -139,7 +139,7 @@ pub struct Options {
     /// Weight λ of the IL loss in IL+RL [default: 0.2].
     #[arg(long)]
     pub lambda: Option<f64>,
-    /// RMSprop learning rate [default: 1e-4].
+    /// RMSprop learning rate [default: 1e-4; --mode bt: the --init checkpoint's].
     #[arg(long)]
     pub lr: Option<f64>,
     /// Evaluate every N iterations, and after the last [default: 200].
