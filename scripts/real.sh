@@ -207,7 +207,9 @@ fi
     cp "$OUT/$part.png" "docs/results/$REPORT-$part.png"
   done
   if [ -f "$OUT/speaker/bleu.json" ]; then
-    echo "## Speaker ($BEST features, $SPEAKER_ITERS iterations, greedy)"
+    # The iteration of the checkpoint scored (a speaker of another run may be linked in).
+    SPOKE=$(sed -n 's/.*"iteration": *\([0-9]*\).*/\1/p' "$OUT/speaker/best/manifest.json" | head -n 1)
+    echo "## Speaker ($BEST features, best/ at iteration ${SPOKE:-?}, greedy)"
     echo
     echo "Corpus BLEU-4 (released convention) of one greedy instruction per route, against a random"
     echo "devtrain instruction per route (\`evaluator speak --random-from devtrain\`), and how many"
