@@ -97,6 +97,9 @@ if has features; then
   echo "real.sh: features in $((SECONDS - started)) s" >&2
 fi
 
+# The iteration a checkpoint folder holds (the first "iteration" of its manifest).
+iteration_of() { sed -n 's/.*"iteration": *\([0-9]*\).*/\1/p' "$1/manifest.json" | head -n 1; }
+
 # Runs the commands of a list PARALLEL at a time; each line is a learner invocation's arguments.
 pairs() { # name:args lines on stdin
   local pids=() n=0
@@ -182,7 +185,7 @@ if has ablation; then
   runs=()
   # IL+RL continued keeps the evaluations of the run it was copied from: count only its own
   # (after best/'s iteration); the BT arms number their iterations from 0.
-  START=$(sed -n 's/.*"iteration": *\([0-9]*\).*/\1/p' "$INIT/manifest.json" | head -n 1)
+  START=$(iteration_of "$INIT")
   for arm in ${ABLATION_ARMS//,/ }; do
     after=0
     [ "$arm" = ilrl ] && after="${START:-0}"
@@ -208,7 +211,7 @@ fi
   done
   if [ -f "$OUT/speaker/bleu.json" ]; then
     # The iteration of the checkpoint scored (a speaker of another run may be linked in).
-    SPOKE=$(sed -n 's/.*"iteration": *\([0-9]*\).*/\1/p' "$OUT/speaker/best/manifest.json" | head -n 1)
+    SPOKE=$(iteration_of "$OUT/speaker/best")
     echo "## Speaker ($BEST features, best/ at iteration ${SPOKE:-?}, greedy)"
     echo
     echo "Corpus BLEU-4 (released convention) of one greedy instruction per route, against a random"
