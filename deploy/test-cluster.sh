@@ -6,8 +6,8 @@
 #      run's; an actor with a wrong token and one with another CA's certificate are
 #      refused, logged and counted, and nothing they sent is applied;
 #   2. an actor killed mid-run (docker kill): the run finishes, metrics equal;
-#   3. an actor cut off (docker network disconnect) longer than --actor-timeout: its orders
-#      are reassigned, it rejoins when reconnected, metrics equal;
+#   3. an actor cut off (docker pause) longer than --actor-timeout: its orders
+#      are reassigned, it works again when thawed, metrics equal;
 #   4. the learner killed, restarted with --resume from its volume: the actors reconnect
 #      by themselves, the run ends at its iteration count and equals the uninterrupted run;
 #   5. the speaker service restarted during back translation: no iteration fails;
@@ -192,14 +192,17 @@ for _ in $(seq 1 150); do
   sleep 0.1
 done
 [ -n "$held" ] || fail "actor2 was never seen holding an order"
-docker network disconnect "$net" "actor2-$run_id"
+# It stays paused (unreachable, its connection silent) until the learner gives its order to
+# another actor. Not `docker network disconnect`/`connect`: a container taken off its only
+# network and put back resolved no name afterwards on one Docker Engine here (its every
+# attempt a "dns error" until the run ended), which tests Docker, not the actor.
+# The learner's own line for actor2's order (its closing summary's "reassigned=0" must not
+# match, nor the line for an order actor1 held when it was killed).
+wait_log learner "work order reassigned.* name=\"actor2\"" 60
+thawed=$(date -u +%Y-%m-%dT%H:%M:%SZ)
 docker unpause "actor2-$run_id" >/dev/null
-# The learner's own line (its closing summary's "reassigned=0" must not match).
-wait_log learner "work order reassigned" 60
-reconnected=$(date -u +%Y-%m-%dT%H:%M:%SZ)
-docker network connect --alias actor2 "$net" "actor2-$run_id"
-wait_log actor2 "submitted|registered" 60 "$reconnected"
-step "3. actor2 cut off until its order was reassigned, reconnected: it works again"
+wait_log actor2 "submitted|registered" 60 "$thawed"
+step "3. actor2 frozen until its order was reassigned, then thawed: it works again"
 wait_log learner "evaluation iter=6 " 120
 docker restart -t 2 "speaker-$run_id" >/dev/null
 step "5. speaker-service restarted at iteration 6"
