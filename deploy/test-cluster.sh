@@ -129,7 +129,7 @@ actor() { # index, extra flags (default: the good client credentials)
   local i=$1; shift
   local creds=("${client_tls[@]}")
   [ $# -gt 0 ] && creds=("$@")
-  # --retry-max 0.5: an actor cut off and reconnected (3.) is back well before the short run ends.
+  # --retry-max 0.5: an actor thawed (3.) or one whose learner restarted (4.) is back well before the short run ends.
   start "actor$i" -e RUST_LOG=info,transport::worker=debug actor --learner grpcs://learner:50051 --data-dir /world --threads 1 \
     --name "actor$i" --retry-max 0.5 "${creds[@]}"
 }
