@@ -778,3 +778,141 @@ fn rust_log_filters_by_target_and_a_bad_value_is_reported() {
     assert!(bad.contains("\"r2r=loudly\""), "{bad}");
     assert!(bad.contains(wrote), "{bad}");
 }
+
+/// `evaluator run --remove` shows the follower every view without the channels it names:
+/// the routes and metrics of a store whose channels are zero there; `--remove-each` adds
+/// one evaluation per channel of a group; kept channels can be removed too; names not in
+/// the store are refused by name.
+#[test]
+fn removed_channels_are_what_a_store_of_zeros_shows() {
+    use sim::features::{Dtype, FeatureStore};
+    let dir = tempfile::tempdir().unwrap();
+    let w = world(dir.path());
+    let default = Path::new(&w).join("features/default.r2rf");
+    let store = FeatureStore::open(&default).unwrap();
+    let (a, b, zero) = (
+        dir.path().join("a.r2rf"),
+        dir.path().join("b.r2rf"),
+        dir.path().join("zero/b.r2rf"),
+    );
+    std::fs::copy(&default, &a).unwrap();
+    std::fs::copy(&default, &b).unwrap();
+    std::fs::create_dir_all(zero.parent().unwrap()).unwrap();
+    let zeros = vec![0.0f32; store.len() * 36 * store.dim()];
+    FeatureStore::from_f32(store.keys().to_vec(), store.dim(), zeros)
+        .unwrap()
+        .write(&zero, Dtype::F32)
+        .unwrap();
+    // Groups `a` (kept) and `b`; in `cat0` the `b` group is all zero.
+    let (cat, cat0) = (dir.path().join("cat.r2rf"), dir.path().join("cat0.r2rf"));
+    for (out, second) in [(&cat, &b), (&cat0, &zero)] {
+        ok(run(
+            "r2r",
+            &[
+                "features",
+                "concat",
+                "--input",
+                &s(&a),
+                "--input",
+                &s(second),
+                "--envdrop-keep",
+                "a",
+                "--output",
+                &s(out),
+            ],
+        ));
+    }
+    let r = dir.path().join("run");
+    ok(learner(&w, &r, "2", &["--mode", "il", "--features", &s(&cat)]));
+    let checkpoint = s(&r.join("best"));
+    let eval = |features: &Path, extra: &[&str], results: &Path| -> Output {
+        let (features, results) = (s(features), s(results));
+        let mut args = vec![
+            "run",
+            "--checkpoint",
+            &checkpoint,
+            "--data-dir",
+            &w,
+            "--features",
+            &features,
+            "--split",
+            "val_seen",
+            "--split",
+            "val_unseen",
+            "--results",
+            &results,
+            "--json",
+            "--threads",
+            "1",
+        ];
+        args.extend_from_slice(extra);
+        run("evaluator", &args)
+    };
+    let json = |out: Output| -> serde_json::Value { serde_json::from_slice(&ok(out).stdout).unwrap() };
+    let (removed_dir, zero_dir) = (dir.path().join("removed"), dir.path().join("zeros"));
+    let removed = json(eval(&cat, &["--remove", "b"], &removed_dir));
+    let zeroed = json(eval(&cat0, &[], &zero_dir));
+    assert_eq!(removed, zeroed);
+    for split in ["val_seen", "val_unseen"] {
+        let file = format!("results_{split}.json");
+        assert_eq!(
+            std::fs::read_to_string(removed_dir.join(&file)).unwrap(),
+            std::fs::read_to_string(zero_dir.join(&file)).unwrap(),
+            "{split}: the same trajectories"
+        );
+    }
+    let clean = json(eval(&cat, &[], &dir.path().join("clean")));
+    // One evaluation as given, then one per channel of `b`; with all of `b` removed
+    // throughout, removing one more of its channels changes nothing.
+    let each = json(eval(&cat, &["--remove-each", "b"], &dir.path().join("each")));
+    let rows = each["rows"].as_array().unwrap();
+    assert_eq!(each["group"], "b");
+    assert_eq!(rows.len(), 17);
+    assert_eq!(rows[0]["removed"], "none");
+    assert_eq!(rows[0]["splits"], clean);
+    for (k, row) in rows[1..].iter().enumerate() {
+        assert_eq!(row["removed"], format!("b:{k}"));
+    }
+    assert!(
+        dir.path()
+            .join("each/remove-each/b-3/results_val_unseen.json")
+            .is_file()
+    );
+    let each = json(eval(
+        &cat,
+        &["--remove", "b", "--remove-each", "b"],
+        &dir.path().join("each0"),
+    ));
+    for row in each["rows"].as_array().unwrap() {
+        assert_eq!(row["splits"], zeroed, "{}", row["removed"]);
+    }
+    let drawn = json(eval(&cat, &["--envdrop-seed", "1"], &dir.path().join("drawn")));
+    assert_eq!(drawn["val_unseen"]["episodes"], clean["val_unseen"]["episodes"]);
+    // A kept channel is removed as any other: without `a` too, both stores are all zero.
+    let blind = json(eval(
+        &cat,
+        &["--remove", "a", "--remove", "b"],
+        &dir.path().join("blind"),
+    ));
+    assert_eq!(
+        blind,
+        json(eval(&cat0, &["--remove", "a"], &dir.path().join("blind0")))
+    );
+    let elsewhere = dir.path().join("refused");
+    refused(
+        eval(&cat, &["--remove", "c"], &elsewhere),
+        "the store has no group `c` (its groups: a, b)",
+    );
+    refused(
+        eval(&cat, &["--remove", "b:16"], &elsewhere),
+        "its channels are `b:0` … `b:15`",
+    );
+    refused(
+        eval(&default, &["--remove", "b"], &elsewhere),
+        "names no channels",
+    );
+    refused(
+        eval(&cat, &["--envdrop-seed", "1", "--envdrop-p", "1.5"], &elsewhere),
+        "--envdrop-p 1.5",
+    );
+}

@@ -102,6 +102,51 @@ pub struct RunSettings {
     /// The speaker that rescores the beam's routes, and its weight.
     pub speaker: Option<PathBuf>,
     pub speaker_weight: f64,
+    /// Channels the follower is shown every view without: groups or named channels of the
+    /// store's metadata (`objects`, `objects:chair`; [`sim::features::Channels::resolve`]).
+    pub remove: Vec<String>,
+    /// Navigate in the environment dropped out with (seed, p), the store's kept channels
+    /// spared, as a back-translation rollout of that draw sees it.
+    pub envdrop: Option<(u64, f64)>,
+}
+
+/// The environment `remove` and `envdrop` make of `store`, if they make one: refused where
+/// a name is not in the store's metadata. Kept channels, which no draw touches, can be
+/// removed (how much the follower leans on the geometry is a question too).
+pub fn fixed_environment(
+    store: &FeatureStore,
+    remove: &[String],
+    envdrop: Option<(u64, f64)>,
+) -> Result<Option<model::batch::EnvDropMask>> {
+    use model::batch::EnvDropMask;
+    let kept = store.kept_channels();
+    let draw = envdrop
+        .map(|(seed, p)| {
+            anyhow::ensure!((0.0..1.0).contains(&p), "--envdrop-p {p}: must be in [0, 1)");
+            Ok(EnvDropMask::new(seed, p, store.dim()).sparing(&kept))
+        })
+        .transpose()?;
+    if remove.is_empty() {
+        return Ok(draw);
+    }
+    let channels = store.channels().with_context(|| {
+        format!(
+            "--remove: {} names no channels (a store from `r2r features objects|captions|concat` does)",
+            store.origin().display()
+        )
+    })?;
+    let mut removed = Vec::new();
+    for spec in remove {
+        let found = channels
+            .resolve(spec)
+            .map_err(|e| anyhow::anyhow!("--remove {spec}: {e} in {}", store.origin().display()))?;
+        removed.extend(found);
+    }
+    let removal = EnvDropMask::removing(store.dim(), &removed);
+    Ok(Some(match draw {
+        Some(d) => d.then(&removal),
+        None => removal,
+    }))
 }
 
 /// Where a split's result file goes.
@@ -163,9 +208,14 @@ fn run_remote(settings: &RunSettings, endpoint: &str) -> Result<Vec<(String, Sum
 /// Evaluates every split; returns (split, summary, result file) in order.
 pub fn run(settings: &RunSettings) -> Result<Vec<(String, Summary, PathBuf)>> {
     if let Some(endpoint) = &settings.endpoint {
+        anyhow::ensure!(
+            settings.remove.is_empty() && settings.envdrop.is_none(),
+            "--remove and --envdrop-seed change what a local follower sees: not with --endpoint"
+        );
         return run_remote(settings, endpoint);
     }
     let store = FeatureStore::open(&store_path(settings.features.as_deref(), &settings.data_dir)?)?;
+    let environment = fixed_environment(&store, &settings.remove, settings.envdrop)?;
     let agent = load_agent(&settings.checkpoint, store.dim(), settings.device)
         .with_context(|| format!("loading checkpoint {}", settings.checkpoint.display()))?;
     let world = world_of(&settings.data_dir, &settings.splits)?;
@@ -174,7 +224,10 @@ pub fn run(settings: &RunSettings) -> Result<Vec<(String, Summary, PathBuf)>> {
         .max_steps
         .unwrap_or_else(|| checkpoint_max_steps(&agent.manifest));
     anyhow::ensure!(max_steps >= 1, "--max-steps must be at least 1");
-    let featurizer = Featurizer::new(&store, &world, orientation, settings.device)?;
+    let mut featurizer = Featurizer::new(&store, &world, orientation, settings.device)?;
+    if let Some(mask) = environment {
+        featurizer = featurizer.with_environment(mask);
+    }
     anyhow::ensure!(
         (0.0..=1.0).contains(&settings.speaker_weight),
         "--speaker-weight {}: must be in [0, 1]",

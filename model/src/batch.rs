@@ -84,6 +84,9 @@ pub struct Featurizer {
     /// the same as an index tensor on the device; empty and `None` for most stores.
     kept: Vec<usize>,
     kept_index: Option<Tensor>,
+    /// An environment every input built here is shown, under whatever noise it is built
+    /// with ([`Featurizer::with_environment`]; evaluation only); `None` for most.
+    fixed: Option<EnvDropMask>,
 }
 
 /// What perturbs the visual features a policy is shown.
@@ -149,6 +152,37 @@ impl EnvDropMask {
         }
     }
 
+    /// Not a draw: the channels `removed` at 0 and every other at 1, nothing rescaled, so
+    /// that a policy sees each view without them (an evaluation's ablation: a class or a
+    /// word absent from every building). Its `(seed, p)` are `(0, 0)` and do not rebuild it.
+    pub fn removing(dim: usize, removed: &[usize]) -> EnvDropMask {
+        let mut values = vec![1.0f32; dim];
+        for &k in removed {
+            values[k] = 0.0;
+        }
+        EnvDropMask {
+            seed: 0,
+            p: 0.0,
+            values,
+        }
+    }
+
+    /// This mask applied after `other`: the values multiplied, and `p` such that a value
+    /// neither removes is scaled as by both (1 − p = (1 − p₁)(1 − p₂)).
+    pub fn then(&self, other: &EnvDropMask) -> EnvDropMask {
+        assert_eq!(self.values.len(), other.values.len(), "masks of different sizes");
+        EnvDropMask {
+            seed: self.seed,
+            p: 1.0 - (1.0 - self.p) * (1.0 - other.p),
+            values: self
+                .values
+                .iter()
+                .zip(&other.values)
+                .map(|(a, b)| a * b)
+                .collect(),
+        }
+    }
+
     /// The `D` multipliers.
     pub fn values(&self) -> &[f32] {
         &self.values
@@ -162,6 +196,20 @@ impl EnvDropMask {
             mask.values[k] = 1.0;
         }
         mask
+    }
+}
+
+/// The environment an input is built in: its noise's (`noise`), then the featurizer's
+/// fixed one.
+fn environment_of<'a>(
+    noise: &'a Option<EnvDropMask>,
+    fixed: &'a Option<EnvDropMask>,
+) -> Option<std::borrow::Cow<'a, EnvDropMask>> {
+    use std::borrow::Cow;
+    match (noise, fixed) {
+        (e, None) => e.as_ref().map(Cow::Borrowed),
+        (None, Some(f)) => Some(Cow::Borrowed(f)),
+        (Some(e), Some(f)) => Some(Cow::Owned(e.then(f))),
     }
 }
 
@@ -563,7 +611,18 @@ impl Featurizer {
             half_table,
             kept,
             kept_index,
+            fixed: None,
         })
+    }
+
+    /// This featurizer showing every input it builds in the environment `mask`, applied
+    /// after any noise an input is built under: a draw (`EnvDropMask::new(..).sparing(..)`)
+    /// or channels removed (`EnvDropMask::removing`). For evaluation: a training rollout
+    /// under it would not draw the model's own feature dropout.
+    pub fn with_environment(mut self, mask: EnvDropMask) -> Featurizer {
+        assert_eq!(mask.values.len(), self.dim, "environment mask of the wrong size");
+        self.fixed = Some(mask);
+        self
     }
 
     /// `noise` as applied to this featurizer's features, its generator at the start.
@@ -590,9 +649,10 @@ impl Featurizer {
     }
 
     /// Copies the kept channels of source rows `index` back over `out` (`[index.len(),
-    /// D]`), undoing a feature dropout mask there.
+    /// D]`), undoing a feature dropout mask there (but not the fixed environment's).
     fn restore_kept(&self, host: &HostTable, index: &[i64], out: &mut [f32]) {
         let mut view = vec![0.0f32; 1];
+        let fixed = |k: usize| self.fixed.as_ref().map_or(1.0, |f| f.values[k]);
         for (i, &row) in index.iter().enumerate() {
             let target = &mut out[i * self.dim..(i + 1) * self.dim];
             match host.start(row as usize, self.dim) {
@@ -600,7 +660,7 @@ impl Featurizer {
                 Some(start) => {
                     for &k in &self.kept {
                         host.store.read_flat(start + k, &mut view);
-                        target[k] = view[0];
+                        target[k] = view[0] * fixed(k);
                     }
                 }
             }
@@ -632,7 +692,7 @@ impl Featurizer {
     /// anything was applied (else the model draws its own feature dropout).
     fn visual_rows(&self, index: &[i64], noise: &mut NoiseState) -> (Tensor, bool) {
         let dropout = noise.dropout;
-        let environment = &noise.environment;
+        let environment = &environment_of(&noise.environment, &self.fixed);
         let n = index.len() as i64;
         let rows = match &self.visual {
             Table::Host(host) => {
@@ -690,7 +750,7 @@ impl Featurizer {
             return None;
         };
         let dropout = noise.dropout;
-        let environment = &noise.environment;
+        let environment = &environment_of(&noise.environment, &self.fixed);
         // Rows read in place carry one scale for every kept value: a mask that spares
         // some channels (multiplier 1 beside 1/keep) needs the f32 path.
         if !self.kept.is_empty() && (dropout.is_some() || environment.is_some()) {
@@ -1079,6 +1139,84 @@ mod tests {
             assert!((20..60).contains(&removed), "{removed} of 80 class draws removed");
         }
         // The model's own dropout spares them too.
+        spare_kept_in_the_models_dropout();
+    }
+
+    /// `visual`'s values as f32, whichever table they came from.
+    fn values_of(visual: &Visual) -> Vec<f32> {
+        Vec::<f32>::try_from(visual.dense().contiguous().view([-1])).unwrap()
+    }
+
+    #[test]
+    fn a_fixed_environment_removes_its_channels_from_every_input_under_any_noise() {
+        // Kept channels 0–1 (the f32 gather, host or device table; channel 1 removed, as a
+        // kept channel can be) and none (f16 read in place).
+        for (kept, f16, on_device) in [
+            (true, false, false),
+            (true, true, false),
+            (true, true, true),
+            (false, true, false),
+        ] {
+            let (_dir, world, mut store) = kept_store(f16);
+            if !kept {
+                store = FeatureStore::from_f16(store.keys().to_vec(), 6, store.as_f16().unwrap().to_vec())
+                    .unwrap();
+            }
+            let plain = Featurizer::new(&store, &world, 4, Device::Cpu).unwrap();
+            let mut fixed = Featurizer::new(&store, &world, 4, Device::Cpu)
+                .unwrap()
+                .with_environment(EnvDropMask::removing(6, &[1, 3, 5]));
+            if on_device {
+                fixed = fixed.on_device_table();
+            }
+            let all: Vec<i64> = (0..36 * 3).collect();
+            let (clean, _) = plain.visual_rows(&all, &mut NoiseState::clean());
+            let clean = Vec::<f32>::try_from(clean.view([-1])).unwrap();
+            let check = |rows: &[f32], scale: &dyn Fn(usize) -> Option<f32>| {
+                for (i, (a, b)) in rows.iter().zip(&clean).enumerate() {
+                    let c = i % 6;
+                    if c == 1 || c == 3 || c == 5 {
+                        assert_eq!(*a, 0.0, "removed channel {c} shown at value {i}");
+                    } else if let Some(s) = scale(c) {
+                        assert_eq!(*a, s * b, "channel {c} at value {i}");
+                    }
+                }
+            };
+            let (rows, applied) = fixed.visual_rows(&all, &mut NoiseState::clean());
+            assert!(applied);
+            check(&Vec::<f32>::try_from(rows.view([-1])).unwrap(), &|_| Some(1.0));
+            // Read in place where the store allows it: the same values.
+            let half = fixed.visual_rows_half(&all, 36, &mut NoiseState::clean());
+            assert_eq!(half.is_some(), f16 && !kept && !on_device);
+            if let Some((visual, _)) = half {
+                check(&values_of(&visual), &|_| Some(1.0));
+            }
+            // Under a draw of environmental dropout: the draw's values, and the removal.
+            let draw = EnvDropMask::new(4, 0.5, 6);
+            let mut noise = fixed.noise(&FeatureNoise::Mask(draw.clone()));
+            let (rows, _) = fixed.visual_rows(&all, &mut noise);
+            let spared = if kept { draw.sparing(&[0, 1]) } else { draw.clone() };
+            check(&Vec::<f32>::try_from(rows.view([-1])).unwrap(), &|c| {
+                Some(spared.values()[c])
+            });
+            if !kept && !on_device {
+                let mut noise = fixed.noise(&FeatureNoise::Mask(draw.clone()));
+                let (visual, _) = fixed.visual_rows_half(&all, 36, &mut noise).unwrap();
+                check(&values_of(&visual), &|c| Some(draw.values()[c]));
+            }
+            // Under feature dropout: each value dropped or scaled, the removed ones zero.
+            let mut noise = fixed.noise(&FeatureNoise::Elementwise { seed: 9, p: 0.5 });
+            let (rows, _) = fixed.visual_rows(&all, &mut noise);
+            check(&Vec::<f32>::try_from(rows.view([-1])).unwrap(), &|_| None);
+        }
+        let a = EnvDropMask::new(1, 0.5, 8);
+        let both = a.then(&EnvDropMask::removing(8, &[0]));
+        assert_eq!(both.values()[0], 0.0);
+        assert_eq!(&both.values()[1..], &a.values()[1..]);
+        assert_eq!(both.p, 0.5);
+    }
+
+    fn spare_kept_in_the_models_dropout() {
         let x = Tensor::ones([3, 5, 6], (Kind::Float, Device::Cpu));
         let noise = Noise::new(3);
         let kept = Tensor::from_slice(&[0i64, 1]);

@@ -264,6 +264,52 @@ impl Channels {
         self.groups.iter().find(|g| g.name == name)
     }
 
+    /// The channels `spec` names: a whole group (`objects`) or one channel of a group, by
+    /// name (`objects:chair`, `captions:sofa`) or, in a group without names, by index
+    /// (`geometry:3`), ascending: what [`Channels::label`] writes. An unknown group, name or
+    /// index is refused naming it and what the store has.
+    pub fn resolve(&self, spec: &str) -> Result<Vec<usize>, String> {
+        let (group, name) = match spec.split_once(':') {
+            Some((g, n)) => (g, Some(n)),
+            None => (spec, None),
+        };
+        let Some(g) = self.group(group) else {
+            let names: Vec<&str> = self.groups.iter().map(|g| g.name.as_str()).collect();
+            return Err(format!(
+                "channels `{spec}`: the store has no group `{group}` (its groups: {})",
+                names.join(", ")
+            ));
+        };
+        match name {
+            None => Ok((g.start..g.start + g.len).collect()),
+            Some(n) if g.names.is_empty() => match n.parse::<usize>() {
+                Ok(i) if i < g.len => Ok(vec![g.start + i]),
+                _ => Err(format!(
+                    "channels `{spec}`: group `{group}` has no channel names; its channels are `{group}:0` … `{group}:{}`",
+                    g.len - 1
+                )),
+            },
+            Some(n) => match g.names.iter().position(|x| x == n) {
+                Some(i) => Ok(vec![g.start + i]),
+                None => Err(format!("channels `{spec}`: group `{group}` has no channel `{n}`")),
+            },
+        }
+    }
+
+    /// The group of channel `channel` and the channel's name there (`objects:chair`,
+    /// or `geometry:3` in a group without names).
+    pub fn label(&self, channel: usize) -> Option<String> {
+        let g = self
+            .groups
+            .iter()
+            .find(|g| (g.start..g.start + g.len).contains(&channel))?;
+        let i = channel - g.start;
+        Some(match g.names.get(i) {
+            Some(n) => format!("{}:{n}", g.name),
+            None => format!("{}:{i}", g.name),
+        })
+    }
+
     /// The channels no dropout may touch, ascending.
     pub fn kept(&self) -> Vec<usize> {
         self.groups

@@ -142,6 +142,22 @@ struct RunArgs {
     /// both averaged per word and per step [default: 0.5 with --speaker, else 0].
     #[arg(long)]
     speaker_weight: Option<f64>,
+    /// Show the follower every view without these channels: a group of the store's
+    /// metadata (objects, captions) or one named channel (objects:chair); repeatable.
+    #[arg(long, value_name = "CHANNELS")]
+    remove: Vec<String>,
+    /// Evaluate as given, then once more with each channel of this group removed in turn
+    /// (--remove's channels removed throughout): each split's SR and SPL and their change;
+    /// the result files go to <results or checkpoint>/remove-each/<channel>/.
+    #[arg(long, value_name = "GROUP")]
+    remove_each: Option<String>,
+    /// Navigate in the environment environmental dropout draws with this seed (the
+    /// store's kept channels spared), as back translation's follower sees it.
+    #[arg(long)]
+    envdrop_seed: Option<u64>,
+    /// Environmental dropout rate with --envdrop-seed.
+    #[arg(long, default_value_t = 0.4)]
+    envdrop_p: f64,
 }
 
 #[derive(Debug, Args)]
@@ -334,7 +350,12 @@ fn navigate(a: RunArgs) -> Result<()> {
             .unwrap_or(if a.speaker.is_some() { 0.5 } else { 0.0 }),
         beam: a.beam,
         speaker: a.speaker,
+        remove: a.remove,
+        envdrop: a.envdrop_seed.map(|seed| (seed, a.envdrop_p)),
     };
+    if let Some(group) = &a.remove_each {
+        return remove_each(settings, group, c.json);
+    }
     let scored = evaluator::run(&settings)?;
     if c.json {
         print_json(scored.iter().map(|(name, s, _)| (name.clone(), s)));
@@ -347,6 +368,95 @@ fn navigate(a: RunArgs) -> Result<()> {
                 file.display()
             );
         }
+    }
+    Ok(())
+}
+
+/// One evaluation per channel of `group`, that channel removed (after one as given).
+fn remove_each(settings: evaluator::RunSettings, group: &str, json: bool) -> Result<()> {
+    let store = sim::features::FeatureStore::open(&sim::features::store_path(
+        settings.features.as_deref(),
+        &settings.data_dir,
+    )?)?;
+    let channels = store
+        .channels()
+        .ok_or_else(|| anyhow::anyhow!("--remove-each: {} names no channels", store.origin().display()))?;
+    let labels: Vec<String> = channels
+        .resolve(group)
+        .map_err(|e| anyhow::anyhow!("--remove-each {group}: {e}"))?
+        .into_iter()
+        .map(|k| channels.label(k).unwrap_or_default())
+        .collect();
+    anyhow::ensure!(
+        settings
+            .results
+            .as_ref()
+            .is_none_or(|p| p.extension().is_none_or(|e| e != "json")),
+        "--remove-each writes a folder per channel: --results must name a folder"
+    );
+    let base = settings
+        .results
+        .clone()
+        .unwrap_or_else(|| settings.checkpoint.clone())
+        .join("remove-each");
+    let mut rows: Vec<(String, Vec<(String, sim::metrics::Summary)>)> = Vec::new();
+    for label in std::iter::once(String::new()).chain(labels) {
+        let mut s = settings.clone();
+        if !label.is_empty() {
+            s.remove.push(label.clone());
+        }
+        let folder = if label.is_empty() {
+            "none".to_owned()
+        } else {
+            label.replace([':', '/'], "-")
+        };
+        s.results = Some(base.join(folder));
+        let scored = evaluator::run(&s)?;
+        let name = if label.is_empty() {
+            "none".to_owned()
+        } else {
+            label
+        };
+        tracing::info!(removed = %name, "evaluated");
+        rows.push((
+            name,
+            scored
+                .into_iter()
+                .map(|(split, summary, _)| (split, summary))
+                .collect(),
+        ));
+    }
+    if json {
+        let list: Vec<serde_json::Value> = rows
+            .iter()
+            .map(|(name, splits)| {
+                let map: serde_json::Map<String, serde_json::Value> = splits
+                    .iter()
+                    .map(|(split, s)| (split.clone(), serde_json::to_value(s).expect("serialisable")))
+                    .collect();
+                serde_json::json!({ "removed": name, "splits": map })
+            })
+            .collect();
+        println!("{}", serde_json::json!({ "group": group, "rows": list }));
+        return Ok(());
+    }
+    let baseline = rows[0].1.clone();
+    let mut header = format!("{:<28}", "removed");
+    for (split, _) in &baseline {
+        header += &format!(" {:>16} {:>7} {:>7}", format!("{split} SR"), "ΔSR", "SPL");
+    }
+    println!("{header}");
+    for (name, splits) in &rows {
+        let mut line = format!("{name:<28}");
+        for ((_, s), (_, b)) in splits.iter().zip(&baseline) {
+            line += &format!(
+                " {:>16.1} {:>+7.1} {:>7.1}",
+                100.0 * s.sr,
+                100.0 * (s.sr - b.sr),
+                100.0 * s.spl
+            );
+        }
+        println!("{line}");
     }
     Ok(())
 }

@@ -303,6 +303,33 @@ fn concatenation_keeps_rows_groups_and_the_kept_channels() {
     assert_eq!(store.dim(), 19);
     assert_eq!(store.channels(), Some(&channels));
     assert_eq!(store.kept_channels(), (0..16).collect::<Vec<_>>());
+    // Channels by name, as `evaluator run --remove` takes them.
+    let word = channels.group("captions").unwrap().names[1].clone();
+    assert_eq!(channels.resolve("captions"), Ok(vec![16, 17, 18]));
+    assert_eq!(channels.resolve(&format!("captions:{word}")), Ok(vec![17]));
+    assert_eq!(channels.label(17), Some(format!("captions:{word}")));
+    assert_eq!(channels.label(3), Some("geometry:3".to_owned()));
+    assert_eq!(channels.label(19), None);
+    let e = channels.resolve("objects").unwrap_err();
+    assert!(
+        e.contains("no group `objects`") && e.contains("geometry, captions"),
+        "{e}"
+    );
+    let e = channels.resolve("captions:okapi").unwrap_err();
+    assert!(e.contains("no channel `okapi`"), "{e}");
+    assert_eq!(channels.resolve("geometry:15"), Ok(vec![15]));
+    let e = channels.resolve("geometry:16").unwrap_err();
+    assert!(
+        e.contains("no channel names") && e.contains("`geometry:15`"),
+        "{e}"
+    );
+    for k in 0..19 {
+        assert_eq!(
+            channels.resolve(&channels.label(k).unwrap()),
+            Ok(vec![k]),
+            "label of {k}"
+        );
+    }
     let g = FeatureStore::open(&geometry).unwrap();
     let c = FeatureStore::open(&captions).unwrap();
     let (mut row, mut gr, mut cr) = (vec![0.0; 36 * 19], vec![0.0; 36 * 16], vec![0.0; 36 * 3]);
