@@ -878,6 +878,10 @@ fn removed_channels_are_what_a_store_of_zeros_shows() {
             .join("each/remove-each/b-3/results_val_unseen.json")
             .is_file()
     );
+    // Loaded once, each row still removes only its own channel: the last row is what a
+    // run of its own shows, not the channels of the rows before it as well.
+    let last = json(eval(&cat, &["--remove", "b:15"], &dir.path().join("last")));
+    assert_eq!(rows[16]["splits"], last);
     let each = json(eval(
         &cat,
         &["--remove", "b", "--remove-each", "b"],

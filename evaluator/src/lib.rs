@@ -110,6 +110,13 @@ pub struct RunSettings {
     pub envdrop: Option<(u64, f64)>,
 }
 
+/// One draw of environmental dropout over `store`'s channels at rate `p`, its kept
+/// channels spared (what a back-translation rollout of that draw is shown).
+pub fn envdrop_draw(store: &FeatureStore, seed: u64, p: f64) -> Result<model::batch::EnvDropMask> {
+    anyhow::ensure!((0.0..1.0).contains(&p), "--envdrop-p {p}: must be in [0, 1)");
+    Ok(model::batch::EnvDropMask::new(seed, p, store.dim()).sparing(&store.kept_channels()))
+}
+
 /// The environment `remove` and `envdrop` make of `store`, if they make one: refused where
 /// a name is not in the store's metadata. Kept channels, which no draw touches, can be
 /// removed (how much the follower leans on the geometry is a question too).
@@ -118,13 +125,8 @@ pub fn fixed_environment(
     remove: &[String],
     envdrop: Option<(u64, f64)>,
 ) -> Result<Option<model::batch::EnvDropMask>> {
-    use model::batch::EnvDropMask;
-    let kept = store.kept_channels();
     let draw = envdrop
-        .map(|(seed, p)| {
-            anyhow::ensure!((0.0..1.0).contains(&p), "--envdrop-p {p}: must be in [0, 1)");
-            Ok(EnvDropMask::new(seed, p, store.dim()).sparing(&kept))
-        })
+        .map(|(seed, p)| envdrop_draw(store, seed, p))
         .transpose()?;
     if remove.is_empty() {
         return Ok(draw);
@@ -142,7 +144,7 @@ pub fn fixed_environment(
             .map_err(|e| anyhow::anyhow!("--remove {spec}: {e} in {}", store.origin().display()))?;
         removed.extend(found);
     }
-    let removal = EnvDropMask::removing(store.dim(), &removed);
+    let removal = model::batch::EnvDropMask::removing(store.dim(), &removed);
     Ok(Some(match draw {
         Some(d) => d.then(&removal),
         None => removal,
@@ -214,66 +216,101 @@ pub fn run(settings: &RunSettings) -> Result<Vec<(String, Summary, PathBuf)>> {
         );
         return run_remote(settings, endpoint);
     }
-    let store = FeatureStore::open(&store_path(settings.features.as_deref(), &settings.data_dir)?)?;
-    let environment = fixed_environment(&store, &settings.remove, settings.envdrop)?;
-    let agent = load_agent(&settings.checkpoint, store.dim(), settings.device)
-        .with_context(|| format!("loading checkpoint {}", settings.checkpoint.display()))?;
-    let world = world_of(&settings.data_dir, &settings.splits)?;
-    let orientation = agent.manifest.follower.orientation as usize;
-    let max_steps = settings
-        .max_steps
-        .unwrap_or_else(|| checkpoint_max_steps(&agent.manifest));
-    anyhow::ensure!(max_steps >= 1, "--max-steps must be at least 1");
-    let mut featurizer = Featurizer::new(&store, &world, orientation, settings.device)?;
-    if let Some(mask) = environment {
-        featurizer = featurizer.with_environment(mask);
-    }
-    anyhow::ensure!(
-        (0.0..=1.0).contains(&settings.speaker_weight),
-        "--speaker-weight {}: must be in [0, 1]",
-        settings.speaker_weight
-    );
-    anyhow::ensure!(
-        settings.speaker.is_none() || settings.beam.is_some(),
-        "--speaker rescores a beam: give --beam K too"
-    );
-    let rescorer = settings
-        .speaker
-        .as_deref()
-        .map(|dir| load_rescorer(dir, &store, &world, settings.device, agent.vocab()))
-        .transpose()?;
-    let mut out = Vec::new();
-    for name in &settings.splits {
-        let split = Split::load(&settings.data_dir, name, &world)?;
-        let policy = actor::Policy {
-            follower: &agent.follower,
-            featurizer: &featurizer,
-            vocab: agent.vocab(),
-        };
-        let env_config = sim::env::EnvConfig {
+    Evaluation::load(settings)?.evaluate(settings)
+}
+
+/// A follower loaded with its store, buildings and featurizer (and the beam's speaker), for
+/// evaluations that differ only in what is removed from the views: `--remove-each` loads
+/// once and evaluates once per channel.
+#[derive(Debug)]
+pub struct Evaluation {
+    store: FeatureStore,
+    agent: Agent,
+    world: World,
+    featurizer: Featurizer,
+    rescorer: Option<(model::checkpoint::LoadedSpeaker, Featurizer)>,
+    max_steps: u16,
+}
+
+impl Evaluation {
+    /// Loads what `settings` names (checkpoint, store, the buildings of its splits); local
+    /// evaluation only.
+    pub fn load(settings: &RunSettings) -> Result<Evaluation> {
+        anyhow::ensure!(settings.endpoint.is_none(), "a loaded evaluation runs locally");
+        let store = FeatureStore::open(&store_path(settings.features.as_deref(), &settings.data_dir)?)?;
+        // Names are checked before the checkpoint loads.
+        fixed_environment(&store, &settings.remove, settings.envdrop)?;
+        let agent = load_agent(&settings.checkpoint, store.dim(), settings.device)
+            .with_context(|| format!("loading checkpoint {}", settings.checkpoint.display()))?;
+        let world = world_of(&settings.data_dir, &settings.splits)?;
+        let orientation = agent.manifest.follower.orientation as usize;
+        let max_steps = settings
+            .max_steps
+            .unwrap_or_else(|| checkpoint_max_steps(&agent.manifest));
+        anyhow::ensure!(max_steps >= 1, "--max-steps must be at least 1");
+        let featurizer = Featurizer::new(&store, &world, orientation, settings.device)?;
+        anyhow::ensure!(
+            (0.0..=1.0).contains(&settings.speaker_weight),
+            "--speaker-weight {}: must be in [0, 1]",
+            settings.speaker_weight
+        );
+        anyhow::ensure!(
+            settings.speaker.is_none() || settings.beam.is_some(),
+            "--speaker rescores a beam: give --beam K too"
+        );
+        let rescorer = settings
+            .speaker
+            .as_deref()
+            .map(|dir| load_rescorer(dir, &store, &world, settings.device, agent.vocab()))
+            .transpose()?;
+        Ok(Evaluation {
+            store,
+            agent,
+            world,
+            featurizer,
+            rescorer,
             max_steps,
-            ..Default::default()
-        };
-        let (results, scored) = match (settings.beam, &rescorer) {
-            (Some(k), rescorer) => {
-                let r = rescorer.as_ref().map(|(loaded, featurizer)| beam::Rescorer {
-                    speaker: &loaded.speaker,
-                    featurizer,
-                    weight: settings.speaker_weight,
-                });
-                let results = beam::evaluate(policy, &world, &split, settings.batch, k, r.as_ref());
-                (results, None)
-            }
-            (None, _) => {
-                let (results, report) =
-                    actor::eval::evaluate(policy, &world, &split, settings.batch, env_config)?;
-                (results, Some(report.summary))
-            }
-        };
-        let (summary, file) = write_and_score(settings, &world, &split, &results, scored)?;
-        out.push((name.clone(), summary, file));
+        })
     }
-    Ok(out)
+
+    /// Evaluates every split of `settings` in the environment its `remove` and `envdrop`
+    /// make (the loaded checkpoint, store and buildings stay those of [`Evaluation::load`]).
+    pub fn evaluate(&mut self, settings: &RunSettings) -> Result<Vec<(String, Summary, PathBuf)>> {
+        let environment = fixed_environment(&self.store, &settings.remove, settings.envdrop)?;
+        self.featurizer.set_environment(environment);
+        let mut out = Vec::new();
+        for name in &settings.splits {
+            let split = Split::load(&settings.data_dir, name, &self.world)?;
+            let policy = actor::Policy {
+                follower: &self.agent.follower,
+                featurizer: &self.featurizer,
+                vocab: self.agent.vocab(),
+            };
+            let env_config = sim::env::EnvConfig {
+                max_steps: self.max_steps,
+                ..Default::default()
+            };
+            let (results, scored) = match settings.beam {
+                Some(k) => {
+                    let r = self.rescorer.as_ref().map(|(loaded, featurizer)| beam::Rescorer {
+                        speaker: &loaded.speaker,
+                        featurizer,
+                        weight: settings.speaker_weight,
+                    });
+                    let results = beam::evaluate(policy, &self.world, &split, settings.batch, k, r.as_ref());
+                    (results, None)
+                }
+                None => {
+                    let (results, report) =
+                        actor::eval::evaluate(policy, &self.world, &split, settings.batch, env_config)?;
+                    (results, Some(report.summary))
+                }
+            };
+            let (summary, file) = write_and_score(settings, &self.world, &split, &results, scored)?;
+            out.push((name.clone(), summary, file));
+        }
+        Ok(out)
+    }
 }
 
 /// What `evaluator speak` does, as a value.
@@ -338,10 +375,7 @@ pub fn speak(settings: &SpeakSettings) -> Result<Vec<(String, Spoken)>> {
     let world = world_of(&settings.data_dir, &settings.splits)?;
     let featurizer = loaded.featurizer(&store, &world, settings.device)?;
     let noise = match settings.envdrop {
-        Some((seed, p)) => {
-            anyhow::ensure!((0.0..1.0).contains(&p), "--envdrop-p {p}: must be in [0, 1)");
-            model::batch::FeatureNoise::Mask(model::batch::EnvDropMask::new(seed, p, store.dim()))
-        }
+        Some((seed, p)) => model::batch::FeatureNoise::Mask(envdrop_draw(&store, seed, p)?),
         None => model::batch::FeatureNoise::Clean,
     };
     let vocab = &loaded.manifest.vocab;

@@ -620,9 +620,16 @@ impl Featurizer {
     /// or channels removed (`EnvDropMask::removing`). For evaluation: a training rollout
     /// under it would not draw the model's own feature dropout.
     pub fn with_environment(mut self, mask: EnvDropMask) -> Featurizer {
-        assert_eq!(mask.values.len(), self.dim, "environment mask of the wrong size");
-        self.fixed = Some(mask);
+        self.set_environment(Some(mask));
         self
+    }
+
+    /// [`Featurizer::with_environment`] in place; `None` shows the store as it is again.
+    pub fn set_environment(&mut self, mask: Option<EnvDropMask>) {
+        if let Some(mask) = &mask {
+            assert_eq!(mask.values.len(), self.dim, "environment mask of the wrong size");
+        }
+        self.fixed = mask;
     }
 
     /// `noise` as applied to this featurizer's features, its generator at the start.

@@ -242,7 +242,7 @@ pub enum FeaturesCommand {
         /// union: overlapping boxes of a class count once; sum: their areas add up (≤ 1).
         #[arg(long, default_value = "union")]
         combine: sim::semantic::Combine,
-        /// share: the covered share s; sqrt: √s.
+        /// share: the covered share s; sqrt: √s; presence: 1 where s > 0, else 0.
         #[arg(long, default_value = "share")]
         transform: sim::semantic::Transform,
         /// The split whose buildings raw names are counted in.

@@ -82,6 +82,9 @@ pub enum Transform {
     Share,
     /// √s: small objects weigh more.
     Sqrt,
+    /// 1 where the class covers any of the view, else 0: a class on the scale of a caption
+    /// word, whatever its size.
+    Presence,
 }
 
 impl std::str::FromStr for Combine {
@@ -101,7 +104,8 @@ impl std::str::FromStr for Transform {
         match s {
             "share" => Ok(Transform::Share),
             "sqrt" => Ok(Transform::Sqrt),
-            _ => Err(format!("`{s}`: expected share or sqrt")),
+            "presence" => Ok(Transform::Presence),
+            _ => Err(format!("`{s}`: expected share, sqrt or presence")),
         }
     }
 }
@@ -479,6 +483,7 @@ pub fn write_objects(
         match options.transform {
             Transform::Share => "",
             Transform::Sqrt => ", square-rooted",
+            Transform::Presence => ", as presence (1 where any share is covered)",
         }
     );
     let channels = Channels::single("objects", dim, classes.names.clone(), &about);
@@ -527,6 +532,7 @@ pub fn write_objects(
                 row[view * dim + channel] = match options.transform {
                     Transform::Share => share,
                     Transform::Sqrt => share.sqrt(),
+                    Transform::Presence => f64::from(u8::from(share > 0.0)),
                 } as f32;
             }
             writer.push_row(&row)?;

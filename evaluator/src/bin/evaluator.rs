@@ -374,6 +374,10 @@ fn navigate(a: RunArgs) -> Result<()> {
 
 /// One evaluation per channel of `group`, that channel removed (after one as given).
 fn remove_each(settings: evaluator::RunSettings, group: &str, json: bool) -> Result<()> {
+    anyhow::ensure!(
+        settings.endpoint.is_none(),
+        "--remove-each changes what a local follower sees: not with --endpoint"
+    );
     let store = sim::features::FeatureStore::open(&sim::features::store_path(
         settings.features.as_deref(),
         &settings.data_dir,
@@ -399,6 +403,8 @@ fn remove_each(settings: evaluator::RunSettings, group: &str, json: bool) -> Res
         .clone()
         .unwrap_or_else(|| settings.checkpoint.clone())
         .join("remove-each");
+    // Loaded once; each evaluation only changes the featurizer's fixed environment.
+    let mut evaluation = evaluator::Evaluation::load(&settings)?;
     let mut rows: Vec<(String, Vec<(String, sim::metrics::Summary)>)> = Vec::new();
     for label in std::iter::once(String::new()).chain(labels) {
         let mut s = settings.clone();
@@ -411,7 +417,7 @@ fn remove_each(settings: evaluator::RunSettings, group: &str, json: bool) -> Res
             label.replace([':', '/'], "-")
         };
         s.results = Some(base.join(folder));
-        let scored = evaluator::run(&s)?;
+        let scored = evaluation.evaluate(&s)?;
         let name = if label.is_empty() {
             "none".to_owned()
         } else {

@@ -114,6 +114,26 @@ fn object_features_are_the_hand_computed_shares() {
     store.read_view(row, 0, &mut v);
     assert_eq!(v[3], 0.5f64.sqrt() as f32);
 
+    // Presence: 1 for each class a view shows, however little of it, else 0.
+    let presence = ObjectsOptions {
+        transform: Transform::Presence,
+        ..options.clone()
+    };
+    write_objects(&w, &bbox, &mapping, &out, &presence).unwrap();
+    let store = FeatureStore::open(&out).unwrap();
+    store.read_view(row, 0, &mut v);
+    assert_eq!((v[3], v.iter().sum::<f32>()), (1.0, 1.0));
+    store.read_view(row, 35, &mut v);
+    assert_eq!(
+        (v[6], v.iter().sum::<f32>()),
+        (1.0, 1.0),
+        "a 40×80 corner is a picture"
+    );
+    store.read_view(row, 2, &mut v);
+    assert!(v.iter().all(|&x| x == 0.0), "view 2 shows nothing");
+    assert!("presence".parse::<Transform>().is_ok());
+    assert!("binary".parse::<Transform>().unwrap_err().contains("presence"));
+
     // Raw classes, counted per object: chair, arm chair, picture, gizmo once each, so
     // min-count 1 keeps all four names, then the 41 mpcat40 channels.
     let raw = ObjectsOptions {
