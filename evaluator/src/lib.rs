@@ -273,6 +273,11 @@ impl Evaluation {
         })
     }
 
+    /// The feature store the follower is shown.
+    pub fn store(&self) -> &FeatureStore {
+        &self.store
+    }
+
     /// Evaluates every split of `settings` in the environment its `remove` and `envdrop`
     /// make (the loaded checkpoint, store and buildings stay those of [`Evaluation::load`]).
     pub fn evaluate(&mut self, settings: &RunSettings) -> Result<Vec<(String, Summary, PathBuf)>> {

@@ -378,10 +378,9 @@ fn remove_each(settings: evaluator::RunSettings, group: &str, json: bool) -> Res
         settings.endpoint.is_none(),
         "--remove-each changes what a local follower sees: not with --endpoint"
     );
-    let store = sim::features::FeatureStore::open(&sim::features::store_path(
-        settings.features.as_deref(),
-        &settings.data_dir,
-    )?)?;
+    // Loaded once; each evaluation only changes the featurizer's fixed environment.
+    let mut evaluation = evaluator::Evaluation::load(&settings)?;
+    let store = evaluation.store();
     let channels = store
         .channels()
         .ok_or_else(|| anyhow::anyhow!("--remove-each: {} names no channels", store.origin().display()))?;
@@ -403,8 +402,6 @@ fn remove_each(settings: evaluator::RunSettings, group: &str, json: bool) -> Res
         .clone()
         .unwrap_or_else(|| settings.checkpoint.clone())
         .join("remove-each");
-    // Loaded once; each evaluation only changes the featurizer's fixed environment.
-    let mut evaluation = evaluator::Evaluation::load(&settings)?;
     let mut rows: Vec<(String, Vec<(String, sim::metrics::Summary)>)> = Vec::new();
     for label in std::iter::once(String::new()).chain(labels) {
         let mut s = settings.clone();
