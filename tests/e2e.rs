@@ -158,6 +158,66 @@ fn resumed_run_continues_bit_exactly() {
     ok(learner(&w, &a, "2", &["--force"]));
 }
 
+/// `--lr-decay F --lr-decay-every N`: the first N iterations train at `--lr` exactly (the
+/// same weights as a constant rate), later ones at the decayed rate (other weights); the
+/// same schedule given with `--resume` forks a run into exactly the fresh scheduled run.
+#[test]
+fn a_learning_rate_schedule_trains_as_stepped_and_forks_on_resume() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = world(dir.path());
+    let weights = |run: &Path| std::fs::read(run.join("last/model.safetensors")).unwrap();
+    let metrics = |run: &Path| std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let lr = ["--lr", "2e-3"];
+    let (constant, late, early, forked) = (
+        dir.path().join("constant"),
+        dir.path().join("late"),
+        dir.path().join("early"),
+        dir.path().join("forked"),
+    );
+    ok(learner(&w, &constant, "4", &lr));
+    ok(learner(
+        &w,
+        &late,
+        "4",
+        &[&lr[..], &["--lr-decay", "0.1", "--lr-decay-every", "4"]].concat(),
+    ));
+    assert_eq!(
+        weights(&late),
+        weights(&constant),
+        "iterations 1-4 of an every-4 schedule train at --lr"
+    );
+    let schedule = ["--lr-decay", "0.1", "--lr-decay-every", "2"];
+    ok(learner(&w, &early, "4", &[&lr[..], &schedule].concat()));
+    assert_ne!(
+        weights(&early),
+        weights(&constant),
+        "iterations 3-4 at a tenth of the rate train other weights"
+    );
+    assert_eq!(
+        metrics(&early).lines().next(),
+        metrics(&constant).lines().next(),
+        "iteration 2 precedes the first step"
+    );
+    ok(learner(&w, &forked, "2", &lr));
+    ok(resume_to_4(&forked, &schedule));
+    assert_eq!(
+        weights(&forked),
+        weights(&early),
+        "a constant run forked onto the schedule at 2 is the scheduled run"
+    );
+    assert_eq!(metrics(&forked), metrics(&early));
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(forked.join("last/manifest.json")).unwrap()).unwrap();
+    assert_eq!(
+        manifest["training"]["lr_decay"],
+        serde_json::json!({"factor": 0.1, "every": 2})
+    );
+    refused(
+        learner(&w, &dir.path().join("half"), "2", &["--lr-decay", "0.5"]),
+        "--lr-decay needs --lr-decay-every",
+    );
+}
+
 #[test]
 fn evaluator_reproduces_the_learner_and_r2r_score_reproduces_the_evaluator() {
     let dir = tempfile::tempdir().unwrap();

@@ -516,6 +516,13 @@ impl<'r> Session<'r> {
         let mut backward = 0.0;
         let mut completed = start_iter - 1;
         for iter in start_iter..=self.settings.iters {
+            let lr = record.lr_at(iter);
+            if lr != optimizer.lr {
+                if iter != start_iter {
+                    self.log(&format!("iteration {iter}: learning rate {lr:e}"));
+                }
+                optimizer.lr = lr;
+            }
             let split = &self.inputs.train_split;
             let report = match trainer.iteration(optimizer, split, mix, iter, record.seed, &mut backward) {
                 Ok(report) => report,
@@ -625,6 +632,23 @@ fn run_record(settings: &Settings, resumed: Option<&Manifest>) -> Result<RunReco
                 );
                 record.seed = seed;
             }
+            // A schedule given with --resume forks the run too: the iterations after the
+            // checkpoint train at the new schedule's rates (counted from iteration 1).
+            if settings.explicit.lr_decay.is_some() && settings.lr_decay != record.lr_decay {
+                tracing::info!(
+                    "continuing {} with the learning-rate schedule {:?} (the run had {:?}): iteration {} trains at {:e}",
+                    out.display(),
+                    settings.lr_decay,
+                    record.lr_decay,
+                    m.iteration + 1,
+                    RunRecord {
+                        lr_decay: settings.lr_decay,
+                        ..record.clone()
+                    }
+                    .lr_at(m.iteration + 1)
+                );
+                record.lr_decay = settings.lr_decay;
+            }
             record
         }
         None => {
@@ -643,6 +667,7 @@ fn run_record(settings: &Settings, resumed: Option<&Manifest>) -> Result<RunReco
                 batch: settings.batch,
                 lambda: settings.lambda,
                 lr: settings.lr,
+                lr_decay: settings.lr_decay,
                 eval_every: settings.eval_every,
                 eval_splits,
                 select_split,

@@ -142,6 +142,14 @@ pub struct Options {
     /// RMSprop learning rate [default: 1e-4; --mode bt: the --init checkpoint's].
     #[arg(long)]
     pub lr: Option<f64>,
+    /// Step decay of the learning rate: iteration i trains at lr·FACTOR^⌊(i−1)/N⌋, N being
+    /// --lr-decay-every (give both). With --resume, a schedule forks the run, as --seed
+    /// does [default: none, a constant rate].
+    #[arg(long, value_name = "FACTOR")]
+    pub lr_decay: Option<f64>,
+    /// Iterations between two steps of --lr-decay.
+    #[arg(long, value_name = "N")]
+    pub lr_decay_every: Option<u64>,
     /// Evaluate every N iterations, and after the last [default: 200].
     #[arg(long)]
     pub eval_every: Option<u64>,
@@ -322,6 +330,8 @@ impl Options {
             batch: self.batch.or(base.batch),
             lambda: self.lambda.or(base.lambda),
             lr: self.lr.or(base.lr),
+            lr_decay: self.lr_decay.or(base.lr_decay),
+            lr_decay_every: self.lr_decay_every.or(base.lr_decay_every),
             eval_every: self.eval_every.or(base.eval_every),
             eval_splits: self.eval_splits.or(base.eval_splits),
             select_split: self.select_split.or(base.select_split),
@@ -387,6 +397,7 @@ impl Options {
             batch: self.batch.unwrap_or(64),
             lambda: self.lambda.unwrap_or(0.2),
             lr: self.lr.unwrap_or(1e-4),
+            lr_decay: LrDecay::from_flags(self.lr_decay, self.lr_decay_every)?,
             eval_every: self.eval_every.unwrap_or(200),
             eval_splits: self.eval_splits.unwrap_or_default(),
             select_split: self.select_split,
@@ -557,6 +568,8 @@ pub struct Settings {
     pub batch: usize,
     pub lambda: f64,
     pub lr: f64,
+    /// `--lr-decay` / `--lr-decay-every` (none: a constant rate).
+    pub lr_decay: Option<LrDecay>,
     pub eval_every: u64,
     pub eval_splits: Vec<String>,
     pub select_split: Option<String>,
@@ -593,6 +606,9 @@ pub struct RunRecord {
     pub batch: usize,
     pub lambda: f64,
     pub lr: f64,
+    /// Absent in runs without a schedule (and in checkpoints older than the flag).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lr_decay: Option<LrDecay>,
     pub eval_every: u64,
     pub eval_splits: Vec<String>,
     pub select_split: Option<String>,
@@ -605,11 +621,52 @@ pub struct RunRecord {
     pub back_translation: Option<BackTranslationRecord>,
 }
 
+/// A step schedule of the learning rate: ×`factor` every `every` iterations.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LrDecay {
+    pub factor: f64,
+    pub every: u64,
+}
+
+impl LrDecay {
+    /// The schedule `--lr-decay FACTOR --lr-decay-every N` ask for: both or neither.
+    pub fn from_flags(factor: Option<f64>, every: Option<u64>) -> Result<Option<LrDecay>> {
+        match (factor, every) {
+            (None, None) => Ok(None),
+            (Some(factor), Some(every)) => {
+                if !(factor > 0.0 && factor <= 1.0) {
+                    bail!("--lr-decay must be in (0, 1], got {factor}");
+                }
+                if every == 0 {
+                    bail!("--lr-decay-every must be at least 1");
+                }
+                Ok(Some(LrDecay { factor, every }))
+            }
+            (Some(_), None) => bail!("--lr-decay needs --lr-decay-every"),
+            (None, Some(_)) => bail!("--lr-decay-every needs --lr-decay"),
+        }
+    }
+}
+
 impl RunRecord {
+    /// The learning rate of iteration `iter` (1-based): `lr·factor^⌊(iter−1)/every⌋`, so a
+    /// schedule's first `every` iterations train at `lr` exactly.
+    pub fn lr_at(&self, iter: u64) -> f64 {
+        match self.lr_decay {
+            None => self.lr,
+            Some(d) => {
+                let steps = (iter.max(1) - 1) / d.every;
+                self.lr * d.factor.powi(steps.min(i32::MAX as u64) as i32)
+            }
+        }
+    }
+
     /// Every flag given with `--resume` must agree with the run being continued: the
-    /// first that does not is named. `--seed` is the exception: a run may be continued
+    /// first that does not is named. `--seed` is an exception: a run may be continued
     /// with another seed (a fork of it, e.g. a second seed of a continuation from one
     /// checkpoint), which draws the iterations after the checkpoint from the new seed.
+    /// The learning-rate schedule (`--lr-decay`, `--lr-decay-every`) is the other: the
+    /// iterations after the checkpoint train at the new schedule's rates.
     pub fn check_resume(&self, given: &Options) -> Result<()> {
         fn differs<T: PartialEq + std::fmt::Debug>(flag: &str, given: &Option<T>, saved: &T) -> Result<()> {
             match given {
@@ -735,9 +792,8 @@ mod tests {
         assert!(e.contains("--resume-or-start"), "{e}");
     }
 
-    #[test]
-    fn resume_refuses_a_contradicting_flag_by_name() {
-        let record = RunRecord {
+    fn record() -> RunRecord {
+        RunRecord {
             data_dir: PathBuf::from("world"),
             features: PathBuf::from("world/features/default.r2rf"),
             train_split: "train".into(),
@@ -745,6 +801,7 @@ mod tests {
             batch: 64,
             lambda: 0.2,
             lr: 1e-4,
+            lr_decay: None,
             eval_every: 200,
             eval_splits: vec!["val_seen".into()],
             select_split: Some("val_seen".into()),
@@ -753,7 +810,75 @@ mod tests {
             max_steps: 35,
             reward: Reward::Paper,
             back_translation: None,
+        }
+    }
+
+    /// `--lr-decay 0.5 --lr-decay-every 3` at lr 8e-4: iterations 1–3 at 8e-4 exactly,
+    /// 4–6 at 4e-4, 7–9 at 2e-4, 10 at 1e-4; no schedule is the constant rate.
+    #[test]
+    fn the_step_schedule_halves_the_rate_every_n_iterations() {
+        let constant = RunRecord { lr: 8e-4, ..record() };
+        assert!((1..=10_000).all(|i| constant.lr_at(i) == 8e-4));
+        let decayed = RunRecord {
+            lr_decay: Some(LrDecay {
+                factor: 0.5,
+                every: 3,
+            }),
+            ..constant
         };
+        let rates: Vec<f64> = (1..=10).map(|i| decayed.lr_at(i)).collect();
+        assert_eq!(
+            rates,
+            [8e-4, 8e-4, 8e-4, 4e-4, 4e-4, 4e-4, 2e-4, 2e-4, 2e-4, 1e-4]
+        );
+        // Far along, the rate shrinks towards 0 and never turns negative or NaN.
+        assert!(decayed.lr_at(u64::MAX) >= 0.0);
+    }
+
+    #[test]
+    fn a_schedule_needs_both_flags_and_sane_values() {
+        let with = |f: Option<f64>, n: Option<u64>| {
+            Options {
+                lr_decay: f,
+                lr_decay_every: n,
+                ..Default::default()
+            }
+            .resolve()
+        };
+        assert_eq!(with(None, None).unwrap().lr_decay, None);
+        assert_eq!(
+            with(Some(0.3), Some(2000)).unwrap().lr_decay,
+            Some(LrDecay {
+                factor: 0.3,
+                every: 2000
+            })
+        );
+        for (f, n, flag) in [
+            (Some(0.5), None, "--lr-decay-every"),
+            (None, Some(10), "--lr-decay"),
+            (Some(0.0), Some(10), "--lr-decay"),
+            (Some(1.5), Some(10), "--lr-decay"),
+            (Some(f64::NAN), Some(10), "--lr-decay"),
+            (Some(0.5), Some(0), "--lr-decay-every"),
+        ] {
+            let e = with(f, n).expect_err("refused").to_string();
+            assert!(e.contains(flag), "{f:?} {n:?}: {e}");
+        }
+    }
+
+    /// A checkpoint written before the schedule existed (no `lr_decay` key) reads as a
+    /// constant rate, and a run without a schedule writes no key.
+    #[test]
+    fn run_records_without_a_schedule_keep_their_old_form() {
+        let json = serde_json::to_value(record()).unwrap();
+        assert!(json.get("lr_decay").is_none(), "{json}");
+        let back: RunRecord = serde_json::from_value(json).unwrap();
+        assert_eq!(back, record());
+    }
+
+    #[test]
+    fn resume_refuses_a_contradicting_flag_by_name() {
+        let record = record();
         assert!(record.check_resume(&Options::default()).is_ok());
         let same = Options {
             lr: Some(1e-4),
