@@ -635,19 +635,14 @@ fn run_record(settings: &Settings, resumed: Option<&Manifest>) -> Result<RunReco
             // A schedule given with --resume forks the run too: the iterations after the
             // checkpoint train at the new schedule's rates (counted from iteration 1).
             if settings.explicit.lr_decay.is_some() && settings.lr_decay != record.lr_decay {
+                let had = std::mem::replace(&mut record.lr_decay, settings.lr_decay);
                 tracing::info!(
-                    "continuing {} with the learning-rate schedule {:?} (the run had {:?}): iteration {} trains at {:e}",
+                    "continuing {} with the learning-rate schedule {:?} (the run had {had:?}): iteration {} trains at {:e}",
                     out.display(),
-                    settings.lr_decay,
                     record.lr_decay,
                     m.iteration + 1,
-                    RunRecord {
-                        lr_decay: settings.lr_decay,
-                        ..record.clone()
-                    }
-                    .lr_at(m.iteration + 1)
+                    record.lr_at(m.iteration + 1)
                 );
-                record.lr_decay = settings.lr_decay;
             }
             record
         }
