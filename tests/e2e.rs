@@ -573,6 +573,46 @@ fn back_translation_fine_tunes_and_resumes_bit_exactly() {
     let given = dir.path().join("bt-lr");
     ok(bt(&given, "1", &["--lr", "0.0002"]));
     assert_eq!(lr(&given), 2e-4, "--lr wins over the checkpoint's");
+    // From a scheduled follower, back translation continues its schedule where the
+    // checkpoint left it (the follower's iteration 2 of ×0.5 every iteration).
+    let scheduled = dir.path().join("init-scheduled");
+    ok(learner(
+        &w,
+        &scheduled,
+        "2",
+        &[
+            "--mode",
+            "ilrl",
+            "--lr",
+            "0.0004",
+            "--lr-decay",
+            "0.5",
+            "--lr-decay-every",
+            "1",
+        ],
+    ));
+    let (i, sp) = (s(&scheduled.join("last")), s(&spk.join("best")));
+    let continued = dir.path().join("bt-scheduled");
+    let out = ok(learner(
+        &w,
+        &continued,
+        "1",
+        &["--mode", "bt", "--init", &i, "--speaker", &sp],
+    ));
+    let training = |run: &Path| -> serde_json::Value {
+        let text = std::fs::read_to_string(run.join("last/manifest.json")).unwrap();
+        serde_json::from_str::<serde_json::Value>(&text).unwrap()["training"].clone()
+    };
+    assert_eq!(
+        training(&continued)["lr_decay"],
+        serde_json::json!({"factor": 0.5, "every": 1, "after": 2})
+    );
+    assert_eq!(training(&continued)["lr"], 4e-4);
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("iteration 1 trains at 1e-4"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     // A contradicting flag on resume is named.
     let out = run(
         "learner",

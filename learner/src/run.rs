@@ -340,7 +340,16 @@ pub fn train(settings: &Settings, stop: &Arc<AtomicBool>) -> Result<Option<EvalR
     };
     // ... and, unless --lr says otherwise, its learning rate, as a resumed run keeps its own.
     if let (Some(m), None) = (&init, settings.explicit.lr) {
-        record.lr = m.lr;
+        match serde_json::from_value::<RunRecord>(m.training.clone()) {
+            Ok(trained) => record.inherit_rate(&trained, m.iteration, settings.explicit.lr_decay.is_some()),
+            Err(_) => record.lr = m.lr,
+        }
+        tracing::info!(
+            "--init at iteration {}: back translation's iteration 1 trains at {:e} ({:?})",
+            m.iteration,
+            record.lr_at(1),
+            record.lr_decay
+        );
     }
     let inputs = load_inputs(&record, settings.explicit.model, resumed.as_ref(), init.as_ref())?;
     let mut vs = nn::VarStore::new(settings.device);
@@ -633,8 +642,13 @@ fn run_record(settings: &Settings, resumed: Option<&Manifest>) -> Result<RunReco
                 record.seed = seed;
             }
             // A schedule given with --resume forks the run too: the iterations after the
-            // checkpoint train at the new schedule's rates (counted from iteration 1).
-            if settings.explicit.lr_decay.is_some() && settings.lr_decay != record.lr_decay {
+            // checkpoint train at the new schedule's rates (counted from iteration 1). The
+            // run's own factor and period given again change nothing (a back-translation run
+            // keeps the iterations of its follower's schedule it continues).
+            let same = |a: Option<settings::LrDecay>, b: Option<settings::LrDecay>| {
+                a.map(|d| (d.factor, d.every)) == b.map(|d| (d.factor, d.every))
+            };
+            if settings.explicit.lr_decay.is_some() && !same(settings.lr_decay, record.lr_decay) {
                 let had = std::mem::replace(&mut record.lr_decay, settings.lr_decay);
                 tracing::info!(
                     "continuing {} with the learning-rate schedule {:?} (the run had {had:?}): iteration {} trains at {:e}",

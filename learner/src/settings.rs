@@ -626,6 +626,15 @@ pub struct RunRecord {
 pub struct LrDecay {
     pub factor: f64,
     pub every: u64,
+    /// Iterations of the schedule already trained before this run's first: a back
+    /// translation run started with `--init` continues its follower's schedule where the
+    /// checkpoint left it (0, and absent, for a schedule that starts with the run).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub after: u64,
+}
+
+fn is_zero(n: &u64) -> bool {
+    *n == 0
 }
 
 impl LrDecay {
@@ -640,7 +649,11 @@ impl LrDecay {
                 if every == 0 {
                     bail!("--lr-decay-every must be at least 1");
                 }
-                Ok(Some(LrDecay { factor, every }))
+                Ok(Some(LrDecay {
+                    factor,
+                    every,
+                    after: 0,
+                }))
             }
             (Some(_), None) => bail!("--lr-decay needs --lr-decay-every"),
             (None, Some(_)) => bail!("--lr-decay-every needs --lr-decay"),
@@ -649,15 +662,31 @@ impl LrDecay {
 }
 
 impl RunRecord {
-    /// The learning rate of iteration `iter` (1-based): `lr·factor^⌊(iter−1)/every⌋`, so a
-    /// schedule's first `every` iterations train at `lr` exactly.
+    /// The learning rate of iteration `iter` (1-based): `lr·factor^⌊(iter+after−1)/every⌋`,
+    /// so a schedule's first `every` iterations train at `lr` exactly.
     pub fn lr_at(&self, iter: u64) -> f64 {
         match self.lr_decay {
             None => self.lr,
             Some(d) => {
-                let steps = (iter.max(1) - 1) / d.every;
+                let steps = (iter.max(1) - 1).saturating_add(d.after) / d.every;
                 self.lr * d.factor.powi(steps.min(i32::MAX as u64) as i32)
             }
+        }
+    }
+
+    /// Back translation without `--lr` trains at the rate of the run that wrote its `--init`
+    /// checkpoint (`trained`, at `iteration`): that run's schedule continued from the
+    /// checkpoint (a constant rate stays constant), or, with a schedule of its own
+    /// (`own_schedule`: `--lr-decay` given), that schedule from the checkpoint's last rate.
+    pub fn inherit_rate(&mut self, trained: &RunRecord, iteration: u64, own_schedule: bool) {
+        if own_schedule {
+            self.lr = trained.lr_at(iteration);
+        } else {
+            self.lr = trained.lr;
+            self.lr_decay = trained.lr_decay.map(|d| LrDecay {
+                after: d.after + iteration,
+                ..d
+            });
         }
     }
 
@@ -823,6 +852,7 @@ mod tests {
             lr_decay: Some(LrDecay {
                 factor: 0.5,
                 every: 3,
+                after: 0,
             }),
             ..constant
         };
@@ -833,6 +863,61 @@ mod tests {
         );
         // Far along, the rate shrinks towards 0 and never turns negative or NaN.
         assert!(decayed.lr_at(u64::MAX) >= 0.0);
+        // A schedule continued after 4 of its iterations: this run's iteration i is the
+        // schedule's i + 4 (5–6 at 4e-4, then 2e-4 ...).
+        let continued = RunRecord {
+            lr_decay: decayed.lr_decay.map(|d| LrDecay { after: 4, ..d }),
+            ..decayed.clone()
+        };
+        let rates: Vec<f64> = (1..=6).map(|i| continued.lr_at(i)).collect();
+        assert_eq!(rates, [4e-4, 4e-4, 2e-4, 2e-4, 2e-4, 1e-4]);
+        assert!(continued.lr_at(u64::MAX) >= 0.0);
+    }
+
+    /// A scheduled follower (3e-4, ×0.5 every 1,000) checkpointed at 2,400 trains at
+    /// 7.5e-5: back translation from it continues at 7.5e-5 for 600 iterations and halves at
+    /// its 601st (the follower's 3,001st); with a schedule of its own it starts at 7.5e-5
+    /// and steps on its own count; from a constant run it stays at that run's rate.
+    #[test]
+    fn back_translation_continues_its_followers_rate() {
+        let schedule = |after| {
+            Some(LrDecay {
+                factor: 0.5,
+                every: 1000,
+                after,
+            })
+        };
+        let trained = RunRecord {
+            lr: 3e-4,
+            lr_decay: schedule(0),
+            ..record()
+        };
+        let mut bt = record();
+        bt.inherit_rate(&trained, 2400, false);
+        assert_eq!(bt.lr_decay, schedule(2400));
+        assert_eq!(
+            [1, 600, 601, 1600, 1601].map(|i| bt.lr_at(i)),
+            [7.5e-5, 7.5e-5, 3.75e-5, 3.75e-5, 1.875e-5]
+        );
+        // A second back-translation run from a checkpoint of the first, at its iteration 100.
+        let mut again = record();
+        again.inherit_rate(&bt, 100, false);
+        assert_eq!(again.lr_decay, schedule(2500));
+        assert_eq!(again.lr_at(500), 7.5e-5);
+        assert_eq!(again.lr_at(501), 3.75e-5);
+        let mut own = RunRecord {
+            lr_decay: Some(LrDecay {
+                factor: 0.5,
+                every: 10,
+                after: 0,
+            }),
+            ..record()
+        };
+        own.inherit_rate(&trained, 2400, true);
+        assert_eq!([1, 10, 11].map(|i| own.lr_at(i)), [7.5e-5, 7.5e-5, 3.75e-5]);
+        let mut constant = record();
+        constant.inherit_rate(&RunRecord { lr: 2e-4, ..record() }, 2400, false);
+        assert_eq!((constant.lr, constant.lr_decay), (2e-4, None));
     }
 
     #[test]
@@ -850,7 +935,8 @@ mod tests {
             with(Some(0.3), Some(2000)).unwrap().lr_decay,
             Some(LrDecay {
                 factor: 0.3,
-                every: 2000
+                every: 2000,
+                after: 0
             })
         );
         for (f, n, flag) in [
@@ -874,6 +960,21 @@ mod tests {
         assert!(json.get("lr_decay").is_none(), "{json}");
         let back: RunRecord = serde_json::from_value(json).unwrap();
         assert_eq!(back, record());
+        // A schedule that starts with its run writes no `after` (the form before it existed).
+        let scheduled = RunRecord {
+            lr_decay: Some(LrDecay {
+                factor: 0.5,
+                every: 1000,
+                after: 0,
+            }),
+            ..record()
+        };
+        let json = serde_json::to_value(&scheduled).unwrap();
+        assert_eq!(
+            json["lr_decay"],
+            serde_json::json!({"factor": 0.5, "every": 1000})
+        );
+        assert_eq!(serde_json::from_value::<RunRecord>(json).unwrap(), scheduled);
     }
 
     #[test]
