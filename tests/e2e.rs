@@ -562,12 +562,11 @@ fn back_translation_fine_tunes_and_resumes_bit_exactly() {
     let ma = std::fs::read_to_string(a.join("metrics.jsonl")).unwrap();
     assert_eq!(ma.lines().count(), 2);
     assert_eq!(ma, std::fs::read_to_string(b.join("metrics.jsonl")).unwrap());
-    let lr = |run: &Path| -> f64 {
+    let manifest = |run: &Path| -> serde_json::Value {
         let text = std::fs::read_to_string(run.join("last/manifest.json")).unwrap();
-        serde_json::from_str::<serde_json::Value>(&text).unwrap()["lr"]
-            .as_f64()
-            .unwrap()
+        serde_json::from_str(&text).unwrap()
     };
+    let lr = |run: &Path| manifest(run)["lr"].as_f64().unwrap();
     assert_eq!(lr(&a), 3e-4, "the rate of the --init checkpoint");
     assert_eq!(lr(&b), 3e-4, "kept through --resume");
     let given = dir.path().join("bt-lr");
@@ -599,15 +598,12 @@ fn back_translation_fine_tunes_and_resumes_bit_exactly() {
         "1",
         &["--mode", "bt", "--init", &i, "--speaker", &sp],
     ));
-    let training = |run: &Path| -> serde_json::Value {
-        let text = std::fs::read_to_string(run.join("last/manifest.json")).unwrap();
-        serde_json::from_str::<serde_json::Value>(&text).unwrap()["training"].clone()
-    };
+    let training = &manifest(&continued)["training"];
     assert_eq!(
-        training(&continued)["lr_decay"],
+        training["lr_decay"],
         serde_json::json!({"factor": 0.5, "every": 1, "after": 2})
     );
-    assert_eq!(training(&continued)["lr"], 4e-4);
+    assert_eq!(training["lr"], 4e-4);
     assert!(
         String::from_utf8_lossy(&out.stderr).contains("iteration 1 trains at 1e-4"),
         "{}",
