@@ -218,6 +218,49 @@ fn a_learning_rate_schedule_trains_as_stepped_and_forks_on_resume() {
     );
 }
 
+/// `--feature-dropout` and `--dropout` set a new follower's rates, which its checkpoint
+/// records and a resumed run keeps; another rate with `--resume` is refused by name and
+/// loses nothing.
+#[test]
+fn dropout_flags_set_the_followers_rates_and_a_resume_keeps_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = world(dir.path());
+    let (paper, none) = (dir.path().join("paper"), dir.path().join("none"));
+    let follower = |run: &Path| {
+        let m: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(run.join("last/manifest.json")).unwrap()).unwrap();
+        (
+            m["iteration"].as_u64(),
+            m["follower"]["feature_dropout"].as_f64(),
+            m["follower"]["dropout"].as_f64(),
+        )
+    };
+    ok(learner(&w, &paper, "2", &[]));
+    ok(learner(
+        &w,
+        &none,
+        "2",
+        &["--feature-dropout", "0", "--dropout", "0"],
+    ));
+    assert_eq!(follower(&paper), (Some(2), Some(0.3), Some(0.5)));
+    assert_eq!(follower(&none), (Some(2), Some(0.0), Some(0.0)));
+    assert_ne!(
+        std::fs::read(none.join("last/model.safetensors")).unwrap(),
+        std::fs::read(paper.join("last/model.safetensors")).unwrap(),
+        "training without dropout trains other weights"
+    );
+    refused(
+        resume_to_4(&none, &["--feature-dropout", "0.3"]),
+        "--feature-dropout 0.3: the resumed run's follower trains at 0",
+    );
+    ok(resume_to_4(&none, &["--dropout", "0"]));
+    assert_eq!(follower(&none), (Some(4), Some(0.0), Some(0.0)));
+    refused(
+        learner(&w, &dir.path().join("bad"), "2", &["--feature-dropout", "1"]),
+        "--feature-dropout must be in [0, 1)",
+    );
+}
+
 #[test]
 fn evaluator_reproduces_the_learner_and_r2r_score_reproduces_the_evaluator() {
     let dir = tempfile::tempdir().unwrap();

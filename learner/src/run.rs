@@ -266,7 +266,7 @@ struct Inputs {
 
 fn load_inputs(
     record: &RunRecord,
-    model: Option<ModelSize>,
+    explicit: &settings::Options,
     resumed: Option<&Manifest>,
     init: Option<&Manifest>,
 ) -> Result<Inputs> {
@@ -299,13 +299,20 @@ fn load_inputs(
             record.min_count,
         ),
     };
-    let config = ModelSize::sizes(
-        model,
+    let mut config = ModelSize::sizes(
+        explicit.model,
         resumed.or(init).map(|m| m.follower.clone()),
-        model
+        explicit
+            .model
             .unwrap_or_default()
             .follower(vocab.len() as i64, store.dim() as i64),
         "follower",
+    )?;
+    settings::set_dropouts(
+        &mut config,
+        explicit.feature_dropout,
+        explicit.dropout,
+        resumed.is_some(),
     )?;
     Ok(Inputs {
         world,
@@ -351,7 +358,7 @@ pub fn train(settings: &Settings, stop: &Arc<AtomicBool>) -> Result<Option<EvalR
             record.lr_decay
         );
     }
-    let inputs = load_inputs(&record, settings.explicit.model, resumed.as_ref(), init.as_ref())?;
+    let inputs = load_inputs(&record, &settings.explicit, resumed.as_ref(), init.as_ref())?;
     let mut vs = nn::VarStore::new(settings.device);
     tch::manual_seed(record.seed as i64);
     let follower = Follower::new(&vs.root(), inputs.config.clone());

@@ -94,6 +94,32 @@ impl ModelSize {
     }
 }
 
+/// The follower's dropout rates as `--feature-dropout` and `--dropout` set them: a new
+/// follower's and an `--init` checkpoint's are replaced; a resumed run keeps its own, and
+/// another rate given with `--resume` is an error.
+pub fn set_dropouts(
+    config: &mut model::FollowerConfig,
+    feature_dropout: Option<f64>,
+    dropout: Option<f64>,
+    resumed: bool,
+) -> Result<()> {
+    for (flag, given, own) in [
+        ("--feature-dropout", feature_dropout, &mut config.feature_dropout),
+        ("--dropout", dropout, &mut config.dropout),
+    ] {
+        if let Some(p) = given {
+            if resumed && p != *own {
+                bail!(
+                    "{flag} {p}: the resumed run's follower trains at {own}; a run keeps its rates \
+                     (drop {flag}, or start a new run with --init from this one's checkpoint)"
+                );
+            }
+            *own = p;
+        }
+    }
+    Ok(())
+}
+
 /// The reward of RL rollouts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -130,6 +156,16 @@ pub struct Options {
     /// il, rl or ilrl [default: ilrl].
     #[arg(long, value_enum)]
     pub mode: Option<Mode>,
+    /// Feature dropout of the follower: the rate at which a training step drops each
+    /// visual value of its views and candidates, never a channel the store keeps
+    /// (`--envdrop-keep`) [default: 0.3, the paper's; --init: the checkpoint's; --resume
+    /// keeps the run's and refuses another].
+    #[arg(long, value_name = "P")]
+    pub feature_dropout: Option<f64>,
+    /// Dropout inside the follower: word embeddings, encoder outputs, the decoder's
+    /// attended state [default: 0.5, the paper's; --init and --resume as --feature-dropout].
+    #[arg(long, value_name = "P")]
+    pub dropout: Option<f64>,
     /// Training iterations [default: 2000].
     #[arg(long)]
     pub iters: Option<u64>,
@@ -327,6 +363,8 @@ impl Options {
             train_split: self.train_split.or(base.train_split),
             mode: self.mode.or(base.mode),
             iters: self.iters.or(base.iters),
+            feature_dropout: self.feature_dropout.or(base.feature_dropout),
+            dropout: self.dropout.or(base.dropout),
             batch: self.batch.or(base.batch),
             lambda: self.lambda.or(base.lambda),
             lr: self.lr.or(base.lr),
@@ -445,6 +483,14 @@ impl Options {
         }
         if settings.resume && settings.force {
             bail!("--resume and --force contradict each other");
+        }
+        for (flag, p) in [
+            ("--feature-dropout", explicit.feature_dropout),
+            ("--dropout", explicit.dropout),
+        ] {
+            if p.is_some_and(|p| !(0.0..1.0).contains(&p)) {
+                bail!("{flag} must be in [0, 1)");
+            }
         }
         Ok(settings)
     }
@@ -1034,5 +1080,50 @@ mod tests {
             let e = record.check_resume(&options).unwrap_err().to_string();
             assert!(e.contains(flag), "{e}");
         }
+    }
+
+    #[test]
+    fn dropout_flags_set_a_new_or_initialised_follower_and_bind_a_resumed_one() {
+        let paper = model::FollowerConfig::paper(10, 58);
+        assert_eq!((paper.feature_dropout, paper.dropout), (0.3, 0.5));
+        let mut new = paper.clone();
+        set_dropouts(&mut new, Some(0.0), None, false).unwrap();
+        assert_eq!((new.feature_dropout, new.dropout), (0.0, 0.5));
+        set_dropouts(&mut new, None, Some(0.25), false).unwrap();
+        assert_eq!((new.feature_dropout, new.dropout), (0.0, 0.25));
+        // A resumed run: its own rates again change nothing; another one is refused by name.
+        let mut resumed = new.clone();
+        set_dropouts(&mut resumed, Some(0.0), Some(0.25), true).unwrap();
+        assert_eq!(resumed, new);
+        let e = set_dropouts(&mut resumed, Some(0.3), None, true)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("--feature-dropout 0.3") && e.contains("trains at 0"),
+            "{e}"
+        );
+        let e = set_dropouts(&mut resumed, None, Some(0.5), true)
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with("--dropout 0.5"), "{e}");
+        assert_eq!(resumed, new);
+        for p in [-0.1, 1.0, f64::NAN] {
+            let e = Options {
+                feature_dropout: Some(p),
+                ..Default::default()
+            }
+            .resolve()
+            .unwrap_err()
+            .to_string();
+            assert_eq!(e, "--feature-dropout must be in [0, 1)");
+        }
+        let e = Options {
+            dropout: Some(1.5),
+            ..Default::default()
+        }
+        .resolve()
+        .unwrap_err()
+        .to_string();
+        assert_eq!(e, "--dropout must be in [0, 1)");
     }
 }
