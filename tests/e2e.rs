@@ -253,7 +253,8 @@ fn dropout_flags_set_the_followers_rates_and_a_resume_keeps_them() {
         resume_to_4(&none, &["--feature-dropout", "0.3"]),
         "--feature-dropout 0.3: the resumed run's follower trains at 0",
     );
-    ok(resume_to_4(&none, &["--dropout", "0"]));
+    // --model compares sizes only: the run's own rates are not "other sizes".
+    ok(resume_to_4(&none, &["--dropout", "0", "--model", "small"]));
     assert_eq!(follower(&none), (Some(4), Some(0.0), Some(0.0)));
     refused(
         learner(&w, &dir.path().join("bad"), "2", &["--feature-dropout", "1"]),

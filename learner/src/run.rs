@@ -299,15 +299,16 @@ fn load_inputs(
             record.min_count,
         ),
     };
-    let mut config = ModelSize::sizes(
-        explicit.model,
-        resumed.or(init).map(|m| m.follower.clone()),
-        explicit
-            .model
-            .unwrap_or_default()
-            .follower(vocab.len() as i64, store.dim() as i64),
-        "follower",
-    )?;
+    let saved = resumed.or(init).map(|m| m.follower.clone());
+    let mut new = explicit
+        .model
+        .unwrap_or_default()
+        .follower(vocab.len() as i64, store.dim() as i64);
+    // --model names sizes: a checkpoint's dropout rates are not part of the comparison.
+    if let Some(saved) = &saved {
+        (new.feature_dropout, new.dropout) = (saved.feature_dropout, saved.dropout);
+    }
+    let mut config = ModelSize::sizes(explicit.model, saved, new, "follower")?;
     settings::set_dropouts(
         &mut config,
         explicit.feature_dropout,
