@@ -84,6 +84,8 @@ pub struct Featurizer {
     /// the same as an index tensor on the device; empty and `None` for most stores.
     kept: Vec<usize>,
     kept_index: Option<Tensor>,
+    /// The store's tied channels ([`sim::features::Channels::ties`]).
+    ties: Vec<(usize, usize)>,
     /// An environment every input built here is shown, under whatever noise it is built
     /// with ([`Featurizer::with_environment`]; evaluation only); `None` for most.
     fixed: Option<EnvDropMask>,
@@ -186,6 +188,16 @@ impl EnvDropMask {
     /// The `D` multipliers.
     pub fn values(&self) -> &[f32] {
         &self.values
+    }
+
+    /// The mask with each `(channel, source)` of `ties` taking its source's multiplier
+    /// (a store's [`sim::features::Channels::ties`]): both kept or both dropped.
+    pub fn tying(&self, ties: &[(usize, usize)]) -> EnvDropMask {
+        let mut mask = self.clone();
+        for &(channel, source) in ties {
+            mask.values[channel] = mask.values[source];
+        }
+        mask
     }
 
     /// The mask with the channels `kept` (a store's never-dropped groups) left alone:
@@ -598,6 +610,7 @@ impl Featurizer {
             .view([VIEWS as i64, VIEWS as i64, orientation as i64])
             .to_device(device);
         let kept = store.kept_channels();
+        let ties = store.channels().map(|c| c.ties()).unwrap_or_default();
         let kept_index = (!kept.is_empty()).then(|| {
             Tensor::from_slice(&kept.iter().map(|&k| k as i64).collect::<Vec<_>>()).to_device(device)
         });
@@ -611,6 +624,7 @@ impl Featurizer {
             half_table,
             kept,
             kept_index,
+            ties,
             fixed: None,
         })
     }
@@ -639,7 +653,7 @@ impl Featurizer {
             FeatureNoise::Elementwise { seed, p } => ((*p > 0.0).then_some((*seed, 1.0 - p)), None),
             FeatureNoise::Mask(mask) => {
                 assert_eq!(mask.values.len(), self.dim, "environment mask of the wrong size");
-                (None, Some(mask.sparing(&self.kept)))
+                (None, Some(mask.tying(&self.ties).sparing(&self.kept)))
             }
         };
         NoiseState { dropout, environment }
@@ -1147,6 +1161,55 @@ mod tests {
         }
         // The model's own dropout spares them too.
         spare_kept_in_the_models_dropout();
+    }
+
+    #[test]
+    fn env_drop_removes_a_class_and_what_lies_ahead_of_it_together() {
+        let (_dir, world, store) = kept_store(false);
+        let group = |name: &str, start, names: &[&str], keep| sim::features::ChannelGroup {
+            name: name.into(),
+            start,
+            len: 2,
+            keep,
+            names: names.iter().map(|n| n.to_string()).collect(),
+            about: String::new(),
+        };
+        let channels = sim::features::Channels {
+            groups: vec![
+                group("geometry", 0, &[], true),
+                group("objects", 2, &["chair", "sofa"], false),
+                group("ahead-objects", 4, &["ahead:sofa", "ahead:chair"], false),
+            ],
+        };
+        assert_eq!(channels.ties(), [(4, 3), (5, 2)]);
+        let store = store.with_channels(channels).unwrap();
+        let featurizer = Featurizer::new(&store, &world, 4, Device::Cpu).unwrap();
+        let all: Vec<i64> = (0..featurizer.zero_row).collect();
+        let (clean, _) = featurizer.visual_rows(&all, &mut NoiseState::clean());
+        let clean = Vec::<f32>::try_from(clean.view([-1])).unwrap();
+        let (mut dropped, mut apart) = (0, 0);
+        for seed in 0..40u64 {
+            let mask = EnvDropMask::new(seed, 0.5, 6);
+            apart += usize::from((mask.values()[2] == 0.0) != (mask.values()[5] == 0.0));
+            let mut noise = featurizer.noise(&FeatureNoise::Mask(mask));
+            let (rows, _) = featurizer.visual_rows(&all, &mut noise);
+            let rows = Vec::<f32>::try_from(rows.view([-1])).unwrap();
+            let gone = |c: usize| rows.iter().skip(c).step_by(6).all(|v| *v == 0.0);
+            for (ahead, source) in [(4, 3), (5, 2)] {
+                assert_eq!(
+                    gone(ahead),
+                    gone(source),
+                    "seed {seed}: channel {ahead} apart from {source}"
+                );
+                dropped += usize::from(gone(source));
+                if !gone(source) {
+                    let scaled = rows.iter().zip(&clean).skip(ahead).step_by(6);
+                    assert!(scaled.clone().all(|(a, b)| *a == 2.0 * b), "seed {seed}");
+                }
+            }
+        }
+        // The untied draws would have split them: the tie did the work.
+        assert!(apart > 5 && (20..60).contains(&dropped), "{apart} {dropped}");
     }
 
     /// `visual`'s values as f32, whichever table they came from.

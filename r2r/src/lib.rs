@@ -297,6 +297,32 @@ pub enum FeaturesCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Pool what the neighbours of each viewpoint show into the view of their direction:
+    /// per view, the channel-wise maximum of the neighbours' whole panoramas in another
+    /// store (REVERIE lists objects within 3 m only: this says what lies where a view
+    /// leads).
+    Lookahead {
+        #[command(flatten)]
+        data: DataDir,
+        /// The store pooled (an objects store, say).
+        #[arg(long, value_name = "FILE")]
+        input: PathBuf,
+        #[arg(long, value_name = "FILE")]
+        output: PathBuf,
+        /// navigable: the candidates, in the view the simulator reports each in; visible:
+        /// also every viewpoint the graph marks visible within --radius metres.
+        #[arg(long, default_value = "navigable", value_parser = ["navigable", "visible"])]
+        reach: String,
+        /// Horizontal distance limit of --reach visible, in metres.
+        #[arg(long, default_value_t = 5.0)]
+        radius: f64,
+        #[arg(long, value_delimiter = ',')]
+        scans: Vec<String>,
+        #[arg(long, default_value = "f16")]
+        dtype: Dtype,
+        #[arg(long)]
+        json: bool,
+    },
     /// Print a store's summary (verifies its checksums).
     Info {
         #[arg(long, value_name = "FILE")]
@@ -706,6 +732,36 @@ fn features(cmd: FeaturesCommand) -> Result<()> {
                     report.seconds,
                     report.missing_viewpoints,
                     100.0 * report.word_coverage
+                )
+            });
+        }
+        FeaturesCommand::Lookahead {
+            data,
+            input,
+            output,
+            reach,
+            radius,
+            scans,
+            dtype,
+            json,
+        } => {
+            let world = world_of(&data.data_dir, &scans)?;
+            let reach = match reach.as_str() {
+                "visible" => sim::semantic::Reach::Visible { radius },
+                _ => sim::semantic::Reach::Navigable,
+            };
+            let report = sim::semantic::write_lookahead(&world, &input, &output, reach, dtype)?;
+            let value = serde_json::to_value(&report)?;
+            emit(json, &value, || {
+                format!(
+                    "wrote {}: {} viewpoints × 36 × {} in {:.1} s; {} neighbours pooled ({} reach), {:.1} % of views hold one",
+                    output.display(),
+                    report.viewpoints,
+                    report.dim,
+                    report.seconds,
+                    report.neighbours,
+                    report.reach,
+                    100.0 * report.views_with_neighbours as f64 / (36 * report.viewpoints.max(1)) as f64
                 )
             });
         }

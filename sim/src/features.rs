@@ -310,6 +310,28 @@ impl Channels {
         })
     }
 
+    /// Channels that show one thing in two places: each channel `ahead:<name>` of a group
+    /// `ahead-<group>` (`r2r features lookahead`) with channel `<name>` of `<group>`, as
+    /// `(ahead channel, source channel)`. Environmental dropout removes both or neither:
+    /// a class dropped from a building is dropped from what lies ahead too.
+    pub fn ties(&self) -> Vec<(usize, usize)> {
+        let mut out = Vec::new();
+        for g in &self.groups {
+            let Some(source) = g.name.strip_prefix("ahead-").and_then(|n| self.group(n)) else {
+                continue;
+            };
+            for (i, name) in g.names.iter().enumerate() {
+                if let Some(j) = name
+                    .strip_prefix("ahead:")
+                    .and_then(|n| source.names.iter().position(|x| x == n))
+                {
+                    out.push((g.start + i, source.start + j));
+                }
+            }
+        }
+        out
+    }
+
     /// The channels no dropout may touch, ascending.
     pub fn kept(&self) -> Vec<usize> {
         self.groups

@@ -862,3 +862,162 @@ pub fn concat(
     writer.finish()?;
     Ok(channels)
 }
+
+/// Which neighbours [`write_lookahead`] pools into a viewpoint's views.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Reach {
+    /// Its navigable candidates, each in the view the simulator reports it in.
+    Navigable,
+    /// Those and every viewpoint the graph marks visible from it within `radius` metres
+    /// (horizontal distance), each in the view nearest its direction.
+    Visible { radius: f64 },
+}
+
+/// The view whose centre is nearest to the direction (heading clockwise from +y,
+/// elevation): heading and elevation are separable in the simulator's angular distance
+/// √(Δheading² + Δelevation²), so each snaps to its own grid.
+pub fn nearest_view(heading: f64, elevation: f64) -> crate::panorama::ViewIndex {
+    use crate::panorama::{HEADINGS, STEP, ViewIndex};
+    let step = ((heading / STEP).round() as i64).rem_euclid(HEADINGS as i64) as usize;
+    let level = ((elevation / STEP).round() as i64 + 1).clamp(0, 2) as usize;
+    ViewIndex::new(level * HEADINGS + step).expect("level < 3, step < 12")
+}
+
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct LookaheadReport {
+    pub output: String,
+    pub viewpoints: usize,
+    pub dim: usize,
+    pub reach: String,
+    pub radius: Option<f64>,
+    /// Neighbours pooled, over all viewpoints.
+    pub neighbours: usize,
+    /// Views (of all viewpoints) that hold at least one neighbour.
+    pub views_with_neighbours: usize,
+    pub seconds: f64,
+}
+
+/// Writes, for every view of every viewpoint p of `world`, what the neighbours of p in
+/// that view's direction show: the channel-wise maximum, over those neighbours q, of q's
+/// whole panorama in `input` (the maximum over its 36 views). With REVERIE's objects,
+/// which list only objects within 3 m of a viewpoint, a view then also says which
+/// classes lie around the places it leads to. The output's channel groups are the
+/// input's, renamed `ahead-<group>` (names `ahead:<name>`), none of them kept.
+pub fn write_lookahead(
+    world: &World,
+    input: &Path,
+    output: &Path,
+    reach: Reach,
+    dtype: Dtype,
+) -> Result<LookaheadReport, SemanticError> {
+    let start = std::time::Instant::now();
+    if let Reach::Visible { radius } = reach
+        && !(radius.is_finite() && radius > 0.0)
+    {
+        return Err(SemanticError::Other(format!(
+            "--radius {radius}: expected a positive number of metres"
+        )));
+    }
+    let store = FeatureStore::open(input)?;
+    let rows = store.rows_for(world)?;
+    let dim = store.dim();
+    let groups: Vec<ChannelGroup> = match store.channels() {
+        Some(c) => c
+            .groups
+            .iter()
+            .map(|g| ChannelGroup {
+                name: format!("ahead-{}", g.name),
+                start: g.start,
+                len: g.len,
+                keep: false,
+                names: g.names.iter().map(|n| format!("ahead:{n}")).collect(),
+                about: format!("around the neighbours in the view's direction: {}", g.about),
+            })
+            .collect(),
+        None => vec![ChannelGroup {
+            name: "ahead".into(),
+            start: 0,
+            len: dim,
+            keep: false,
+            names: Vec::new(),
+            about: format!(
+                "around the neighbours in the view's direction: {}",
+                input.display()
+            ),
+        }],
+    };
+    let channels = Channels { groups };
+    // Each viewpoint's whole panorama: the maximum over its views.
+    let mut pooled = vec![0.0f32; rows.len() * dim];
+    let mut row = vec![0.0f32; VIEWS * dim];
+    for (g, &r) in rows.iter().enumerate() {
+        store.read_row(r, &mut row);
+        let out = &mut pooled[g * dim..(g + 1) * dim];
+        out.fill(f32::NEG_INFINITY);
+        for view in row.chunks_exact(dim) {
+            for (o, &v) in out.iter_mut().zip(view) {
+                *o = o.max(v);
+            }
+        }
+    }
+    let mut writer = StoreWriter::create_with_channels(output, world.keys(), dim, dtype, Some(&channels))?;
+    let mut report = LookaheadReport {
+        output: output.display().to_string(),
+        dim,
+        reach: match reach {
+            Reach::Navigable => "navigable".into(),
+            Reach::Visible { .. } => "visible".into(),
+        },
+        radius: match reach {
+            Reach::Navigable => None,
+            Reach::Visible { radius } => Some(radius),
+        },
+        ..Default::default()
+    };
+    let mut filled = [false; VIEWS];
+    let mut neighbours: Vec<(u32, usize)> = Vec::new();
+    for (s, scan) in world.scans().iter().enumerate() {
+        for p in 0..scan.len() as u32 {
+            report.viewpoints += 1;
+            neighbours.clear();
+            neighbours.extend(
+                world
+                    .candidates(s as u32, p)
+                    .iter()
+                    .map(|c| (c.to, c.view.index())),
+            );
+            if let Reach::Visible { radius } = reach {
+                let at = scan.position(p);
+                for &q in scan.visible(p) {
+                    if neighbours.iter().any(|&(n, _)| n == q) {
+                        continue;
+                    }
+                    let to = scan.position(q);
+                    let (dx, dy, dz) = (to[0] - at[0], to[1] - at[1], to[2] - at[2]);
+                    let horizontal = (dx * dx + dy * dy).sqrt();
+                    if horizontal == 0.0 || horizontal > radius {
+                        continue;
+                    }
+                    let view = nearest_view(crate::panorama::wrap_tau(dx.atan2(dy)), dz.atan2(horizontal));
+                    neighbours.push((q, view.index()));
+                }
+            }
+            row.fill(0.0);
+            filled.fill(false);
+            for &(q, view) in &neighbours {
+                let g = world.global(s as u32, q) as usize;
+                let out = &mut row[view * dim..(view + 1) * dim];
+                for (o, &v) in out.iter_mut().zip(&pooled[g * dim..(g + 1) * dim]) {
+                    *o = o.max(v);
+                }
+                filled[view] = true;
+            }
+            report.neighbours += neighbours.len();
+            report.views_with_neighbours += filled.iter().filter(|&&f| f).count();
+            writer.push_row(&row)?;
+        }
+    }
+    writer.finish()?;
+    report.seconds = start.elapsed().as_secs_f64();
+    Ok(report)
+}

@@ -378,3 +378,112 @@ fn concatenation_keeps_rows_groups_and_the_kept_channels() {
     let e = concat(&[geometry, captions], &out, &["colour".into()], Dtype::F16).unwrap_err();
     assert!(e.to_string().contains("--envdrop-keep colour"), "{e}");
 }
+
+/// A two-channel store over the fixture: `(view, channel, value)` cells per viewpoint.
+fn write_cells(path: &Path, w: &World, cells: &[(&str, usize, usize, f32)]) {
+    let channels =
+        sim::features::Channels::single("objects", 2, vec!["chair".into(), "picture".into()], "test cells");
+    let mut writer =
+        sim::features::StoreWriter::create_with_channels(path, w.keys(), 2, Dtype::F32, Some(&channels))
+            .unwrap();
+    for (_, vp) in w.keys() {
+        let mut row = vec![0.0f32; 36 * 2];
+        for &(at, view, k, v) in cells {
+            if at == vp {
+                row[view * 2 + k] = v;
+            }
+        }
+        writer.push_row(&row).unwrap();
+    }
+    writer.finish().unwrap();
+}
+
+#[test]
+fn lookahead_pools_each_neighbours_panorama_into_the_view_of_its_direction() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = world(dir.path());
+    let input = dir.path().join("objects.r2rf");
+    // Panorama maxima (chair, picture): A (0.5, 0), B (0.25, 1), C (0, 0.75), D (1, 0),
+    // E (0, 0.125).
+    write_cells(
+        &input,
+        &w,
+        &[
+            (fixture::A, 5, 0, 0.5),
+            (fixture::A, 6, 0, 0.25),
+            (fixture::B, 0, 0, 0.25),
+            (fixture::B, 20, 1, 1.0),
+            (fixture::C, 35, 1, 0.75),
+            (fixture::D, 12, 0, 1.0),
+            (fixture::E, 3, 1, 0.125),
+        ],
+    );
+    let row_of = |path: &Path, vp: &str| {
+        let store = FeatureStore::open(path).unwrap();
+        let mut row = vec![0.0f32; 36 * 2];
+        store.read_row(store.row_of(fixture::SCAN, vp).unwrap(), &mut row);
+        row
+    };
+    let expect = |cells: &[(usize, [f32; 2])]| {
+        let mut row = vec![0.0f32; 36 * 2];
+        for &(view, v) in cells {
+            row[view * 2..view * 2 + 2].copy_from_slice(&v);
+        }
+        row
+    };
+    let out = dir.path().join("ahead.r2rf");
+    let report = write_lookahead(&w, &input, &out, Reach::Navigable, Dtype::F32).unwrap();
+    // Edges A–B, A–C, B–C, C–D, A–E, each counted from both ends.
+    assert_eq!((report.viewpoints, report.neighbours, report.dim), (5, 10, 2));
+    // From A (0, 0): B due north (heading 0°, view 12), C at 53.1° (view 14), E at 270°
+    // (view 21).
+    assert_eq!(
+        row_of(&out, fixture::A),
+        expect(&[(12, [0.25, 1.0]), (14, [0.0, 0.75]), (21, [0.0, 0.125])])
+    );
+    // From C (2, 1.5): A at 233.1° (view 20), B at 284.0° (view 21), D due north and
+    // 45° up (view 24, the upper row).
+    assert_eq!(
+        row_of(&out, fixture::C),
+        expect(&[(20, [0.5, 0.0]), (21, [0.25, 1.0]), (24, [1.0, 0.0])])
+    );
+    // The views are the simulator's candidate views.
+    for c in w.candidates(0, w.scan(0).index_of(fixture::C).unwrap()) {
+        assert!([20, 21, 24].contains(&c.view.index()), "{c:?}");
+    }
+    let store = FeatureStore::open(&out).unwrap();
+    let group = store.channels().unwrap().group("ahead-objects").unwrap();
+    assert_eq!(group.names, ["ahead:chair", "ahead:picture"]);
+    assert!(!group.keep);
+
+    // Visible within 5 m: from A also D (horizontal 4.03 m at 29.7°, 26.4° up: view 25);
+    // from E (-3, 0) also B (3.6 m at 56.3°: view 14), not C (5.2 m) nor D.
+    let report = write_lookahead(&w, &input, &out, Reach::Visible { radius: 5.0 }, Dtype::F32).unwrap();
+    assert_eq!(
+        row_of(&out, fixture::A),
+        expect(&[
+            (12, [0.25, 1.0]),
+            (14, [0.0, 0.75]),
+            (21, [0.0, 0.125]),
+            (25, [1.0, 0.0])
+        ])
+    );
+    assert_eq!(
+        row_of(&out, fixture::E),
+        expect(&[(15, [0.5, 0.0]), (14, [0.25, 1.0])])
+    );
+    // Within 2.5 m nothing is added to A (E, 3 m away, is navigable and stays).
+    write_lookahead(&w, &input, &out, Reach::Visible { radius: 2.5 }, Dtype::F32).unwrap();
+    assert_eq!(
+        row_of(&out, fixture::A),
+        expect(&[(12, [0.25, 1.0]), (14, [0.0, 0.75]), (21, [0.0, 0.125])])
+    );
+    // A: B, C, E, D; B: A, C, D (2.5 m), E (3.6 m); C: A, B, D; D: C, B, A; E: A, B.
+    assert_eq!(report.neighbours, 16);
+    let e = write_lookahead(&w, &input, &out, Reach::Visible { radius: 0.0 }, Dtype::F32).unwrap_err();
+    assert!(e.to_string().contains("--radius 0"), "{e}");
+    // Heading and elevation snap to their own grids.
+    assert_eq!(nearest_view(0.1, 0.0).index(), 12);
+    assert_eq!(nearest_view(6.2, -0.6).index(), 0);
+    assert_eq!(nearest_view(std::f64::consts::PI, 1.2).index(), 30);
+}
