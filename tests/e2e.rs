@@ -1060,3 +1060,98 @@ fn removed_channels_are_what_a_store_of_zeros_shows() {
         "--envdrop-p 1.5",
     );
 }
+
+/// `r2r features lookahead` on a synthetic world: its report, a store the learner trains
+/// on beside the one it pools, and refusals naming the store and viewpoint it lacks.
+#[test]
+fn lookahead_store_reports_its_neighbours_and_refuses_a_store_missing_a_viewpoint() {
+    use sim::features::{Dtype, FeatureStore};
+    let dir = tempfile::tempdir().unwrap();
+    let w = world(dir.path());
+    let default = Path::new(&w).join("features/default.r2rf");
+    let ahead = dir.path().join("ahead.r2rf");
+    let lookahead = |input: &Path, extra: &[&str]| {
+        let (input, output) = (s(input), s(&ahead));
+        let mut args = vec![
+            "features",
+            "lookahead",
+            "--data-dir",
+            &w,
+            "--input",
+            &input,
+            "--output",
+            &output,
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        run("r2r", &args)
+    };
+    let report: serde_json::Value = serde_json::from_slice(&ok(lookahead(&default, &[])).stdout).unwrap();
+    let store = FeatureStore::open(&default).unwrap();
+    assert_eq!(report["viewpoints"], store.len());
+    assert_eq!(report["dim"], store.dim());
+    assert_eq!(report["reach"], "navigable");
+    assert!(report["radius"].is_null());
+    // Every viewpoint of a connected building has a candidate, each in one view at least.
+    let (neighbours, views) = (
+        report["neighbours"].as_u64().unwrap(),
+        report["views_with_neighbours"].as_u64().unwrap(),
+    );
+    assert!(views >= store.len() as u64 && neighbours >= views, "{report}");
+    let wider: serde_json::Value =
+        serde_json::from_slice(&ok(lookahead(&default, &["--reach", "visible", "--radius", "50"])).stdout)
+            .unwrap();
+    assert_eq!(wider["radius"], 50.0);
+    assert!(wider["neighbours"].as_u64().unwrap() >= neighbours, "{wider}");
+    let ahead_store = FeatureStore::open(&ahead).unwrap();
+    let group = &ahead_store.channels().unwrap().groups[0];
+    assert!(group.name.starts_with("ahead") && !group.keep, "{group:?}");
+    // Beside the store it pools, one store the learner trains on.
+    let cat = dir.path().join("cat.r2rf");
+    ok(run(
+        "r2r",
+        &[
+            "features",
+            "concat",
+            "--input",
+            &s(&default),
+            "--input",
+            &s(&ahead),
+            "--output",
+            &s(&cat),
+        ],
+    ));
+    ok(learner(
+        &w,
+        &dir.path().join("run"),
+        "2",
+        &["--mode", "il", "--features", &s(&cat)],
+    ));
+    // A store without one of the world's viewpoints is refused naming it and the store.
+    let (scan, vp) = store.keys()[3].clone();
+    let (keys, rows): (Vec<_>, Vec<_>) = store
+        .keys()
+        .iter()
+        .filter(|k| **k != (scan.clone(), vp.clone()))
+        .map(|k| {
+            let mut row = vec![0.0f32; 36 * store.dim()];
+            store.read_row(store.row_of(&k.0, &k.1).unwrap(), &mut row);
+            (k.clone(), row)
+        })
+        .unzip();
+    let short = dir.path().join("short.r2rf");
+    FeatureStore::from_f32(keys, store.dim(), rows.concat())
+        .unwrap()
+        .write(&short, Dtype::F32)
+        .unwrap();
+    let out = lookahead(&short, &[]);
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(
+        !out.status.success() && err.contains(&vp) && err.contains(&scan) && err.contains("short.r2rf"),
+        "{err}"
+    );
+    refused(
+        lookahead(&default, &["--reach", "visible", "--radius", "0"]),
+        "--radius 0",
+    );
+}
