@@ -878,7 +878,8 @@ pub enum Reach {
 /// √(Δheading² + Δelevation²), so each snaps to its own grid.
 pub fn nearest_view(heading: f64, elevation: f64) -> crate::panorama::ViewIndex {
     use crate::panorama::{HEADINGS, STEP, ViewIndex};
-    let step = ((heading / STEP).round() as i64).rem_euclid(HEADINGS as i64) as usize;
+    // The heading snaps as an episode's start view does.
+    let step = ViewIndex::start(heading).heading_step();
     let level = ((elevation / STEP).round() as i64 + 1).clamp(0, 2) as usize;
     ViewIndex::new(level * HEADINGS + step).expect("level < 3, step < 12")
 }
