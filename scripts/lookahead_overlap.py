@@ -3,15 +3,18 @@
 # already among the current viewpoint's; and how alike two candidates' lookahead vectors are.
 import json, csv, glob, os, math, itertools, sys
 D = sys.argv[1]
+def norm(name):
+    """A category name as the objects store matches it: '#' as space, spaces collapsed, lower case."""
+    return " ".join(name.replace("#", " ").split()).lower()
 m = {}
 with open(f"{D}/semantics/category_mapping.tsv") as f:
     for r in csv.DictReader(f, delimiter="\t"):
-        m[" ".join(r["raw_category"].replace("#", " ").split()).lower()] = r["mpcat40"]
+        m[norm(r["raw_category"])] = r["mpcat40"]
 def classes(scan, vp):
     p = f"{D}/semantics/reverie_bbox/{scan}_{vp}.json"
     if not os.path.exists(p): return set()
     d = json.load(open(p)).get(vp, {})
-    return {m.get(" ".join(o["name"].replace("#", " ").split()).lower(), "void") for o in d.values()}
+    return {m.get(norm(o["name"]), "void") for o in d.values()}
 new_share, jacc, n_same = [], [], 0
 scans = sorted(os.path.basename(p)[:-len("_connectivity.json")] for p in glob.glob(f"{D}/connectivity/*_connectivity.json"))
 for scan in scans:
