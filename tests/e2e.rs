@@ -158,6 +158,70 @@ fn resumed_run_continues_bit_exactly() {
     ok(learner(&w, &a, "2", &["--force"]));
 }
 
+/// Copies the files of checkpoint folder `from` into `to` (a checkpoint is flat).
+fn copy_checkpoint(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for f in ["model.safetensors", "optimizer.safetensors", "manifest.json"] {
+        std::fs::copy(from.join(f), to.join(f)).unwrap_or_else(|e| panic!("{}/{f}: {e}", from.display()));
+    }
+}
+
+/// `--keep-evaluated` keeps every evaluated checkpoint as `ckpt/<iteration>/`: each is the
+/// run's state at that iteration exactly, a run forked from one (its `last/`, with the
+/// run's metrics) continues as the run did, and `--force` removes them with the old run.
+#[test]
+fn kept_checkpoints_fork_a_run_from_any_evaluation() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = world(dir.path());
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    ok(learner(&w, &a, "4", &["--keep-evaluated"]));
+    ok(learner(&w, &b, "2", &[]));
+    let iteration = |c: &Path| -> u64 {
+        let m: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(c.join("manifest.json")).unwrap()).unwrap();
+        m["iteration"].as_u64().unwrap()
+    };
+    let mut kept: Vec<String> = std::fs::read_dir(a.join("ckpt"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    kept.sort();
+    assert_eq!(kept, ["2", "4"], "one folder per evaluation");
+    assert_eq!(
+        (iteration(&a.join("ckpt/2")), iteration(&a.join("ckpt/4"))),
+        (2, 4)
+    );
+    let weights = |c: &Path| std::fs::read(c.join("model.safetensors")).unwrap();
+    assert_eq!(
+        weights(&a.join("ckpt/2")),
+        weights(&b.join("last")),
+        "ckpt/2 is the run at 2"
+    );
+    assert_eq!(
+        weights(&a.join("ckpt/4")),
+        weights(&a.join("last")),
+        "ckpt/4 is the run at 4"
+    );
+    assert!(!b.join("ckpt").exists(), "nothing kept without the flag");
+    // The fork: the run's metrics and ckpt/2 as last/, continued to 4, is the run itself.
+    let fork = dir.path().join("fork");
+    std::fs::create_dir_all(&fork).unwrap();
+    std::fs::copy(a.join("metrics.jsonl"), fork.join("metrics.jsonl")).unwrap();
+    copy_checkpoint(&a.join("ckpt/2"), &fork.join("last"));
+    ok(resume_to_4(&fork, &[]));
+    assert_eq!(
+        std::fs::read_to_string(fork.join("metrics.jsonl")).unwrap(),
+        std::fs::read_to_string(a.join("metrics.jsonl")).unwrap(),
+        "the fork's evaluations equal the run's"
+    );
+    assert_eq!(weights(&fork.join("last")), weights(&a.join("last")));
+    ok(learner(&w, &a, "2", &["--force"]));
+    assert!(
+        !a.join("ckpt").exists(),
+        "--force removes the old run's kept checkpoints"
+    );
+}
+
 /// `--lr-decay F --lr-decay-every N`: the first N iterations train at `--lr` exactly (the
 /// same weights as a constant rate), later ones at the decayed rate (other weights); the
 /// same schedule given with `--resume` forks a run into exactly the fresh scheduled run.

@@ -44,12 +44,14 @@ pub(crate) fn rewrite_metrics<T: Serialize>(path: &Path, records: &[T]) -> Resul
 }
 
 /// A run's `best/` (written when the selection score improves, or at the end when there
-/// is no selection split) and `last/` (after every evaluation, so it always matches the
-/// newest metrics line, and at the end).
+/// is no selection split), `last/` (after every evaluation, so it always matches the
+/// newest metrics line, and at the end) and, when kept, `ckpt/<iteration>/` (each
+/// evaluated checkpoint, for forking the run from any evaluation later).
 pub(crate) struct Checkpoints<'a> {
     out: &'a Path,
     selecting: bool,
     best: f64,
+    keep: bool,
 }
 
 impl<'a> Checkpoints<'a> {
@@ -59,13 +61,21 @@ impl<'a> Checkpoints<'a> {
             out,
             selecting,
             best: earlier.fold(f64::NEG_INFINITY, f64::max),
+            keep: false,
         }
     }
 
-    /// After an evaluation with selection score `score`; `save` writes a folder.
+    /// Also keeps each evaluated checkpoint as `ckpt/<iteration>/`.
+    pub(crate) fn keeping(self, keep: bool) -> Checkpoints<'a> {
+        Checkpoints { keep, ..self }
+    }
+
+    /// After the evaluation of iteration `iter` with selection score `score`; `save`
+    /// writes a folder.
     pub(crate) fn evaluated(
         &mut self,
         score: Option<f64>,
+        iter: u64,
         save: impl Fn(&Path) -> Result<(), checkpoint::CheckpointError>,
     ) -> Result<()> {
         if let Some(score) = score
@@ -73,6 +83,12 @@ impl<'a> Checkpoints<'a> {
         {
             self.best = score;
             save(&self.out.join("best"))?;
+        }
+        if self.keep {
+            let kept = self.out.join(KEPT).join(iter.to_string());
+            std::fs::create_dir_all(self.out.join(KEPT))
+                .with_context(|| format!("creating {}", self.out.join(KEPT).display()))?;
+            save(&kept)?;
         }
         Ok(save(&self.out.join("last"))?)
     }
@@ -119,8 +135,11 @@ pub(crate) fn prepare_run_dir(out: &Path, resume: bool, force: bool) -> Result<(
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))
 }
 
+/// The folder of `--keep-evaluated`'s checkpoints in a run, one `<iteration>/` each.
+pub(crate) const KEPT: &str = "ckpt";
+
 fn remove_run(out: &Path) -> Result<()> {
-    for stale in ["metrics.jsonl", "curve.png", "last", "best"] {
+    for stale in ["metrics.jsonl", "curve.png", "last", "best", KEPT] {
         let p = out.join(stale);
         if p.is_dir() {
             std::fs::remove_dir_all(&p).with_context(|| format!("removing {}", p.display()))?;
@@ -472,7 +491,7 @@ impl<'r> Session<'r> {
         let earlier = metrics
             .iter()
             .filter_map(|r| select.and_then(|s| r.splits.get(s)).map(|m| m.sr));
-        let checkpoints = Checkpoints::new(out, select.is_some(), earlier);
+        let checkpoints = Checkpoints::new(out, select.is_some(), earlier).keeping(settings.keep_evaluated);
         let exported = Arc::new(metrics::LearnerMetrics::default());
         if let Some(addr) = settings.metrics_addr {
             exported.serve(addr)?;
@@ -616,7 +635,7 @@ impl<'r> Session<'r> {
                 .as_ref()
                 .map(|sel| evaluation.splits[sel].sr);
             let manifest = self.manifest(iter);
-            self.checkpoints.evaluated(score, |dir| {
+            self.checkpoints.evaluated(score, iter, |dir| {
                 checkpoint::save(dir, vs, &optimizer.state(), &manifest)
             })?;
             self.last_eval = Some(evaluation);

@@ -269,6 +269,11 @@ pub struct Options {
     /// Write last/ every N iterations as well as after each evaluation [default: 200].
     #[arg(long)]
     pub save_every: Option<u64>,
+    /// Also keep each evaluated checkpoint as ckpt/<iteration>/ in --out, to fork the run
+    /// from any evaluation later (--init, or --resume from a copy) [default: off].
+    #[arg(long)]
+    #[serde(default)]
+    pub keep_evaluated: bool,
     /// Wall-clock budget: after the iteration that spends it, evaluate, write the
     /// checkpoints and stop (as at --iters) [default: none].
     #[arg(long, value_name = "M")]
@@ -395,6 +400,7 @@ impl Options {
             actor_threads: self.actor_threads.or(base.actor_threads),
             actor_timeout: self.actor_timeout.or(base.actor_timeout),
             save_every: self.save_every.or(base.save_every),
+            keep_evaluated: self.keep_evaluated || base.keep_evaluated,
             minutes: self.minutes.or(base.minutes),
             metrics_addr: self.metrics_addr.or(base.metrics_addr),
             max_lag: self.max_lag.or(base.max_lag),
@@ -451,6 +457,7 @@ impl Options {
             back_translation: None,
             distributed: None,
             save_every: self.save_every.unwrap_or(200),
+            keep_evaluated: self.keep_evaluated,
             minutes: self.minutes,
             metrics_addr: match &self.metrics_addr {
                 Some(a) => Some(
@@ -634,6 +641,8 @@ pub struct Settings {
     pub distributed: Option<Distributed>,
     /// Iterations between last/ checkpoints.
     pub save_every: u64,
+    /// `--keep-evaluated`: each evaluated checkpoint kept as ckpt/<iteration>/.
+    pub keep_evaluated: bool,
     /// Wall-clock budget of this invocation, minutes.
     pub minutes: Option<f64>,
     /// Where Prometheus metrics are served.

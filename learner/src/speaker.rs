@@ -308,7 +308,7 @@ pub fn train(options: &SpeakerOptions, stop: &AtomicBool) -> Result<Option<Speak
         if iter % run.eval_every == 0 || iter == options.iters {
             let record = log.evaluate(&speaker, &featurizer, &data, iter)?;
             let score = log.select.as_ref().map(|sel| record.splits[sel].bleu);
-            log.checkpoints.evaluated(score, |dir| {
+            log.checkpoints.evaluated(score, iter, |dir| {
                 checkpoint::save(dir, &vs, &optimizer.state(), &manifest_for(iter))
             })?;
         }
