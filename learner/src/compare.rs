@@ -19,22 +19,30 @@ pub struct Arm {
     /// Only evaluations after this iteration: a run continued from another's checkpoint
     /// counts its own, not those its `metrics.jsonl` kept from the run it was copied from.
     pub after: u64,
+    /// Added to the run's iterations: a back-translation run started (`--init`) from a
+    /// follower at iteration N counts from 0, and `from=N` shows its iteration k as the
+    /// follower's N + k, on one axis with the runs that continued the follower itself.
+    pub from: u64,
 }
 
 impl std::str::FromStr for Arm {
     type Err = String;
     /// `label=DIR`, or `DIR` (labelled by its folder name), optionally followed by
-    /// `,after=N`.
+    /// `,after=N` and `,from=N` in either order.
     fn from_str(s: &str) -> Result<Arm, String> {
-        let (s, after) = match s.rsplit_once(",after=") {
-            Some((rest, n)) => {
-                let n = n
-                    .parse()
-                    .map_err(|_| format!("`{n}`: after= takes an iteration"))?;
-                (rest, n)
-            }
-            None => (s, 0),
-        };
+        let (mut s, mut after, mut from) = (s, 0, 0);
+        while let Some((rest, tail)) = s.rsplit_once(',') {
+            let slot = match tail.split_once('=') {
+                Some(("after", n)) => (&mut after, n),
+                Some(("from", n)) => (&mut from, n),
+                _ => break,
+            };
+            *slot.0 = slot
+                .1
+                .parse()
+                .map_err(|_| format!("`{tail}`: takes an iteration"))?;
+            s = rest;
+        }
         let (label, dir) = match s.split_once('=') {
             Some((l, d)) => (l.to_owned(), PathBuf::from(d)),
             None => {
@@ -49,7 +57,12 @@ impl std::str::FromStr for Arm {
         if label.is_empty() {
             return Err(format!("`{s}`: expected LABEL=DIR or DIR"));
         }
-        Ok(Arm { label, dir, after })
+        Ok(Arm {
+            label,
+            dir,
+            after,
+            from,
+        })
     }
 }
 
@@ -65,10 +78,18 @@ pub struct ArmResult {
     pub last: EvalRecord,
 }
 
-/// An arm's evaluations after its `after` iteration.
+/// An arm's evaluations, each at its iteration plus `from`, after its `after` iteration
+/// (counted on the same shifted axis).
 fn records_of(arm: &Arm) -> Result<Vec<EvalRecord>> {
     let records: Vec<EvalRecord> = crate::run::read_metrics(&arm.dir.join("metrics.jsonl"))?;
-    Ok(records.into_iter().filter(|r| r.iter > arm.after).collect())
+    Ok(records
+        .into_iter()
+        .map(|r| EvalRecord {
+            iter: r.iter + arm.from,
+            ..r
+        })
+        .filter(|r| r.iter > arm.after)
+        .collect())
 }
 
 /// Reads each arm's `metrics.jsonl` and picks its best evaluation on `select`.
@@ -230,6 +251,18 @@ mod tests {
         let e = write(&arms, &splits, "devunseen", &out, "t").unwrap_err();
         assert!(format!("{e:#}").contains("after iteration 600"), "{e:#}");
         assert!("x=y,after=z".parse::<Arm>().is_err());
+        assert!("x=y,from=-1".parse::<Arm>().is_err());
+        // A run started from another's iteration 1,000 shows its own iterations shifted;
+        // after= counts on that axis, and a label may hold commas.
+        let shifted = format!("BT, seed 0={},from=1000,after=1200", a.display())
+            .parse::<Arm>()
+            .unwrap();
+        assert_eq!(
+            (shifted.label.as_str(), shifted.from, shifted.after),
+            ("BT, seed 0", 1000, 1200)
+        );
+        let md = write(&[shifted], &splits, "devunseen", &out, "t").unwrap();
+        assert!(md.contains("| BT, seed 0 | 1600 | 1400 | 50.0 |"), "{md}");
         std::fs::write(a.join("metrics.jsonl"), "{\"iter\": 1}\nnot json\n").unwrap();
         let e = write(&arms, &splits, "devunseen", &out, "t").unwrap_err();
         assert!(format!("{e:#}").contains("metrics.jsonl:2"), "{e:#}");

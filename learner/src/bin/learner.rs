@@ -36,7 +36,8 @@ enum Command {
     /// best evaluation chosen on --select.
     Compare {
         /// A run: LABEL=DIR (its metrics.jsonl), or DIR, optionally with ,after=N (only
-        /// its evaluations after iteration N); repeat for each.
+        /// its evaluations after iteration N) and ,from=N (its iterations shown as N + k:
+        /// a back-translation run from a follower at iteration N); repeat for each.
         #[arg(long = "run", value_name = "LABEL=DIR", required = true)]
         runs: Vec<learner::compare::Arm>,
         /// Splits of the table, seen first (the gap is the first minus the second).
