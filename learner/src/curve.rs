@@ -84,6 +84,14 @@ pub fn plot_series(
     crate::curve::draw_png(path, (800, 500), |root| {
         let points = || series.iter().flat_map(|(_, points)| points.iter());
         let max_iter = points().map(|p| p.0).fold(1.0, f64::max);
+        // Runs that all start late (continuations from a checkpoint) get an axis from just
+        // before their first evaluation instead of a mostly empty one from 0.
+        let min_iter = points().map(|p| p.0).fold(f64::INFINITY, f64::min);
+        let x_lo = if min_iter.is_finite() && min_iter > 0.25 * max_iter && min_iter < max_iter {
+            (min_iter - 0.05 * (max_iter - min_iter)).max(0.0)
+        } else {
+            0.0
+        };
         // The value axis spans the data (to the next multiple of 5, within 0..100), so curves a
         // few points apart stay apart.
         let lo = points().map(|p| p.1).fold(f64::INFINITY, f64::min);
@@ -105,7 +113,7 @@ pub fn plot_series(
             builder.caption(caption, ("sans-serif", 22));
         }
         let mut chart = builder
-            .build_cartesian_2d(0f64..max_iter, lo..hi)
+            .build_cartesian_2d(x_lo..max_iter, lo..hi)
             .map_err(|e| e.to_string())?;
         if text {
             chart
