@@ -32,15 +32,12 @@ impl std::str::FromStr for Arm {
     fn from_str(s: &str) -> Result<Arm, String> {
         let (mut s, mut after, mut from) = (s, 0, 0);
         while let Some((rest, tail)) = s.rsplit_once(',') {
-            let slot = match tail.split_once('=') {
+            let (field, n) = match tail.split_once('=') {
                 Some(("after", n)) => (&mut after, n),
                 Some(("from", n)) => (&mut from, n),
                 _ => break,
             };
-            *slot.0 = slot
-                .1
-                .parse()
-                .map_err(|_| format!("`{tail}`: takes an iteration"))?;
+            *field = n.parse().map_err(|_| format!("`{tail}`: takes an iteration"))?;
             s = rest;
         }
         let (label, dir) = match s.split_once('=') {

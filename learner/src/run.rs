@@ -85,10 +85,8 @@ impl<'a> Checkpoints<'a> {
             save(&self.out.join("best"))?;
         }
         if self.keep {
-            let kept = self.out.join(KEPT).join(iter.to_string());
-            std::fs::create_dir_all(self.out.join(KEPT))
-                .with_context(|| format!("creating {}", self.out.join(KEPT).display()))?;
-            save(&kept)?;
+            // `checkpoint::save` creates the folder and its parents.
+            save(&self.out.join(KEPT).join(iter.to_string()))?;
         }
         Ok(save(&self.out.join("last"))?)
     }
