@@ -1219,3 +1219,149 @@ fn lookahead_store_reports_its_neighbours_and_refuses_a_store_missing_a_viewpoin
         "--radius 0",
     );
 }
+
+/// `learner --ground`: a store whose `words` group names words trains a grounded follower
+/// whose checkpoint lists exactly the channels whose names are in its vocabulary; the
+/// evaluator rebuilds it and reproduces the learner's evaluation; a resume keeps it, and
+/// --ground is refused with --resume, on a store without channel names, and for a group
+/// the store lacks.
+#[test]
+fn grounded_follower_trains_evaluates_and_refuses_stores_without_words() {
+    use sim::features::{ChannelGroup, Channels, Dtype, FeatureStore};
+    let dir = tempfile::tempdir().unwrap();
+    let w = world(dir.path());
+    let default = Path::new(&w).join("features/default.r2rf");
+    let store = FeatureStore::open(&default).unwrap();
+    let names: Vec<String> = [
+        "kitchen",
+        "bedrooms",
+        "hallway",
+        "bathroom",
+        "living_room",
+        "the",
+        "sink",
+        "qqq",
+    ]
+    .map(String::from)
+    .into();
+    let mut values = vec![0.0f32; store.len() * 36 * store.dim()];
+    store.read_flat(0, &mut values);
+    let channels = Channels {
+        groups: vec![
+            ChannelGroup {
+                name: "geometry".into(),
+                start: 0,
+                len: 8,
+                keep: true,
+                names: Vec::new(),
+                about: String::new(),
+            },
+            ChannelGroup {
+                name: "words".into(),
+                start: 8,
+                len: 8,
+                keep: false,
+                names: names.clone(),
+                about: String::new(),
+            },
+        ],
+    };
+    let named = dir.path().join("named.r2rf");
+    FeatureStore::from_f32(store.keys().to_vec(), store.dim(), values)
+        .unwrap()
+        .with_channels(channels)
+        .unwrap()
+        .write(&named, Dtype::F32)
+        .unwrap();
+    let r = dir.path().join("run");
+    let grounded = ["--mode", "ilrl", "--features", &s(&named), "--ground", "words"];
+    ok(learner(&w, &r, "2", &grounded));
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(r.join("last/manifest.json")).unwrap()).unwrap();
+    let words: Vec<&str> = manifest["vocab"]["words"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|w| w.as_str().unwrap())
+        .collect();
+    let g = &manifest["follower"]["grounding"];
+    let listed: Vec<(u64, u64)> = g["channels"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(g["tokens"].as_array().unwrap())
+        .map(|(c, t)| (c.as_u64().unwrap(), t.as_u64().unwrap()))
+        .collect();
+    // What each channel should ground to, worked from its name and the vocabulary.
+    let find = |w: &str| {
+        [w.to_owned(), format!("{w}s"), w.trim_end_matches('s').to_owned()]
+            .into_iter()
+            .find_map(|v| words.iter().position(|x| *x == v))
+    };
+    let mut expected = Vec::new();
+    for (i, name) in names.iter().enumerate() {
+        for part in name.split('_').filter(|p| *p != "the") {
+            if let Some(t) = find(part) {
+                expected.push((8 + i as u64, t as u64));
+            }
+        }
+    }
+    assert!(
+        !expected.is_empty(),
+        "the synthetic instructions name rooms: {words:?}"
+    );
+    assert_eq!(listed, expected);
+    // The evaluator rebuilds the grounded follower: the learner's last evaluation again.
+    let metrics = std::fs::read_to_string(r.join("metrics.jsonl")).unwrap();
+    let last: serde_json::Value = serde_json::from_str(metrics.lines().last().unwrap()).unwrap();
+    let out = ok(run(
+        "evaluator",
+        &[
+            "run",
+            "--checkpoint",
+            &s(&r.join("last")),
+            "--data-dir",
+            &w,
+            "--features",
+            &s(&named),
+            "--split",
+            "val_unseen",
+            "--json",
+            "--threads",
+            "1",
+        ],
+    ));
+    let evaluated: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(evaluated["val_unseen"]["sr"], last["val_unseen"]["sr"]);
+    assert_eq!(evaluated["val_unseen"]["nl"], last["val_unseen"]["nl"]);
+    ok(resume_to_4(&r, &[]));
+    refused(resume_to_4(&r, &["--ground", "words"]), "keeps its own grounding");
+    let elsewhere = dir.path().join("refused");
+    refused(
+        learner(
+            &w,
+            &elsewhere,
+            "2",
+            &["--features", &s(&default), "--ground", "words"],
+        ),
+        "has no channel metadata",
+    );
+    refused(
+        learner(
+            &w,
+            &elsewhere,
+            "2",
+            &["--features", &s(&named), "--ground", "objects"],
+        ),
+        "the store has no group `objects` (its groups: geometry, words)",
+    );
+    refused(
+        learner(
+            &w,
+            &elsewhere,
+            "2",
+            &["--features", &s(&named), "--ground", "geometry"],
+        ),
+        "no channel names",
+    );
+}

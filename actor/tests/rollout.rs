@@ -63,6 +63,7 @@ fn small_config(vocab: &Vocab, dropout: f64) -> FollowerConfig {
         orientation: 16,
         dropout,
         feature_dropout: dropout * 0.6,
+        grounding: None,
     }
 }
 

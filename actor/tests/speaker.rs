@@ -456,6 +456,7 @@ fn small_follower(vocab: &Vocab) -> FollowerConfig {
         orientation: 16,
         dropout: 0.3,
         feature_dropout: 0.2,
+        grounding: None,
     }
 }
 

@@ -10,7 +10,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result, anyhow, bail};
 use model::batch::Featurizer;
 use model::checkpoint::{self, Manifest};
 use model::rmsprop::RmsProp;
@@ -332,6 +332,28 @@ fn load_inputs(
         explicit.dropout,
         resumed.is_some(),
     )?;
+    if let Some(groups) = &explicit.ground {
+        if resumed.is_some() || init.is_some() {
+            bail!(
+                "--ground {}: a checkpoint's follower keeps its own grounding; --ground builds a new follower",
+                groups.join(",")
+            );
+        }
+        let channels = store.channels().with_context(|| {
+            format!(
+                "--ground: {} has no channel metadata (a store made by `r2r features objects|captions|concat`)",
+                record.features.display()
+            )
+        })?;
+        let (grounding, grounded, total) = model::Grounding::of_channels(channels, groups, &vocab)
+            .map_err(|e| anyhow!("{}: {e}", record.features.display()))?;
+        tracing::info!(
+            "--ground {}: {grounded} of {total} channels name vocabulary words ({} channel-word pairs)",
+            groups.join(","),
+            grounding.tokens.len()
+        );
+        config.grounding = Some(grounding);
+    }
     Ok(Inputs {
         world,
         store,

@@ -166,6 +166,14 @@ pub struct Options {
     /// attended state [default: 0.5, the paper's; --init and --resume as --feature-dropout].
     #[arg(long, value_name = "P")]
     pub dropout: Option<f64>,
+    /// Word grounding of a new follower (an addition to the paper's model): the store's
+    /// channel groups (comma-separated, e.g. objects,captions) whose channel names are
+    /// words; each candidate's logit gets the match between the words its channels name and
+    /// the instruction words the decoder attends to, through the follower's own word
+    /// embeddings. Saved with the follower; --resume and --init keep the checkpoint's
+    /// [default: none, the paper's follower].
+    #[arg(long, value_delimiter = ',', value_name = "GROUPS")]
+    pub ground: Option<Vec<String>>,
     /// Training iterations [default: 2000].
     #[arg(long)]
     pub iters: Option<u64>,
@@ -367,6 +375,7 @@ impl Options {
             features: self.features.or(base.features),
             train_split: self.train_split.or(base.train_split),
             mode: self.mode.or(base.mode),
+            ground: self.ground.or(base.ground),
             iters: self.iters.or(base.iters),
             feature_dropout: self.feature_dropout.or(base.feature_dropout),
             dropout: self.dropout.or(base.dropout),

@@ -48,6 +48,136 @@ pub struct FollowerConfig {
     pub orientation: i64,
     pub dropout: f64,
     pub feature_dropout: f64,
+    /// Visual channels that name words of the vocabulary (a class, a caption word),
+    /// matched against the instruction words the decoder attends to (not the paper's
+    /// model: see [`Grounding`]). None: the paper's follower.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grounding: Option<Grounding>,
+}
+
+/// Word grounding of candidates, an addition to the paper's decoder: some visual channels
+/// name words (an object class, a caption word), and the candidate logits get the match
+/// between what a candidate's channels name and the instruction words attended at this
+/// step,
+///
+/// ```text
+/// ẽ_t = Σ_j β_{t,j} e_j                     the attended words' embeddings (β of eq. 7)
+/// m_{t,k} = γ Σ_c g_{k,c} (E_cᵀ ẽ_t),       E_c = Σ_{(c,w,a)} a · e_w
+/// ```
+///
+/// where e_w is the follower's own word embedding, g_{k,c} candidate k's value of channel
+/// c, and γ a learnt scale (starting at 1/word_embedding). A channel's words are listed as
+/// `(channel, token, weight)` triples; a channel without a word in the vocabulary is not
+/// listed. Dropout of a channel (feature or environmental) removes its match too.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Grounding {
+    pub channels: Vec<i64>,
+    pub tokens: Vec<i64>,
+    pub weights: Vec<f64>,
+}
+
+impl Grounding {
+    /// The channels of `groups` in `channels` whose names are words of `vocab`: a name's
+    /// words are its parts split at `_`, spaces and `-` after any `prefix:` (`ahead:chair`,
+    /// `mpcat40:chest_of_drawers`), function words (`of`, `a`) left out, each found as it
+    /// is or by a plural `s` added or removed (`stairs` ↔ `stair`); a channel's found words
+    /// share weight 1. Returns the
+    /// grounding and how many of the groups' channels it holds, of how many.
+    pub fn of_channels(
+        channels: &sim::features::Channels,
+        groups: &[String],
+        vocab: &crate::Vocab,
+    ) -> Result<(Grounding, usize, usize), String> {
+        let mut g = Grounding {
+            channels: Vec::new(),
+            tokens: Vec::new(),
+            weights: Vec::new(),
+        };
+        let mut total = 0;
+        let mut grounded = 0;
+        for name in groups {
+            let group = channels.group(name).ok_or_else(|| {
+                let names: Vec<&str> = channels.groups.iter().map(|g| g.name.as_str()).collect();
+                format!(
+                    "--ground {name}: the store has no group `{name}` (its groups: {})",
+                    names.join(", ")
+                )
+            })?;
+            if group.names.is_empty() {
+                return Err(format!(
+                    "--ground {name}: group `{name}` has no channel names, so no channel names a word"
+                ));
+            }
+            if group.keep {
+                return Err(format!(
+                    "--ground {name}: group `{name}` is kept from dropout (geometry-like), not words"
+                ));
+            }
+            for (i, label) in group.names.iter().enumerate() {
+                total += 1;
+                let tokens = word_tokens(label, vocab);
+                if tokens.is_empty() {
+                    continue;
+                }
+                grounded += 1;
+                let weight = 1.0 / tokens.len() as f64;
+                for t in tokens {
+                    g.channels.push((group.start + i) as i64);
+                    g.tokens.push(t);
+                    g.weights.push(weight);
+                }
+            }
+        }
+        if grounded == 0 {
+            return Err(format!(
+                "--ground {}: none of the {total} channels names a word of the vocabulary",
+                groups.join(",")
+            ));
+        }
+        Ok((g, grounded, total))
+    }
+
+    /// `[D, E]`: each channel's embedding E_c from the word embeddings `words` (`[V, E]`),
+    /// zero for channels that name no word.
+    fn channel_embeddings(&self, words: &Tensor, dim: i64) -> Tensor {
+        let device = words.device();
+        let tokens = Tensor::from_slice(&self.tokens).to_device(device);
+        let channels = Tensor::from_slice(&self.channels).to_device(device);
+        let weights = Tensor::from_slice(&self.weights)
+            .to_kind(Kind::Float)
+            .to_device(device)
+            .unsqueeze(1);
+        let rows = words.index_select(0, &tokens) * weights;
+        Tensor::zeros([dim, words.size()[1]], (Kind::Float, device)).index_add(0, &channels, &rows)
+    }
+}
+
+/// Words that say nothing of what a view shows: never grounded (a caption's "a", "of").
+const FUNCTION_WORDS: [&str; 24] = [
+    "a", "an", "and", "are", "as", "at", "by", "for", "from", "in", "into", "is", "it", "its", "of", "on",
+    "or", "some", "that", "the", "there", "this", "to", "with",
+];
+
+/// The vocabulary's tokens for the words of a channel name (see [`Grounding::of_channels`]),
+/// function words left out.
+fn word_tokens(label: &str, vocab: &crate::Vocab) -> Vec<i64> {
+    let bare = label.rsplit(':').next().unwrap_or(label).to_lowercase();
+    let mut tokens = Vec::new();
+    let content = |p: &&str| !p.is_empty() && !FUNCTION_WORDS.contains(p);
+    for part in bare.split(['_', ' ', '-']).filter(content) {
+        let candidates = [
+            Some(part.to_owned()),
+            Some(format!("{part}s")),
+            part.strip_suffix('s').map(str::to_owned),
+        ];
+        if let Some(t) = candidates.into_iter().flatten().find_map(|w| vocab.index_of(&w)) {
+            if !tokens.contains(&t) {
+                tokens.push(t);
+            }
+        }
+    }
+    tokens
 }
 
 impl FollowerConfig {
@@ -75,6 +205,7 @@ impl FollowerConfig {
             orientation: 128,
             dropout: 0.5,
             feature_dropout: 0.3,
+            grounding: None,
         }
     }
     /// Values per view or candidate: D + orientation.
@@ -90,6 +221,9 @@ pub struct Context {
     pub words: Tensor,
     /// `[B₀, L]`, true at padding.
     pub padding: Tensor,
+    /// `[B₀, L, word_embedding]`: the words' embeddings as the encoder read them (for
+    /// [`Grounding`]).
+    pub embedded: Tensor,
     /// After [`Context::select`]: the rows of `words` that the batch's slots read, in
     /// order (`None`: all of them). A selection shares `words` instead of copying it:
     /// autograd holds the words of every step for its backward, and a rollout that
@@ -136,17 +270,15 @@ impl Context {
     /// instruction (zero words, marked as padding, which attention never weighs).
     pub fn cat(parts: &[&Context]) -> Context {
         let longest = parts.iter().map(|p| p.words.size()[1]).max().unwrap_or(0);
-        let padded = |p: &Context| {
-            (
-                pad_steps(&p.words, longest, 0.0),
-                pad_steps(&p.padding, longest, 1.0),
-            )
-        };
         let dense: Vec<Context> = parts.iter().map(|p| p.dense()).collect();
-        let (words, padding): (Vec<Tensor>, Vec<Tensor>) = dense.iter().map(padded).unzip();
+        let join = |f: fn(&Context) -> &Tensor, value: f64| {
+            let padded: Vec<Tensor> = dense.iter().map(|p| pad_steps(f(p), longest, value)).collect();
+            Tensor::cat(&padded, 0)
+        };
         Context {
-            words: Tensor::cat(&words, 0),
-            padding: Tensor::cat(&padding, 0),
+            words: join(|p| &p.words, 0.0),
+            padding: join(|p| &p.padding, 1.0),
+            embedded: join(|p| &p.embedded, 0.0),
             rows: None,
         }
     }
@@ -160,6 +292,7 @@ impl Context {
         Context {
             words: self.words.shallow_clone(),
             padding: self.padding.shallow_clone(),
+            embedded: self.embedded.shallow_clone(),
             rows: Some(rows),
         }
     }
@@ -170,39 +303,58 @@ impl Context {
             Some(rows) => Context {
                 words: self.words.index_select(0, rows),
                 padding: self.padding.index_select(0, rows),
+                embedded: self.embedded.index_select(0, rows),
                 rows: None,
             },
             None => Context {
                 words: self.words.shallow_clone(),
                 padding: self.padding.shallow_clone(),
+                embedded: self.embedded.shallow_clone(),
                 rows: None,
             },
         }
     }
 
     /// Attention over the words for queries `[B, 2·encoder_hidden]` (one per slot): the
-    /// attended words `[B, 2·encoder_hidden]`. With a selection, scores and sums run over
-    /// all encoded rows (the queries scattered to their rows, zero elsewhere) and the
-    /// slots' rows are taken from the results; each slot's values are its own row's.
-    fn attend(&self, query: &Tensor) -> Tensor {
+    /// attended words `[B, 2·encoder_hidden]` and their weights β `[B, L]`. With a
+    /// selection, scores and sums run over all encoded rows (the queries scattered to
+    /// their rows, zero elsewhere) and the slots' rows are taken from the results; each
+    /// slot's values are its own row's.
+    fn attend(&self, query: &Tensor) -> (Tensor, Tensor) {
         let Some(rows) = &self.rows else {
             let beta = scores(&self.words, query)
                 .masked_fill(&self.padding, f64::NEG_INFINITY)
                 .softmax(1, Kind::Float);
-            return beta.unsqueeze(1).bmm(&self.words).squeeze_dim(1);
+            return (beta.unsqueeze(1).bmm(&self.words).squeeze_dim(1), beta);
         };
-        let all = self.words.size()[0];
-        let spread = |x: &Tensor| {
-            let size = x.size();
-            Tensor::zeros([all, size[1]], (x.kind(), x.device())).index_copy(0, rows, x)
-        };
-        let beta = scores(&self.words, &spread(query))
+        let beta = scores(&self.words, &self.spread(query))
             .index_select(0, rows)
             .masked_fill(&self.padding.index_select(0, rows), f64::NEG_INFINITY)
             .softmax(1, Kind::Float);
-        spread(&beta)
+        (self.weigh(&self.words, &beta), beta)
+    }
+
+    /// `[B, word_embedding]`: the word embeddings weighted by `beta` (from [`Context::attend`]).
+    fn attended_embeddings(&self, beta: &Tensor) -> Tensor {
+        match &self.rows {
+            Some(_) => self.weigh(&self.embedded, beta),
+            None => beta.unsqueeze(1).bmm(&self.embedded).squeeze_dim(1),
+        }
+    }
+
+    /// `x` (`[B, n]`, one row per slot) scattered to the slots' encoded rows, zero elsewhere.
+    fn spread(&self, x: &Tensor) -> Tensor {
+        let rows = self.rows.as_ref().expect("a selection");
+        let size = x.size();
+        Tensor::zeros([self.words.size()[0], size[1]], (x.kind(), x.device())).index_copy(0, rows, x)
+    }
+
+    /// The slots' sums of `values` (`[B₀, L, n]`) weighted by `beta` (`[B, L]`).
+    fn weigh(&self, values: &Tensor, beta: &Tensor) -> Tensor {
+        let rows = self.rows.as_ref().expect("a selection");
+        self.spread(beta)
             .unsqueeze(1)
-            .bmm(&self.words)
+            .bmm(values)
             .squeeze_dim(1)
             .index_select(0, rows)
     }
@@ -251,6 +403,8 @@ pub struct Follower {
     candidate_attention: nn::Linear,
     critic_hidden: nn::Linear,
     critic_out: nn::Linear,
+    /// γ of [`Grounding`], when the config has one.
+    word_match_scale: Option<Tensor>,
     tape: Tape,
 }
 
@@ -281,6 +435,13 @@ impl Follower {
             candidate_attention: linear(p / "candidate_attention", c.hidden, width, false),
             critic_hidden: linear(p / "critic_hidden", c.hidden, c.hidden, true),
             critic_out: linear(p / "critic_out", c.hidden, 1, true),
+            word_match_scale: c.grounding.as_ref().map(|_| {
+                p.var(
+                    "word_match_scale",
+                    &[1],
+                    nn::Init::Const(1.0 / c.word_embedding as f64),
+                )
+            }),
             tape: Tape::new(Vec::new()),
             config,
         };
@@ -353,6 +514,7 @@ impl Follower {
             Context {
                 words,
                 padding,
+                embedded,
                 rows: None,
             },
             DecoderState {
@@ -418,13 +580,17 @@ impl Follower {
             &state.cell,
         );
         let h_drop = drop(&h, d, noise);
-        let attended_words = context.attend(&taped(WORD_ATTENTION, &h_drop));
+        let (attended_words, beta) = context.attend(&taped(WORD_ATTENTION, &h_drop));
         let h_tilde = taped(ATTENTION_OUT, &Tensor::cat(&[&attended_words, &h_drop], 1)).tanh();
         let candidate_visual = self.drop_visual(&input.candidates.0, &input.visual_dropout, noise);
         let query = taped(CANDIDATE_ATTENTION, &drop(&h_tilde, d, noise));
-        let logits = self
-            .split_scores(&candidate_visual, &input.candidates.1, &query)
-            .masked_fill(&input.candidate_mask.logical_not(), f64::NEG_INFINITY);
+        let mut logits = self.split_scores(&candidate_visual, &input.candidates.1, &query);
+        if let (Some(g), Some(scale)) = (&self.config.grounding, &self.word_match_scale) {
+            let channels = g.channel_embeddings(&self.embedding.ws, self.config.feature_dim);
+            let wanted = context.attended_embeddings(&beta).matmul(&channels.tr());
+            logits += candidate_visual.dot(&wanted) * scale;
+        }
+        let logits = logits.masked_fill(&input.candidate_mask.logical_not(), f64::NEG_INFINITY);
         (
             DecoderState {
                 h_tilde,
@@ -569,5 +735,116 @@ mod tests {
         assert!(state.cell.get(0).allclose(&c0.get(0), 1e-5, 1e-6, false));
         let padding = Vec::<bool>::try_from(context.padding.get(0)).unwrap();
         assert_eq!(padding, vec![false, false, false, true, true]);
+    }
+
+    fn grounding_store() -> sim::features::Channels {
+        let group = |name: &str, start, names: &[&str], keep| sim::features::ChannelGroup {
+            name: name.to_owned(),
+            start,
+            len: names.len().max(2),
+            keep,
+            names: names.iter().map(|n| (*n).to_owned()).collect(),
+            about: String::new(),
+        };
+        sim::features::Channels {
+            groups: vec![
+                group("geometry", 0, &[], true),
+                group(
+                    "objects",
+                    2,
+                    &["chair", "chest_of_drawers", "misc", "mpcat40:stairs"],
+                    false,
+                ),
+                group("captions", 6, &["a", "kitchen"], false),
+            ],
+        }
+    }
+
+    /// Channel names become vocabulary words: parts split at `_`, function words left out,
+    /// a prefix dropped, a plural found from its singular; unmatched channels are not listed.
+    #[test]
+    fn grounding_finds_the_words_channels_name() {
+        let vocab = crate::Vocab::from_words(
+            [
+                "<PAD>", "<UNK>", "<BOS>", "<EOS>", "chair", "of", "chest", "drawers", "stair", "kitchen",
+                "a",
+            ]
+            .map(String::from)
+            .into(),
+        );
+        let channels = grounding_store();
+        let groups = ["objects".to_owned(), "captions".to_owned()];
+        let (g, grounded, total) = Grounding::of_channels(&channels, &groups, &vocab).unwrap();
+        assert_eq!((grounded, total), (4, 6));
+        assert_eq!(g.channels, [2, 3, 3, 5, 7]);
+        assert_eq!(g.tokens, [4, 6, 7, 8, 9]);
+        assert_eq!(g.weights, [1.0, 0.5, 0.5, 1.0, 1.0]);
+        let e = Grounding::of_channels(&channels, &["geometry".to_owned()], &vocab).unwrap_err();
+        assert!(e.contains("no channel names"), "{e}");
+        let e = Grounding::of_channels(&channels, &["words".to_owned()], &vocab).unwrap_err();
+        assert!(
+            e.contains("no group `words`") && e.contains("geometry, objects, captions"),
+            "{e}"
+        );
+    }
+
+    /// With a one-word instruction β = 1, so the grounded logits exceed the plain ones by
+    /// γ Σ_c g_{k,c} (E_c · e_w), worked from the embedding rows; a masked candidate stays
+    /// masked.
+    #[test]
+    fn grounded_logits_add_the_match_of_candidate_words_and_attended_words() {
+        tch::manual_seed(5);
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let mut config = FollowerConfig::paper(12, 8);
+        (
+            config.word_embedding,
+            config.encoder_hidden,
+            config.hidden,
+            config.orientation,
+        ) = (6, 5, 10, 4);
+        config.grounding = Some(Grounding {
+            channels: vec![2, 3, 3],
+            tokens: vec![5, 6, 7],
+            weights: vec![1.0, 0.5, 0.5],
+        });
+        let f = Follower::new(&vs.root(), config);
+        let cpu = (Kind::Float, tch::Device::Cpu);
+        let candidates = Tensor::randn([1, 3, 8], cpu);
+        let input = StepInput {
+            previous_action: Tensor::randn([1, 4], cpu),
+            panorama: (
+                Visual::Dense(Tensor::randn([1, 36, 8], cpu)),
+                Tensor::randn([1, 36, 4], cpu),
+            ),
+            candidates: (
+                Visual::Dense(candidates.shallow_clone()),
+                Tensor::randn([1, 3, 4], cpu),
+            ),
+            candidate_mask: Tensor::from_slice2(&[[true, true, false]]),
+            visual_dropout: VisualDropout::Applied,
+        };
+        let tokens = Tensor::from_slice2(&[[5i64]]);
+        let lengths = Tensor::from_slice(&[1i64]);
+        let logits = || {
+            let (context, state) = f.encode(&tokens, &lengths, None);
+            f.step(&context, &state, &input, None).1
+        };
+        let grounded = logits();
+        let scale = f.word_match_scale.as_ref().unwrap();
+        assert!((scale.double_value(&[0]) - 1.0 / 6.0).abs() < 1e-7);
+        let _ = tch::no_grad(|| scale.shallow_clone().fill_(0.0));
+        let plain = logits();
+        let e = f.embedding.ws.detach();
+        let dot = |a: i64, b: i64| e.get(a).dot(&e.get(b)).double_value(&[]);
+        for k in 0..2 {
+            let g = |c: i64| candidates.double_value(&[0, k, c]);
+            let expected = (g(2) * dot(5, 5) + g(3) * 0.5 * (dot(6, 5) + dot(7, 5))) / 6.0;
+            let got = grounded.double_value(&[0, k]) - plain.double_value(&[0, k]);
+            assert!(
+                (got - expected).abs() < 1e-4,
+                "candidate {k}: {got} against {expected}"
+            );
+        }
+        assert_eq!(grounded.double_value(&[0, 2]), f64::NEG_INFINITY);
     }
 }

@@ -81,6 +81,10 @@ impl Vocab {
     pub fn words(&self) -> &[String] {
         &self.words
     }
+    /// The index of `word`, if it is in the vocabulary.
+    pub fn index_of(&self, word: &str) -> Option<i64> {
+        self.index.get(word).copied()
+    }
 
     /// Encodes an instruction: its words (unknown ones as `<UNK>`, counted), cut so that
     /// with the final `<EOS>` it has at most [`MAX_INSTRUCTION_LEN`] tokens.
