@@ -326,6 +326,12 @@ fn dropout_flags_set_the_followers_rates_and_a_resume_keeps_them() {
     );
 }
 
+/// The last line of a run's metrics.jsonl (its last evaluation).
+fn last_evaluation(run: &Path) -> serde_json::Value {
+    let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    serde_json::from_str(metrics.lines().last().unwrap()).unwrap()
+}
+
 #[test]
 fn evaluator_reproduces_the_learner_and_r2r_score_reproduces_the_evaluator() {
     let dir = tempfile::tempdir().unwrap();
@@ -333,8 +339,7 @@ fn evaluator_reproduces_the_learner_and_r2r_score_reproduces_the_evaluator() {
     let r = dir.path().join("run");
     // The paper's sizes here (every other test trains the small model).
     ok(learner(&w, &r, "2", &["--mode", "il", "--model", "paper"]));
-    let metrics = std::fs::read_to_string(r.join("metrics.jsonl")).unwrap();
-    let last: serde_json::Value = serde_json::from_str(metrics.lines().last().unwrap()).unwrap();
+    let last = last_evaluation(&r);
     let results = dir.path().join("results");
     let out = ok(run(
         "evaluator",
@@ -983,6 +988,14 @@ fn rust_log_filters_by_target_and_a_bad_value_is_reported() {
     assert!(bad.contains(wrote), "{bad}");
 }
 
+/// A tiny world in `dir`, its default store's path and the store.
+fn world_and_store(dir: &Path) -> (String, std::path::PathBuf, sim::features::FeatureStore) {
+    let w = world(dir);
+    let default = Path::new(&w).join("features/default.r2rf");
+    let store = sim::features::FeatureStore::open(&default).unwrap();
+    (w, default, store)
+}
+
 /// `evaluator run --remove` shows the follower every view without the channels it names:
 /// the routes and metrics of a store whose channels are zero there; `--remove-each` adds
 /// one evaluation per channel of a group; kept channels can be removed too; names not in
@@ -991,9 +1004,7 @@ fn rust_log_filters_by_target_and_a_bad_value_is_reported() {
 fn removed_channels_are_what_a_store_of_zeros_shows() {
     use sim::features::{Dtype, FeatureStore};
     let dir = tempfile::tempdir().unwrap();
-    let w = world(dir.path());
-    let default = Path::new(&w).join("features/default.r2rf");
-    let store = FeatureStore::open(&default).unwrap();
+    let (w, default, store) = world_and_store(dir.path());
     let (a, b, zero) = (
         dir.path().join("a.r2rf"),
         dir.path().join("b.r2rf"),
@@ -1229,9 +1240,7 @@ fn lookahead_store_reports_its_neighbours_and_refuses_a_store_missing_a_viewpoin
 fn grounded_follower_trains_evaluates_and_refuses_stores_without_words() {
     use sim::features::{ChannelGroup, Channels, Dtype, FeatureStore};
     let dir = tempfile::tempdir().unwrap();
-    let w = world(dir.path());
-    let default = Path::new(&w).join("features/default.r2rf");
-    let store = FeatureStore::open(&default).unwrap();
+    let (w, default, store) = world_and_store(dir.path());
     let names: Vec<String> = [
         "kitchen",
         "bedrooms",
@@ -1312,8 +1321,7 @@ fn grounded_follower_trains_evaluates_and_refuses_stores_without_words() {
     );
     assert_eq!(listed, expected);
     // The evaluator rebuilds the grounded follower: the learner's last evaluation again.
-    let metrics = std::fs::read_to_string(r.join("metrics.jsonl")).unwrap();
-    let last: serde_json::Value = serde_json::from_str(metrics.lines().last().unwrap()).unwrap();
+    let last = last_evaluation(&r);
     let out = ok(run(
         "evaluator",
         &[

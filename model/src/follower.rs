@@ -646,19 +646,25 @@ pub fn clip_gradients(optimizer: &mut crate::rmsprop::RmsProp, max: f64) -> (f64
 mod tests {
     use super::*;
 
+    /// The paper's follower for 12 words and 8 visual channels at 6-d words, a 2×5
+    /// encoder, a 10-d decoder and 4 orientation values.
+    fn tiny_config() -> FollowerConfig {
+        FollowerConfig {
+            word_embedding: 6,
+            encoder_hidden: 5,
+            hidden: 10,
+            orientation: 4,
+            ..FollowerConfig::paper(12, 8)
+        }
+    }
+
     /// A selected context shares the encoded words; a step on it gives the logits and the
     /// encoder gradients of a step on a copy of the selected rows.
     #[test]
     fn a_selected_context_steps_as_a_copy_of_its_rows() {
         tch::manual_seed(3);
         let vs = nn::VarStore::new(tch::Device::Cpu);
-        let mut config = FollowerConfig::paper(12, 8);
-        (
-            config.word_embedding,
-            config.encoder_hidden,
-            config.hidden,
-            config.orientation,
-        ) = (6, 5, 10, 4);
+        let config = tiny_config();
         let f = Follower::new(&vs.root(), config);
         let tokens = Tensor::from_slice2(&[[4i64, 7, 3, 0, 0], [5, 6, 8, 9, 3], [4, 4, 3, 0, 0]]);
         let lengths = Tensor::from_slice(&[3i64, 5, 3]);
@@ -795,13 +801,7 @@ mod tests {
     fn grounded_logits_add_the_match_of_candidate_words_and_attended_words() {
         tch::manual_seed(5);
         let vs = nn::VarStore::new(tch::Device::Cpu);
-        let mut config = FollowerConfig::paper(12, 8);
-        (
-            config.word_embedding,
-            config.encoder_hidden,
-            config.hidden,
-            config.orientation,
-        ) = (6, 5, 10, 4);
+        let mut config = tiny_config();
         config.grounding = Some(Grounding {
             channels: vec![2, 3, 3],
             tokens: vec![5, 6, 7],
