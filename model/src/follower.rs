@@ -137,19 +137,45 @@ impl Grounding {
         }
         Ok((g, grounded, total))
     }
+}
+
+/// A [`Grounding`] on the model's device, its index tensors made once, and γ.
+#[derive(Debug)]
+struct WordMatch {
+    channels: Tensor,
+    tokens: Tensor,
+    /// `[pairs, 1]`.
+    weights: Tensor,
+    scale: Tensor,
+}
+
+impl WordMatch {
+    fn new(p: &nn::Path, g: &Grounding, word_embedding: i64) -> WordMatch {
+        let device = p.device();
+        WordMatch {
+            channels: Tensor::from_slice(&g.channels).to_device(device),
+            tokens: Tensor::from_slice(&g.tokens).to_device(device),
+            weights: Tensor::from_slice(&g.weights)
+                .to_kind(Kind::Float)
+                .to_device(device)
+                .unsqueeze(1),
+            scale: p.var(
+                "word_match_scale",
+                &[1],
+                nn::Init::Const(1.0 / word_embedding as f64),
+            ),
+        }
+    }
 
     /// `[D, E]`: each channel's embedding E_c from the word embeddings `words` (`[V, E]`),
     /// zero for channels that name no word.
     fn channel_embeddings(&self, words: &Tensor, dim: i64) -> Tensor {
-        let device = words.device();
-        let tokens = Tensor::from_slice(&self.tokens).to_device(device);
-        let channels = Tensor::from_slice(&self.channels).to_device(device);
-        let weights = Tensor::from_slice(&self.weights)
-            .to_kind(Kind::Float)
-            .to_device(device)
-            .unsqueeze(1);
-        let rows = words.index_select(0, &tokens) * weights;
-        Tensor::zeros([dim, words.size()[1]], (Kind::Float, device)).index_add(0, &channels, &rows)
+        let rows = words.index_select(0, &self.tokens) * &self.weights;
+        Tensor::zeros([dim, words.size()[1]], (Kind::Float, words.device())).index_add(
+            0,
+            &self.channels,
+            &rows,
+        )
     }
 }
 
@@ -403,8 +429,8 @@ pub struct Follower {
     candidate_attention: nn::Linear,
     critic_hidden: nn::Linear,
     critic_out: nn::Linear,
-    /// γ of [`Grounding`], when the config has one.
-    word_match_scale: Option<Tensor>,
+    /// The config's [`Grounding`] with its γ, when it has one.
+    word_match: Option<WordMatch>,
     tape: Tape,
 }
 
@@ -435,13 +461,10 @@ impl Follower {
             candidate_attention: linear(p / "candidate_attention", c.hidden, width, false),
             critic_hidden: linear(p / "critic_hidden", c.hidden, c.hidden, true),
             critic_out: linear(p / "critic_out", c.hidden, 1, true),
-            word_match_scale: c.grounding.as_ref().map(|_| {
-                p.var(
-                    "word_match_scale",
-                    &[1],
-                    nn::Init::Const(1.0 / c.word_embedding as f64),
-                )
-            }),
+            word_match: c
+                .grounding
+                .as_ref()
+                .map(|g| WordMatch::new(p, g, c.word_embedding)),
             tape: Tape::new(Vec::new()),
             config,
         };
@@ -585,10 +608,10 @@ impl Follower {
         let candidate_visual = self.drop_visual(&input.candidates.0, &input.visual_dropout, noise);
         let query = taped(CANDIDATE_ATTENTION, &drop(&h_tilde, d, noise));
         let mut logits = self.split_scores(&candidate_visual, &input.candidates.1, &query);
-        if let (Some(g), Some(scale)) = (&self.config.grounding, &self.word_match_scale) {
-            let channels = g.channel_embeddings(&self.embedding.ws, self.config.feature_dim);
+        if let Some(m) = &self.word_match {
+            let channels = m.channel_embeddings(&self.embedding.ws, self.config.feature_dim);
             let wanted = context.attended_embeddings(&beta).matmul(&channels.tr());
-            logits += candidate_visual.dot(&wanted) * scale;
+            logits += candidate_visual.dot(&wanted) * &m.scale;
         }
         let logits = logits.masked_fill(&input.candidate_mask.logical_not(), f64::NEG_INFINITY);
         (
@@ -830,7 +853,7 @@ mod tests {
             f.step(&context, &state, &input, None).1
         };
         let grounded = logits();
-        let scale = f.word_match_scale.as_ref().unwrap();
+        let scale = &f.word_match.as_ref().unwrap().scale;
         assert!((scale.double_value(&[0]) - 1.0 / 6.0).abs() < 1e-7);
         let _ = tch::no_grad(|| scale.shallow_clone().fill_(0.0));
         let plain = logits();
