@@ -37,7 +37,8 @@ enum Command {
     Compare {
         /// A run: LABEL=DIR (its metrics.jsonl), or DIR, optionally with ,after=N (only
         /// its evaluations after iteration N) and ,from=N (its iterations shown as N + k:
-        /// a back-translation run from a follower at iteration N); repeat for each.
+        /// a back-translation run from a follower at iteration N) and ,group=NAME (one
+        /// seed of an arm: the arms are then summed up over their seeds); repeat for each.
         #[arg(long = "run", value_name = "LABEL=DIR", required = true)]
         runs: Vec<learner::compare::Arm>,
         /// Splits of the table, seen first (the gap is the first minus the second).
