@@ -232,8 +232,9 @@ pub struct GroupResult {
     /// On the selection split: this group's mean minus the first group's (0 for the first).
     pub versus_first: f64,
     /// Whether `versus_first` is larger in size than both groups' spreads on the selection
-    /// split (false for the first group).
-    pub beyond_spreads: bool,
+    /// split; `None` for the first group and where either group has a single seed (a
+    /// spread of one seed says nothing).
+    pub beyond_spreads: Option<bool>,
 }
 
 /// The groups of a comparison, at the iterations all their runs share.
@@ -316,7 +317,7 @@ pub fn groups(arms: &[Arm], splits: &[String], select: &str) -> Result<Option<Gr
                 runs: members.iter().map(|(a, _)| a.label.clone()).collect(),
                 splits,
                 versus_first: 0.0,
-                beyond_spreads: false,
+                beyond_spreads: None,
             }
         })
         .collect();
@@ -324,7 +325,8 @@ pub fn groups(arms: &[Arm], splits: &[String], select: &str) -> Result<Option<Gr
     for g in groups.iter_mut().skip(1) {
         let this = &g.splits[select];
         g.versus_first = this.mean - first.mean;
-        g.beyond_spreads = g.versus_first.abs() > first.spread.max(this.spread);
+        let seeded = first.means.len() > 1 && this.means.len() > 1;
+        g.beyond_spreads = seeded.then(|| g.versus_first.abs() > first.spread.max(this.spread));
     }
     Ok(Some(Groups {
         iterations: shared.into_iter().collect(),
@@ -346,7 +348,7 @@ pub fn group_table(groups: &Groups, splits: &[String], select: &str) -> String {
         "Arms over their seeds, at the {} iterations every grouped run evaluated ({}): each seed's \
          mean and best SR there, the mean of the seeds with their spread (max − min) in brackets, \
          and each arm against the first on {select} (beyond both spreads: the difference is \
-         larger than either arm's spread of seed means).\n\n",
+         larger than either arm's spread of seed means; an arm of one seed has no spread).\n\n",
         iterations.len(),
         iterations.join(", ")
     );
@@ -386,7 +388,11 @@ pub fn group_table(groups: &Groups, splits: &[String], select: &str) -> String {
         if k == 0 {
             row.push_str(" – | – |");
         } else {
-            let beyond = if g.beyond_spreads { "yes" } else { "no" };
+            let beyond = match g.beyond_spreads {
+                Some(true) => "yes",
+                Some(false) => "no",
+                None => "one seed",
+            };
             write!(row, " {:+.2} | {beyond} |", pct(g.versus_first)).unwrap();
         }
         writeln!(md, "{row}").unwrap();
@@ -535,13 +541,20 @@ mod tests {
             "c0",
             &[(1200, 0.30, 0.42), (1400, 0.30, 0.42), (1600, 0.30, 0.42)],
         );
+        let c1 = run(
+            "c1",
+            &[(1200, 0.30, 0.44), (1400, 0.30, 0.40), (1600, 0.30, 0.42)],
+        );
+        let d0 = run("d0", &[(1200, 0.5, 0.5), (1400, 0.5, 0.5), (1600, 0.5, 0.5)]);
         let plain = run("plain", &[(600, 0.5, 0.5)]);
         let arms: Vec<Arm> = [
             format!("A, seed 0={a0},after=1000,group=A"),
             format!("A, seed 1={a1},group=A"),
             format!("B, seed 0={b0},from=1000,group=B"),
             format!("B, seed 1={b1},group=B,from=1000"),
-            format!("C={c0},group=C"),
+            format!("C, seed 0={c0},group=C"),
+            format!("C, seed 1={c1},group=C"),
+            format!("D={d0},group=D"),
             format!("ungrouped={plain}"),
         ]
         .iter()
@@ -552,12 +565,14 @@ mod tests {
         let md = write(&arms, &splits, "devunseen", &out, "t").unwrap();
         // Shared: 1,200, 1,400, 1,600. A's devunseen seed means .42 and .4133 (bests .44,
         // .46): 41.67 (spread 0.67), bests 45.00 (2.00); B's .48 and .46: 47.00 (2.00), 5.33
-        // above A, beyond both spreads; C one seed at .42: +0.33, inside A's 0.67.
+        // above A, beyond both spreads; C's seeds both .42: +0.33, inside A's 0.67; D has
+        // a single seed, so no spread to be beyond.
         assert!(md.contains("(1200, 1400, 1600)"), "{md}");
         for row in [
             "| A | 2 | 31.67 (0.67) | 35.00 (2.00) | 41.67 (0.67) | 45.00 (2.00) | 42.00, 41.33 | – | – |",
             "| B | 2 | 38.67 (1.33) | 40.00 (0.00) | 47.00 (2.00) | 49.00 (2.00) | 48.00, 46.00 | +5.33 | yes |",
-            "| C | 1 | 30.00 (0.00) | 30.00 (0.00) | 42.00 (0.00) | 42.00 (0.00) | 42.00 | +0.33 | no |",
+            "| C | 2 | 30.00 (0.00) | 30.00 (0.00) | 42.00 (0.00) | 43.00 (2.00) | 42.00, 42.00 | +0.33 | no |",
+            "| D | 1 | 50.00 (0.00) | 50.00 (0.00) | 50.00 (0.00) | 50.00 (0.00) | 50.00 | +8.33 | one seed |",
         ] {
             assert!(md.contains(row), "{row}\n{md}");
         }
@@ -570,9 +585,11 @@ mod tests {
             serde_json::json!(["B, seed 0", "B, seed 1"])
         );
         assert_eq!(json["groups"][1]["beyond_spreads"], serde_json::json!(true));
+        assert_eq!(json["groups"][2]["beyond_spreads"], serde_json::json!(false));
+        assert_eq!(json["groups"][3]["beyond_spreads"], serde_json::Value::Null);
         // Without groups there is no groups' table or file.
         let bare = dir.path().join("bare");
-        let md = write(&arms[5..], &splits, "devunseen", &bare, "t").unwrap();
+        let md = write(&arms[7..], &splits, "devunseen", &bare, "t").unwrap();
         assert!(!md.contains("Arms over their seeds") && !bare.with_extension("groups.json").exists());
         // Grouped runs that share no iteration are refused, naming each run's iterations.
         let late: Arm = format!("late={b0},from=5000,group=B").parse().unwrap();
