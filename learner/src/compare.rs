@@ -104,15 +104,16 @@ fn records_of(arm: &Arm) -> Result<Vec<EvalRecord>> {
         .collect())
 }
 
-/// Reads each arm's `metrics.jsonl` and picks its best evaluation on `select`.
-pub fn collect(arms: &[Arm], select: &str) -> Result<Vec<ArmResult>> {
+/// Picks each arm's best evaluation on `select` from its records (`records[k]` are
+/// `arms[k]`'s, as `records_of` reads them).
+pub fn collect(arms: &[Arm], records: &[Vec<EvalRecord>], select: &str) -> Result<Vec<ArmResult>> {
     if arms.is_empty() {
         bail!("no runs to compare (give --run LABEL=DIR)");
     }
     arms.iter()
-        .map(|arm| {
+        .zip(records)
+        .map(|(arm, records)| {
             let path = arm.dir.join("metrics.jsonl");
-            let records = records_of(arm)?;
             let sr = |r: &EvalRecord| r.splits.get(select).map(|s| s.sr);
             let best = records
                 .iter()
@@ -247,8 +248,13 @@ pub struct Groups {
 
 /// Sums up the runs that name a group (in the order groups first appear), at the
 /// iterations every grouped run evaluated on all of `splits` and `select`; `None` when no
-/// run names one.
-pub fn groups(arms: &[Arm], splits: &[String], select: &str) -> Result<Option<Groups>> {
+/// run names one. `records[k]` are `arms[k]`'s.
+pub fn groups(
+    arms: &[Arm],
+    records: &[Vec<EvalRecord>],
+    splits: &[String],
+    select: &str,
+) -> Result<Option<Groups>> {
     let mut names: Vec<&str> = Vec::new();
     for name in arms.iter().filter_map(|a| a.group.as_deref()) {
         if !names.contains(&name) {
@@ -264,9 +270,9 @@ pub fn groups(arms: &[Arm], splits: &[String], select: &str) -> Result<Option<Gr
     }
     // Each grouped run's SR per split, by iteration.
     let mut runs: Vec<(&Arm, BTreeMap<u64, Vec<f64>>)> = Vec::new();
-    for arm in arms.iter().filter(|a| a.group.is_some()) {
-        let by_iter = records_of(arm)?
-            .into_iter()
+    for (arm, records) in arms.iter().zip(records).filter(|(a, _)| a.group.is_some()) {
+        let by_iter = records
+            .iter()
             .filter_map(|r| {
                 let srs: Option<Vec<f64>> = wanted.iter().map(|s| r.splits.get(*s).map(|m| m.sr)).collect();
                 srs.map(|v| (r.iter, v))
@@ -405,10 +411,11 @@ pub fn group_table(groups: &Groups, splits: &[String], select: &str) -> String {
 /// there are any) and `out.png` (SR on `select` per iteration, one curve per run);
 /// returns the markdown.
 pub fn write(arms: &[Arm], splits: &[String], select: &str, out: &Path, title: &str) -> Result<String> {
-    let results = collect(arms, select)?;
+    let records: Vec<Vec<EvalRecord>> = arms.iter().map(records_of).collect::<Result<_>>()?;
+    let results = collect(arms, &records, select)?;
     let mut md = format!("# {title}\n\nBest evaluation of each run chosen on {select} (SR, SPL in %).\n\n");
     md.push_str(&table(&results, splits, select));
-    if let Some(groups) = groups(arms, splits, select)? {
+    if let Some(groups) = groups(arms, &records, splits, select)? {
         md.push('\n');
         md.push_str(&group_table(&groups, splits, select));
         let path = out.with_extension("groups.json");
@@ -422,14 +429,15 @@ pub fn write(arms: &[Arm], splits: &[String], select: &str, out: &Path, title: &
         .with_context(|| format!("writing {}", json_path.display()))?;
     let series: Vec<(String, Vec<(f64, f64)>)> = arms
         .iter()
-        .map(|arm| {
-            let points = records_of(arm)?
+        .zip(&records)
+        .map(|(arm, records)| {
+            let points = records
                 .iter()
                 .filter_map(|r| r.splits.get(select).map(|m| (r.iter as f64, 100.0 * m.sr)))
                 .collect();
-            Ok((arm.label.clone(), points))
+            (arm.label.clone(), points)
         })
-        .collect::<Result<_>>()?;
+        .collect();
     let png = out.with_extension("png");
     crate::curve::plot_series(&png, &format!("{select} success rate"), "SR (%)", &series)
         .map_err(|e| anyhow::anyhow!("plotting {}: {e}", png.display()))?;
