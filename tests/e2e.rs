@@ -1373,3 +1373,108 @@ fn grounded_follower_trains_evaluates_and_refuses_stores_without_words() {
         "no channel names",
     );
 }
+
+/// `learner --view-projection`: on a store whose kept geometry comes first, the checkpoint
+/// says which channels are projected and to how many values; the evaluator rebuilds the
+/// projected follower and reproduces the learner's evaluation; a resume keeps it, and
+/// --view-projection is refused with --resume and on a store whose kept group follows a
+/// dropped one; a store without channel metadata has every channel projected.
+#[test]
+fn projected_follower_trains_evaluates_and_keeps_its_projection() {
+    use sim::features::{ChannelGroup, Channels, Dtype, FeatureStore};
+    let dir = tempfile::tempdir().unwrap();
+    let (w, default, store) = world_and_store(dir.path());
+    let mut values = vec![0.0f32; store.len() * 36 * store.dim()];
+    store.read_flat(0, &mut values);
+    let group = |name: &str, start, keep| ChannelGroup {
+        name: name.into(),
+        start,
+        len: 8,
+        keep,
+        names: Vec::new(),
+        about: String::new(),
+    };
+    let write = |name: &str, groups: Vec<ChannelGroup>| {
+        let path = dir.path().join(name);
+        FeatureStore::from_f32(store.keys().to_vec(), store.dim(), values.clone())
+            .unwrap()
+            .with_channels(Channels { groups })
+            .unwrap()
+            .write(&path, Dtype::F32)
+            .unwrap();
+        path
+    };
+    let kept_first = write(
+        "kept-first.r2rf",
+        vec![group("geometry", 0, true), group("semantic", 8, false)],
+    );
+    let r = dir.path().join("run");
+    let args = [
+        "--mode",
+        "ilrl",
+        "--features",
+        &s(&kept_first),
+        "--view-projection",
+        "3",
+    ];
+    ok(learner(&w, &r, "2", &args));
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(r.join("last/manifest.json")).unwrap()).unwrap();
+    assert_eq!(
+        manifest["follower"]["projection"],
+        serde_json::json!({"from": 8, "size": 3})
+    );
+    let last = last_evaluation(&r);
+    let out = ok(run(
+        "evaluator",
+        &[
+            "run",
+            "--checkpoint",
+            &s(&r.join("last")),
+            "--data-dir",
+            &w,
+            "--features",
+            &s(&kept_first),
+            "--split",
+            "val_unseen",
+            "--json",
+            "--threads",
+            "1",
+        ],
+    ));
+    let evaluated: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(evaluated["val_unseen"]["sr"], last["val_unseen"]["sr"]);
+    assert_eq!(evaluated["val_unseen"]["nl"], last["val_unseen"]["nl"]);
+    ok(resume_to_4(&r, &[]));
+    refused(
+        resume_to_4(&r, &["--view-projection", "3"]),
+        "keeps its own projection",
+    );
+    let kept_late = write(
+        "kept-late.r2rf",
+        vec![group("semantic", 0, false), group("geometry", 8, true)],
+    );
+    let elsewhere = dir.path().join("refused");
+    refused(
+        learner(
+            &w,
+            &elsewhere,
+            "2",
+            &["--features", &s(&kept_late), "--view-projection", "3"],
+        ),
+        "the kept group `geometry` (channels 8..16) follows the dropped group `semantic`",
+    );
+    let plain = dir.path().join("plain");
+    ok(learner(
+        &w,
+        &plain,
+        "2",
+        &["--features", &s(&default), "--view-projection", "4"],
+    ));
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(plain.join("last/manifest.json")).unwrap()).unwrap();
+    assert_eq!(
+        manifest["follower"]["projection"],
+        serde_json::json!({"from": 0, "size": 4})
+    );
+}

@@ -64,6 +64,7 @@ fn small_config(vocab: &Vocab, dropout: f64) -> FollowerConfig {
         dropout,
         feature_dropout: dropout * 0.6,
         grounding: None,
+        projection: None,
     }
 }
 

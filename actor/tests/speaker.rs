@@ -457,6 +457,7 @@ fn small_follower(vocab: &Vocab) -> FollowerConfig {
         dropout: 0.3,
         feature_dropout: 0.2,
         grounding: None,
+        projection: None,
     }
 }
 

@@ -99,6 +99,10 @@ pub struct BenchReport {
     pub decoder_steps: f64,
     pub batch: usize,
     pub feature_dim: usize,
+    /// `--view-projection`: the projected size of the store's dropped channels (absent:
+    /// the paper's follower).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub view_projection: Option<i64>,
     pub hidden: i64,
     pub threads: i32,
     pub timed_iterations: usize,
@@ -137,6 +141,7 @@ pub fn run(
     features: Option<&Path>,
     threads: i32,
     actors: BenchActors,
+    view_projection: Option<i64>,
 ) -> Result<BenchReport> {
     tch::set_num_threads(threads);
     tch::manual_seed(0);
@@ -165,6 +170,16 @@ pub fn run(
     let split = Split::load(&data_dir, "train", &world)?;
     let vocab = Vocab::build(split.episodes.iter().map(|e| e.instruction.as_str()), 5);
     let featurizer = Featurizer::new(&store, &world, ORIENTATION, Device::Cpu)?;
+    let mut config = FollowerConfig::paper(vocab.len() as i64, store.dim() as i64);
+    if let Some(size) = view_projection {
+        if mode == BenchMode::Speaker {
+            anyhow::bail!("--view-projection applies to the follower's modes (ilrl, bt)");
+        }
+        config.projection = Some(
+            model::ViewProjection::of_channels(store.channels(), store.dim() as i64, size)
+                .map_err(|e| anyhow::anyhow!("{data}: {e}"))?,
+        );
+    }
     let remote = if actors.actors > 0 {
         if mode == BenchMode::Speaker {
             anyhow::bail!("--actors applies to the follower's modes (ilrl, bt)");
@@ -190,8 +205,8 @@ pub fn run(
             &world,
             &split,
             &vocab,
-            &store,
             featurizer,
+            config,
             mode,
             actors,
             remote.as_ref(),
@@ -237,6 +252,7 @@ pub fn run(
         decoder_steps: steps as f64 / TIMED as f64,
         batch: 64,
         feature_dim: store.dim(),
+        view_projection,
         hidden: 512,
         threads,
         timed_iterations: TIMED,
@@ -313,15 +329,13 @@ fn bench_trainer<'a>(
     world: &'a World,
     split: &Split,
     vocab: &'a Vocab,
-    store: &FeatureStore,
     featurizer: Featurizer,
+    config: FollowerConfig,
     train_mode: Mode,
     vs: &nn::VarStore,
 ) -> Trainer<'a> {
-    let follower = Follower::new(
-        &vs.root(),
-        FollowerConfig::paper(vocab.len() as i64, store.dim() as i64),
-    );
+    let feature_dim = config.feature_dim;
+    let follower = Follower::new(&vs.root(), config);
     let trainer = Trainer::new(
         world,
         featurizer,
@@ -338,7 +352,7 @@ fn bench_trainer<'a>(
     let speaker_vs = nn::VarStore::new(Device::Cpu);
     let speaker = Speaker::new(
         &speaker_vs.root(),
-        SpeakerConfig::paper(vocab.len() as i64, store.dim() as i64),
+        SpeakerConfig::paper(vocab.len() as i64, feature_dim),
     );
     trainer.with_back_translation(
         world,
@@ -356,8 +370,8 @@ fn follower_iterations(
     world: &World,
     split: &Split,
     vocab: &Vocab,
-    store: &FeatureStore,
     featurizer: Featurizer,
+    config: FollowerConfig,
     mode: BenchMode,
     actors: BenchActors,
     remote: Option<&(PathBuf, PathBuf)>,
@@ -369,10 +383,9 @@ fn follower_iterations(
     } else {
         Mode::Ilrl
     };
-    let mut trainer = bench_trainer(world, split, vocab, store, featurizer, train_mode, &vs);
+    let mut trainer = bench_trainer(world, split, vocab, featurizer, config.clone(), train_mode, &vs);
     let mut optimizer = RmsProp::new(vs.variables(), 1e-4);
     if let Some((data_dir, features)) = remote {
-        let config = FollowerConfig::paper(vocab.len() as i64, store.dim() as i64);
         trainer.use_remote(bench_remote(
             world,
             &vs,

@@ -354,6 +354,22 @@ fn load_inputs(
         );
         config.grounding = Some(grounding);
     }
+    if let Some(size) = explicit.view_projection {
+        if resumed.is_some() || init.is_some() {
+            bail!(
+                "--view-projection {size}: a checkpoint's follower keeps its own projection; --view-projection builds a new follower"
+            );
+        }
+        let projection = model::ViewProjection::of_channels(store.channels(), store.dim() as i64, size)
+            .map_err(|e| anyhow!("{}: {e}", record.features.display()))?;
+        tracing::info!(
+            "--view-projection {size}: channels {}..{} projected to {size}, the {} before them kept",
+            projection.from,
+            store.dim(),
+            projection.from
+        );
+        config.projection = Some(projection);
+    }
     Ok(Inputs {
         world,
         store,

@@ -174,6 +174,13 @@ pub struct Options {
     /// [default: none, the paper's follower].
     #[arg(long, value_delimiter = ',', value_name = "GROUPS")]
     pub ground: Option<Vec<String>>,
+    /// A learnt linear projection of a new follower's visual channels to P values before
+    /// the decoder reads them (an addition to the paper's model): the store's kept channels
+    /// (geometry) pass through, the rest (objects, caption words) are projected; the
+    /// decoder's sizes follow the projected width. Saved with the follower; --resume and
+    /// --init keep the checkpoint's [default: none, the paper's follower].
+    #[arg(long, value_name = "P")]
+    pub view_projection: Option<i64>,
     /// Training iterations [default: 2000].
     #[arg(long)]
     pub iters: Option<u64>,
@@ -376,6 +383,7 @@ impl Options {
             train_split: self.train_split.or(base.train_split),
             mode: self.mode.or(base.mode),
             ground: self.ground.or(base.ground),
+            view_projection: self.view_projection.or(base.view_projection),
             iters: self.iters.or(base.iters),
             feature_dropout: self.feature_dropout.or(base.feature_dropout),
             dropout: self.dropout.or(base.dropout),

@@ -53,6 +53,69 @@ pub struct FollowerConfig {
     /// model: see [`Grounding`]). None: the paper's follower.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub grounding: Option<Grounding>,
+    /// A learnt linear projection of the visual channels before the decoder reads them
+    /// (not the paper's model: see [`ViewProjection`]). None: the paper's follower.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub projection: Option<ViewProjection>,
+}
+
+/// A learnt projection of the visual channels `from..D` (a semantic store's objects and
+/// caption words) to `size` values, an addition to the paper's decoder, which reads
+/// every channel of a view directly. The channels before `from` (the kept geometry) pass
+/// through, so the decoder reads each view as f' = [f_{<from}; M f_{≥from}] with M of
+/// `size × (D − from)`, shared by the view attention, the LSTM input and the candidate
+/// scores. The decoder's sizes follow the projected width `from + size`.
+///
+/// M is linear, so nothing projects the 36 views: a score f'·q is f·[q_{<from}; Mᵀ q_{≥from}]
+/// and the attended f̃' is [f̃_{<from}; M f̃_{≥from}], one product of M per query and per
+/// attended view, read on the raw (f16, in place) rows. Feature and environmental dropout
+/// act on the raw channels, before M.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ViewProjection {
+    pub from: i64,
+    pub size: i64,
+}
+
+impl ViewProjection {
+    /// The projection of a store's dropped channels to `size` values: they follow its kept
+    /// channels (`channels`' kept groups must come first); a store without channel
+    /// metadata has every channel projected.
+    pub fn of_channels(
+        channels: Option<&sim::features::Channels>,
+        dim: i64,
+        size: i64,
+    ) -> Result<ViewProjection, String> {
+        if size < 1 {
+            return Err(format!(
+                "--view-projection {size}: the projected size must be at least 1"
+            ));
+        }
+        let mut groups: Vec<&sim::features::ChannelGroup> =
+            channels.map(|c| c.groups.iter().collect()).unwrap_or_default();
+        groups.sort_by_key(|g| g.start);
+        let from = match groups.iter().find(|g| !g.keep) {
+            Some(first) => first.start as i64,
+            None if groups.is_empty() => 0,
+            None => dim,
+        };
+        if let Some(late) = groups.iter().skip_while(|g| g.keep).find(|g| g.keep) {
+            let first = groups.iter().find(|g| !g.keep).map_or("", |g| g.name.as_str());
+            return Err(format!(
+                "--view-projection: the kept group `{}` (channels {}..{}) follows the dropped group `{first}`; \
+                 the projection passes the kept channels through only when they come first",
+                late.name,
+                late.start,
+                late.start + late.len
+            ));
+        }
+        if from >= dim {
+            return Err(format!(
+                "--view-projection: every one of the store's {dim} channels is kept; nothing to project"
+            ));
+        }
+        Ok(ViewProjection { from, size })
+    }
 }
 
 /// Word grounding of candidates, an addition to the paper's decoder: some visual channels
@@ -232,11 +295,19 @@ impl FollowerConfig {
             dropout: 0.5,
             feature_dropout: 0.3,
             grounding: None,
+            projection: None,
         }
     }
-    /// Values per view or candidate: D + orientation.
+    /// Visual values per view as the decoder reads them: D, or `from + size` projected.
+    pub fn view_dim(&self) -> i64 {
+        self.projection
+            .as_ref()
+            .map_or(self.feature_dim, |p| p.from + p.size)
+    }
+
+    /// Values per view or candidate as the decoder reads them: visual + orientation.
     pub fn feature_width(&self) -> i64 {
-        self.feature_dim + self.orientation
+        self.view_dim() + self.orientation
     }
 }
 
@@ -431,6 +502,8 @@ pub struct Follower {
     critic_out: nn::Linear,
     /// The config's [`Grounding`] with its γ, when it has one.
     word_match: Option<WordMatch>,
+    /// M of the config's [`ViewProjection`], `[size, D − from]`, when it has one.
+    view_projection: Option<Tensor>,
     tape: Tape,
 }
 
@@ -465,6 +538,17 @@ impl Follower {
                 .grounding
                 .as_ref()
                 .map(|g| WordMatch::new(p, g, c.word_embedding)),
+            // N(0, 1/size): a projected view keeps the norm of its raw channels on average.
+            view_projection: c.projection.as_ref().map(|v| {
+                p.var(
+                    "view_projection",
+                    &[v.size, c.feature_dim - v.from],
+                    nn::Init::Randn {
+                        mean: 0.0,
+                        stdev: 1.0 / (v.size as f64).sqrt(),
+                    },
+                )
+            }),
             tape: Tape::new(Vec::new()),
             config,
         };
@@ -561,13 +645,38 @@ impl Follower {
     }
 
     /// Scores `[B, N]` of features f = [visual; orientation] against a projected query
-    /// q = [q_v; q_o]: f·q = visual·q_v + orientation·q_o.
+    /// q = [q_v; q_o]: f·q = visual·q_v + orientation·q_o (visual·q_v on the raw channels
+    /// under a [`ViewProjection`]).
     fn split_scores(&self, visual: &Visual, orientation: &Tensor, query: &Tensor) -> Tensor {
-        let (d, o) = (self.config.feature_dim, self.config.orientation);
+        let (d, o) = (self.config.view_dim(), self.config.orientation);
         // One split, not two narrows: autograd joins a split's gradients in one copy, where
         // each narrow's backward zero-fills a full-width gradient that is then summed.
         let q = query.split_with_sizes([d, o], 1);
-        visual.dot(&q[0]) + scores(orientation, &q[1])
+        visual.dot(&self.raw_query(&q[0])) + scores(orientation, &q[1])
+    }
+
+    /// `[B, D]`: the query on raw channels whose scores equal those of `q` (`[B, view_dim]`)
+    /// on projected views, [q_{<from}; Mᵀ q_{≥from}].
+    fn raw_query(&self, q: &Tensor) -> Tensor {
+        match (&self.view_projection, &self.config.projection) {
+            (Some(m), Some(v)) => {
+                let parts = q.split_with_sizes([v.from, v.size], 1);
+                Tensor::cat(&[&parts[0], &parts[1].matmul(m)], 1)
+            }
+            _ => q.shallow_clone(),
+        }
+    }
+
+    /// `[B, view_dim]`: raw visual values `x` (`[B, D]`) as the decoder reads them,
+    /// [x_{<from}; M x_{≥from}].
+    fn project(&self, x: &Tensor) -> Tensor {
+        match (&self.view_projection, &self.config.projection) {
+            (Some(m), Some(v)) => {
+                let parts = x.split_with_sizes([v.from, self.config.feature_dim - v.from], 1);
+                Tensor::cat(&[&parts[0], &parts[1].matmul(&m.tr())], 1)
+            }
+            _ => x.shallow_clone(),
+        }
     }
 
     /// One decoder step: the new state and the masked candidate logits `[B, K]`.
@@ -592,7 +701,7 @@ impl Follower {
         let alpha = self
             .split_scores(&visual, orientation, &query)
             .softmax(1, Kind::Float);
-        let attended_visual = visual.mix(&alpha);
+        let attended_visual = self.project(&visual.mix(&alpha));
         let attended_orientation = alpha.unsqueeze(1).bmm(orientation).squeeze_dim(1);
         let lstm_input = Tensor::cat(&[&attended_visual, &attended_orientation, &action], 1);
         let (h, cell) = self.decoder.step_taped(
@@ -869,5 +978,113 @@ mod tests {
             );
         }
         assert_eq!(grounded.double_value(&[0, 2]), f64::NEG_INFINITY);
+    }
+
+    /// The kept channels before the first dropped one pass through; a store without
+    /// channel metadata has all of them projected; a kept group after a dropped one, an
+    /// all-kept store and a size of 0 are refused.
+    #[test]
+    fn a_projection_starts_at_the_first_dropped_channel() {
+        let channels = grounding_store();
+        let v = ViewProjection::of_channels(Some(&channels), 8, 3).unwrap();
+        assert_eq!(v, ViewProjection { from: 2, size: 3 });
+        assert_eq!(
+            ViewProjection::of_channels(None, 8, 4).unwrap(),
+            ViewProjection { from: 0, size: 4 }
+        );
+        let mut late = channels.clone();
+        late.groups[2].keep = true;
+        let e = ViewProjection::of_channels(Some(&late), 8, 3).unwrap_err();
+        assert!(
+            e.contains("`captions` (channels 6..8) follows the dropped group `objects`"),
+            "{e}"
+        );
+        let mut all = channels.clone();
+        all.groups.iter_mut().for_each(|g| g.keep = true);
+        let e = ViewProjection::of_channels(Some(&all), 8, 3).unwrap_err();
+        assert!(e.contains("every one of the store's 8 channels is kept"), "{e}");
+        let e = ViewProjection::of_channels(Some(&channels), 8, 0).unwrap_err();
+        assert!(e.contains("at least 1"), "{e}");
+    }
+
+    /// A follower with a projection steps exactly as the paper's follower, with the same
+    /// weights, on views projected by hand, [f_{<2}; M f_{≥2}], whether it reads the raw
+    /// views as f16 rows or dense; and M gets a gradient.
+    #[test]
+    fn a_projected_follower_reads_views_as_the_plain_one_reads_projected_views() {
+        tch::manual_seed(9);
+        let mut config = tiny_config();
+        config.projection = Some(ViewProjection { from: 2, size: 3 });
+        assert_eq!(config.feature_width(), 2 + 3 + 4);
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let projected = Follower::new(&vs.root(), config.clone());
+        let mut plain_vs = nn::VarStore::new(tch::Device::Cpu);
+        let plain = Follower::new(
+            &plain_vs.root(),
+            FollowerConfig {
+                feature_dim: 5,
+                projection: None,
+                ..config
+            },
+        );
+        plain_vs.copy(&vs).unwrap();
+        let m = projected.view_projection.as_ref().unwrap().shallow_clone();
+        let by_hand = |x: &Tensor| {
+            let (b, n, _) = x.size3().unwrap();
+            let flat = x.view([b * n, 8]);
+            let rest = flat.narrow(1, 2, 6).matmul(&m.tr());
+            Tensor::cat(&[flat.narrow(1, 0, 2), rest], 1).view([b, n, 5])
+        };
+        let cpu = (Kind::Float, tch::Device::Cpu);
+        let half = |shape: [i64; 3]| Tensor::randn(shape, cpu).to_kind(Kind::Half);
+        let (views, candidates) = (half([2, 36, 8]), half([2, 3, 8]));
+        let orientation = (Tensor::randn([2, 36, 4], cpu), Tensor::randn([2, 3, 4], cpu));
+        let input = |panorama: Visual, candidates: Visual| StepInput {
+            previous_action: Tensor::ones([2, 4], cpu),
+            panorama: (panorama, orientation.0.shallow_clone()),
+            candidates: (candidates, orientation.1.shallow_clone()),
+            candidate_mask: Tensor::from_slice2(&[[true, true, false], [true, true, true]]),
+            visual_dropout: VisualDropout::Applied,
+        };
+        let tokens = Tensor::from_slice2(&[[4i64, 7, 3, 0], [5, 6, 8, 9]]);
+        let lengths = Tensor::from_slice(&[3i64, 4]);
+        let step = |f: &Follower, input: &StepInput| {
+            let (context, state) = f.encode(&tokens, &lengths, None);
+            let (next, logits) = f.step(&context, &state, input, None);
+            (next.h_tilde, logits)
+        };
+        let dense = |x: &Tensor| x.to_kind(Kind::Float);
+        let (want_h, want_logits) = tch::no_grad(|| {
+            step(
+                &plain,
+                &input(
+                    Visual::Dense(by_hand(&dense(&views))),
+                    Visual::Dense(by_hand(&dense(&candidates))),
+                ),
+            )
+        });
+        let rows = input(
+            Visual::Rows(crate::rows::Rows::of_values(&views, 1.0)),
+            Visual::Rows(crate::rows::Rows::of_values(&candidates, 1.0)),
+        );
+        let dense_input = input(Visual::Dense(dense(&views)), Visual::Dense(dense(&candidates)));
+        for read in [&rows, &dense_input] {
+            let (h, logits) = step(&projected, read);
+            assert!(h.allclose(&want_h, 1e-5, 1e-6, false));
+            let finite = want_logits.isfinite();
+            assert!(
+                logits.masked_select(&finite).allclose(
+                    &want_logits.masked_select(&finite),
+                    1e-5,
+                    1e-5,
+                    false
+                ),
+                "{logits} against {want_logits}"
+            );
+            assert_eq!(logits.double_value(&[0, 2]), f64::NEG_INFINITY);
+            let loss = logits.masked_select(&finite).sum(Kind::Float) + h.sum(Kind::Float);
+            let grad = Tensor::run_backward(&[loss], &[&m], false, false).remove(0);
+            assert!(grad.abs().sum(Kind::Float).double_value(&[]) > 0.0);
+        }
     }
 }

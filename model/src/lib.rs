@@ -18,7 +18,7 @@ pub mod rows;
 pub mod speaker;
 pub mod vocab;
 
-pub use follower::{Follower, FollowerConfig, Grounding};
+pub use follower::{Follower, FollowerConfig, Grounding, ViewProjection};
 pub use vocab::Vocab;
 
 /// `cpu` or `cuda` (the first CUDA device, when libtorch sees one).

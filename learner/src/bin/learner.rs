@@ -84,6 +84,10 @@ enum Command {
         /// Asynchronous actors with this lag bound.
         #[arg(long)]
         max_lag: Option<u64>,
+        /// The follower with `learner --view-projection P` (its store's dropped channels
+        /// projected to P values).
+        #[arg(long, value_name = "P")]
+        view_projection: Option<i64>,
         #[arg(long)]
         json: bool,
     },
@@ -132,6 +136,7 @@ fn run(cli: Cli) -> Result<()> {
         actors,
         transport,
         max_lag,
+        view_projection,
         json,
     }) = cli.command
     {
@@ -167,6 +172,7 @@ fn run(cli: Cli) -> Result<()> {
             features.as_deref(),
             threads,
             actors,
+            view_projection,
         )?;
         let text = serde_json::to_string(&report)?;
         if json {
