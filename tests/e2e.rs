@@ -1231,6 +1231,32 @@ fn lookahead_store_reports_its_neighbours_and_refuses_a_store_missing_a_viewpoin
     );
 }
 
+/// `evaluator run` on the run's last checkpoint gives its last evaluation on val_unseen
+/// (SR and NL): the evaluator rebuilds the follower the checkpoint describes.
+fn evaluator_repeats_the_last_evaluation(r: &Path, w: &str, features: &Path) {
+    let last = last_evaluation(r);
+    let out = ok(run(
+        "evaluator",
+        &[
+            "run",
+            "--checkpoint",
+            &s(&r.join("last")),
+            "--data-dir",
+            w,
+            "--features",
+            &s(features),
+            "--split",
+            "val_unseen",
+            "--json",
+            "--threads",
+            "1",
+        ],
+    ));
+    let evaluated: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(evaluated["val_unseen"]["sr"], last["val_unseen"]["sr"]);
+    assert_eq!(evaluated["val_unseen"]["nl"], last["val_unseen"]["nl"]);
+}
+
 /// `learner --ground`: a store whose `words` group names words trains a grounded follower
 /// whose checkpoint lists exactly the channels whose names are in its vocabulary; the
 /// evaluator rebuilds it and reproduces the learner's evaluation; a resume keeps it, and
@@ -1321,27 +1347,7 @@ fn grounded_follower_trains_evaluates_and_refuses_stores_without_words() {
     );
     assert_eq!(listed, expected);
     // The evaluator rebuilds the grounded follower: the learner's last evaluation again.
-    let last = last_evaluation(&r);
-    let out = ok(run(
-        "evaluator",
-        &[
-            "run",
-            "--checkpoint",
-            &s(&r.join("last")),
-            "--data-dir",
-            &w,
-            "--features",
-            &s(&named),
-            "--split",
-            "val_unseen",
-            "--json",
-            "--threads",
-            "1",
-        ],
-    ));
-    let evaluated: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(evaluated["val_unseen"]["sr"], last["val_unseen"]["sr"]);
-    assert_eq!(evaluated["val_unseen"]["nl"], last["val_unseen"]["nl"]);
+    evaluator_repeats_the_last_evaluation(&r, &w, &named);
     ok(resume_to_4(&r, &[]));
     refused(resume_to_4(&r, &["--ground", "words"]), "keeps its own grounding");
     let elsewhere = dir.path().join("refused");
@@ -1424,27 +1430,7 @@ fn projected_follower_trains_evaluates_and_keeps_its_projection() {
         manifest["follower"]["projection"],
         serde_json::json!({"from": 8, "size": 3})
     );
-    let last = last_evaluation(&r);
-    let out = ok(run(
-        "evaluator",
-        &[
-            "run",
-            "--checkpoint",
-            &s(&r.join("last")),
-            "--data-dir",
-            &w,
-            "--features",
-            &s(&kept_first),
-            "--split",
-            "val_unseen",
-            "--json",
-            "--threads",
-            "1",
-        ],
-    ));
-    let evaluated: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(evaluated["val_unseen"]["sr"], last["val_unseen"]["sr"]);
-    assert_eq!(evaluated["val_unseen"]["nl"], last["val_unseen"]["nl"]);
+    evaluator_repeats_the_last_evaluation(&r, &w, &kept_first);
     ok(resume_to_4(&r, &[]));
     refused(
         resume_to_4(&r, &["--view-projection", "3"]),
