@@ -502,8 +502,9 @@ pub struct Follower {
     critic_out: nn::Linear,
     /// The config's [`Grounding`] with its γ, when it has one.
     word_match: Option<WordMatch>,
-    /// M of the config's [`ViewProjection`], `[size, D − from]`, when it has one.
-    view_projection: Option<Tensor>,
+    /// M of the config's [`ViewProjection`], `[size, D − from]`, and its `from`, when it
+    /// has one.
+    view_projection: Option<(Tensor, i64)>,
     tape: Tape,
 }
 
@@ -540,14 +541,15 @@ impl Follower {
                 .map(|g| WordMatch::new(p, g, c.word_embedding)),
             // N(0, 1/size): a projected view keeps the norm of its raw channels on average.
             view_projection: c.projection.as_ref().map(|v| {
-                p.var(
+                let m = p.var(
                     "view_projection",
                     &[v.size, c.feature_dim - v.from],
                     nn::Init::Randn {
                         mean: 0.0,
                         stdev: 1.0 / (v.size as f64).sqrt(),
                     },
-                )
+                );
+                (m, v.from)
             }),
             tape: Tape::new(Vec::new()),
             config,
@@ -658,24 +660,24 @@ impl Follower {
     /// `[B, D]`: the query on raw channels whose scores equal those of `q` (`[B, view_dim]`)
     /// on projected views, [q_{<from}; Mᵀ q_{≥from}].
     fn raw_query(&self, q: &Tensor) -> Tensor {
-        match (&self.view_projection, &self.config.projection) {
-            (Some(m), Some(v)) => {
-                let parts = q.split_with_sizes([v.from, v.size], 1);
+        match &self.view_projection {
+            Some((m, from)) => {
+                let parts = q.split_with_sizes([*from, m.size()[0]], 1);
                 Tensor::cat(&[&parts[0], &parts[1].matmul(m)], 1)
             }
-            _ => q.shallow_clone(),
+            None => q.shallow_clone(),
         }
     }
 
     /// `[B, view_dim]`: raw visual values `x` (`[B, D]`) as the decoder reads them,
     /// [x_{<from}; M x_{≥from}].
     fn project(&self, x: &Tensor) -> Tensor {
-        match (&self.view_projection, &self.config.projection) {
-            (Some(m), Some(v)) => {
-                let parts = x.split_with_sizes([v.from, self.config.feature_dim - v.from], 1);
+        match &self.view_projection {
+            Some((m, from)) => {
+                let parts = x.split_with_sizes([*from, m.size()[1]], 1);
                 Tensor::cat(&[&parts[0], &parts[1].matmul(&m.tr())], 1)
             }
-            _ => x.shallow_clone(),
+            None => x.shallow_clone(),
         }
     }
 
@@ -1028,7 +1030,7 @@ mod tests {
             },
         );
         plain_vs.copy(&vs).unwrap();
-        let m = projected.view_projection.as_ref().unwrap().shallow_clone();
+        let m = projected.view_projection.as_ref().unwrap().0.shallow_clone();
         let by_hand = |x: &Tensor| {
             let (b, n, _) = x.size3().unwrap();
             let flat = x.view([b * n, 8]);
