@@ -326,6 +326,31 @@ fn dropout_flags_set_the_followers_rates_and_a_resume_keeps_them() {
     );
 }
 
+/// `--model large` trains a follower of the large sizes, which its checkpoint records,
+/// the evaluator builds again (repeating the run's evaluation) and a resume keeps.
+#[test]
+fn large_model_trains_and_its_checkpoint_keeps_its_sizes() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = world(dir.path());
+    let r = dir.path().join("large");
+    ok(learner(&w, &r, "2", &["--mode", "il", "--model", "large"]));
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(r.join("last/manifest.json")).unwrap()).unwrap();
+    assert_eq!(
+        (
+            &manifest["follower"]["encoder_hidden"],
+            &manifest["follower"]["hidden"]
+        ),
+        (&serde_json::json!(512), &serde_json::json!(1024))
+    );
+    evaluator_repeats_the_last_evaluation(&r, &w, &Path::new(&w).join("features/default.r2rf"));
+    refused(
+        resume_to_4(&r, &["--model", "paper"]),
+        "--model paper: the checkpoint's follower has other sizes",
+    );
+    ok(resume_to_4(&r, &[]));
+}
+
 /// The last line of a run's metrics.jsonl (its last evaluation).
 fn last_evaluation(run: &Path) -> serde_json::Value {
     let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();

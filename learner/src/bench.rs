@@ -20,6 +20,7 @@ use sim::features::FeatureStore;
 use tch::{Device, nn};
 use transport::ActorLink;
 
+use crate::settings::ModelSize;
 use crate::{Mix, Mode, ORIENTATION, Trainer};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
@@ -103,6 +104,9 @@ pub struct BenchReport {
     /// the paper's follower).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub view_projection: Option<i64>,
+    /// `--model`: the follower's (or speaker's) sizes.
+    #[serde(default)]
+    pub model: ModelSize,
     pub hidden: i64,
     pub threads: i32,
     pub timed_iterations: usize,
@@ -142,6 +146,7 @@ pub fn run(
     threads: i32,
     actors: BenchActors,
     view_projection: Option<i64>,
+    model: ModelSize,
 ) -> Result<BenchReport> {
     tch::set_num_threads(threads);
     tch::manual_seed(0);
@@ -170,7 +175,12 @@ pub fn run(
     let split = Split::load(&data_dir, "train", &world)?;
     let vocab = Vocab::build(split.episodes.iter().map(|e| e.instruction.as_str()), 5);
     let featurizer = Featurizer::new(&store, &world, ORIENTATION, Device::Cpu)?;
-    let mut config = FollowerConfig::paper(vocab.len() as i64, store.dim() as i64);
+    let mut config = model.follower(vocab.len() as i64, store.dim() as i64);
+    let speaker_config = model.speaker(vocab.len() as i64, store.dim() as i64);
+    let hidden = match mode {
+        BenchMode::Speaker => speaker_config.hidden,
+        _ => config.hidden,
+    };
     if let Some(size) = view_projection {
         if mode == BenchMode::Speaker {
             anyhow::bail!("--view-projection applies to the follower's modes (ilrl, bt)");
@@ -200,13 +210,13 @@ pub fn run(
         None
     };
     let measured = match mode {
-        BenchMode::Speaker => speaker_iterations(&world, &split, &vocab, &store, featurizer)?,
+        BenchMode::Speaker => speaker_iterations(&world, &split, &vocab, speaker_config, featurizer)?,
         _ => follower_iterations(
             &world,
             &split,
             &vocab,
             featurizer,
-            config,
+            (config, speaker_config),
             mode,
             actors,
             remote.as_ref(),
@@ -253,7 +263,8 @@ pub fn run(
         batch: 64,
         feature_dim: store.dim(),
         view_projection,
-        hidden: 512,
+        model,
+        hidden,
         threads,
         timed_iterations: TIMED,
     })
@@ -323,18 +334,18 @@ fn bench_remote(
     crate::remote::Remote::start(&d, info, variables, data_dir, features)
 }
 
-/// The benchmark's trainer: the paper's follower in `vs`, in-process rollouts of
-/// `train_mode`, and for back translation an untrained speaker over the split's routes.
+/// The benchmark's trainer: a follower of `config` in `vs`, in-process rollouts of
+/// `train_mode`, and for back translation an untrained speaker of `speaker_config` over
+/// the split's routes.
 fn bench_trainer<'a>(
     world: &'a World,
     split: &Split,
     vocab: &'a Vocab,
     featurizer: Featurizer,
-    config: FollowerConfig,
+    (config, speaker_config): (FollowerConfig, SpeakerConfig),
     train_mode: Mode,
     vs: &nn::VarStore,
 ) -> Trainer<'a> {
-    let feature_dim = config.feature_dim;
     let follower = Follower::new(&vs.root(), config);
     let trainer = Trainer::new(
         world,
@@ -350,10 +361,7 @@ fn bench_trainer<'a>(
         return trainer;
     }
     let speaker_vs = nn::VarStore::new(Device::Cpu);
-    let speaker = Speaker::new(
-        &speaker_vs.root(),
-        SpeakerConfig::paper(vocab.len() as i64, feature_dim),
-    );
+    let speaker = Speaker::new(&speaker_vs.root(), speaker_config);
     trainer.with_back_translation(
         world,
         (speaker, speaker_vs),
@@ -371,7 +379,7 @@ fn follower_iterations(
     split: &Split,
     vocab: &Vocab,
     featurizer: Featurizer,
-    config: FollowerConfig,
+    (config, speaker_config): (FollowerConfig, SpeakerConfig),
     mode: BenchMode,
     actors: BenchActors,
     remote: Option<&(PathBuf, PathBuf)>,
@@ -383,7 +391,15 @@ fn follower_iterations(
     } else {
         Mode::Ilrl
     };
-    let mut trainer = bench_trainer(world, split, vocab, featurizer, config.clone(), train_mode, &vs);
+    let mut trainer = bench_trainer(
+        world,
+        split,
+        vocab,
+        featurizer,
+        (config.clone(), speaker_config),
+        train_mode,
+        &vs,
+    );
     let mut optimizer = RmsProp::new(vs.variables(), 1e-4);
     if let Some((data_dir, features)) = remote {
         trainer.use_remote(bench_remote(
@@ -530,14 +546,11 @@ fn speaker_iterations(
     world: &World,
     split: &Split,
     vocab: &Vocab,
-    store: &FeatureStore,
+    config: SpeakerConfig,
     featurizer: Featurizer,
 ) -> Result<Measured> {
     let vs = nn::VarStore::new(Device::Cpu);
-    let speaker = Speaker::new(
-        &vs.root(),
-        SpeakerConfig::paper(vocab.len() as i64, store.dim() as i64),
-    );
+    let speaker = Speaker::new(&vs.root(), config);
     let mut optimizer = Adam::new(vs.variables(), 1e-4);
     let mut stream = actor::EpisodeStream::new(split.episodes.len(), 0);
     let mut per_iter = Vec::with_capacity(TIMED);

@@ -63,6 +63,9 @@ pub enum ModelSize {
     /// 32-d words, a 2×32 encoder, a 64-d decoder (the speaker: 32, 64): tests and quick
     /// trials.
     Small,
+    /// Not the paper's: 256-d words, a 2×512 encoder, a 1,024-d decoder (the speaker:
+    /// 256, 1,024), the paper's architecture and dropout rates otherwise.
+    Large,
 }
 
 impl ModelSize {
@@ -70,6 +73,7 @@ impl ModelSize {
         match self {
             ModelSize::Paper => model::FollowerConfig::paper(vocab_size, feature_dim),
             ModelSize::Small => model::FollowerConfig::small(vocab_size, feature_dim),
+            ModelSize::Large => model::FollowerConfig::large(vocab_size, feature_dim),
         }
     }
 
@@ -77,6 +81,7 @@ impl ModelSize {
         match self {
             ModelSize::Paper => model::speaker::SpeakerConfig::paper(vocab_size, feature_dim),
             ModelSize::Small => model::speaker::SpeakerConfig::small(vocab_size, feature_dim),
+            ModelSize::Large => model::speaker::SpeakerConfig::large(vocab_size, feature_dim),
         }
     }
 
@@ -240,8 +245,9 @@ pub struct Options {
     /// RL reward: paper (±3, distance decrease) or released (±2, ±1) [default: paper].
     #[arg(long, value_enum)]
     pub reward: Option<Reward>,
-    /// Sizes of a new follower: paper, or small (32-d words, 2×32 encoder, 64-d decoder:
-    /// tests and quick trials). --resume and --init keep the checkpoint's [default: paper].
+    /// Sizes of a new follower: paper, small (32-d words, 2×32 encoder, 64-d decoder:
+    /// tests and quick trials) or large (2×512 encoder, 1,024-d decoder: not the paper's).
+    /// --resume and --init keep the checkpoint's [default: paper].
     #[arg(long, value_enum)]
     pub model: Option<ModelSize>,
     /// --mode bt: the follower checkpoint to fine-tune (e.g. an IL+RL run's best/).
@@ -838,6 +844,57 @@ impl RunRecord {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `--model large` is the paper's follower with a 2×512 encoder and a 1,024-d decoder
+    /// (its word, action, orientation sizes and rates), and a checkpoint of another size
+    /// is not continued as it.
+    #[test]
+    fn the_large_model_doubles_the_papers_lstms_and_nothing_else() {
+        let (paper, large) = (
+            ModelSize::Paper.follower(300, 80),
+            ModelSize::Large.follower(300, 80),
+        );
+        assert_eq!((large.encoder_hidden, large.hidden), (512, 1024));
+        assert_eq!(
+            model::FollowerConfig {
+                encoder_hidden: 256,
+                hidden: 512,
+                ..large.clone()
+            },
+            paper
+        );
+        let speaker = ModelSize::Large.speaker(300, 80);
+        assert_eq!(
+            (speaker.hidden, speaker.word_embedding),
+            (1024, ModelSize::Paper.speaker(300, 80).word_embedding)
+        );
+        let e = ModelSize::sizes(
+            Some(ModelSize::Large),
+            Some(paper.clone()),
+            large.clone(),
+            "follower",
+        )
+        .expect_err("other sizes");
+        assert!(
+            e.to_string()
+                .contains("--model large: the checkpoint's follower has other sizes"),
+            "{e}"
+        );
+        assert_eq!(
+            ModelSize::sizes(
+                Some(ModelSize::Large),
+                Some(large.clone()),
+                large.clone(),
+                "follower"
+            )
+            .unwrap(),
+            large
+        );
+        assert_eq!(
+            ModelSize::sizes(None, Some(paper.clone()), large, "follower").unwrap(),
+            paper
+        );
+    }
 
     #[test]
     fn a_time_budget_must_be_a_positive_number_of_minutes() {

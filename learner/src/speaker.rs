@@ -71,8 +71,8 @@ pub struct SpeakerOptions {
     /// cpu or cuda.
     #[arg(long, default_value = "cpu")]
     pub device: String,
-    /// Sizes of a new speaker: paper (256-d words, 512-d LSTM) or small (32, 64: tests and
-    /// quick trials). --resume keeps the checkpoint's [default: paper].
+    /// Sizes of a new speaker: paper (256-d words, 512-d LSTM), small (32, 64: tests and
+    /// quick trials) or large (256, 1,024). --resume keeps the checkpoint's [default: paper].
     #[arg(long, value_enum)]
     pub model: Option<crate::settings::ModelSize>,
     /// Continue the run in --out from its last/ checkpoint.

@@ -282,6 +282,16 @@ impl FollowerConfig {
         }
     }
 
+    /// Larger than the paper's (not its model): a 2×512 encoder and a 1,024-d decoder,
+    /// the paper's word, action and orientation sizes and dropout rates.
+    pub fn large(vocab_size: i64, feature_dim: i64) -> FollowerConfig {
+        FollowerConfig {
+            encoder_hidden: 512,
+            hidden: 1024,
+            ..FollowerConfig::paper(vocab_size, feature_dim)
+        }
+    }
+
     /// The paper's sizes for a vocabulary and a visual feature size.
     pub fn paper(vocab_size: i64, feature_dim: i64) -> FollowerConfig {
         FollowerConfig {

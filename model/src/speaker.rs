@@ -51,6 +51,14 @@ impl SpeakerConfig {
         }
     }
 
+    /// Larger than the paper's (not its model): 1,024-d LSTMs, the paper's word size.
+    pub fn large(vocab_size: i64, feature_dim: i64) -> SpeakerConfig {
+        SpeakerConfig {
+            hidden: 1024,
+            ..SpeakerConfig::paper(vocab_size, feature_dim)
+        }
+    }
+
     /// The paper's sizes for a vocabulary and a visual feature size.
     pub fn paper(vocab_size: i64, feature_dim: i64) -> SpeakerConfig {
         SpeakerConfig {

@@ -88,6 +88,9 @@ enum Command {
         /// projected to P values).
         #[arg(long, value_name = "P")]
         view_projection: Option<i64>,
+        /// The model's sizes (`learner --model`).
+        #[arg(long, value_enum, default_value_t = learner::settings::ModelSize::Paper)]
+        model: learner::settings::ModelSize,
         #[arg(long)]
         json: bool,
     },
@@ -137,6 +140,7 @@ fn run(cli: Cli) -> Result<()> {
         transport,
         max_lag,
         view_projection,
+        model,
         json,
     }) = cli.command
     {
@@ -173,6 +177,7 @@ fn run(cli: Cli) -> Result<()> {
             threads,
             actors,
             view_projection,
+            model,
         )?;
         let text = serde_json::to_string(&report)?;
         if json {
