@@ -136,6 +136,13 @@ fn bench_data(preset: Preset, shared_data: Option<&Path>, scratch: &Path) -> Res
     })
 }
 
+/// The model a benchmark trains: `learner --model` sizes and `--view-projection`.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct BenchModel {
+    pub model: ModelSize,
+    pub view_projection: Option<i64>,
+}
+
 /// Runs the benchmark. `shared_data` is the real dataset folder when there is one;
 /// `features`, a store of it that the paper preset uses instead of random 2048-d values.
 pub fn run(
@@ -145,8 +152,10 @@ pub fn run(
     features: Option<&Path>,
     threads: i32,
     actors: BenchActors,
-    view_projection: Option<i64>,
-    model: ModelSize,
+    BenchModel {
+        model,
+        view_projection,
+    }: BenchModel,
 ) -> Result<BenchReport> {
     tch::set_num_threads(threads);
     tch::manual_seed(0);

@@ -176,8 +176,10 @@ fn run(cli: Cli) -> Result<()> {
             features.as_deref(),
             threads,
             actors,
-            view_projection,
-            model,
+            learner::bench::BenchModel {
+                model,
+                view_projection,
+            },
         )?;
         let text = serde_json::to_string(&report)?;
         if json {
