@@ -362,7 +362,7 @@ fn evaluator_reproduces_the_learner_and_r2r_score_reproduces_the_evaluator() {
     let dir = tempfile::tempdir().unwrap();
     let w = world(dir.path());
     let r = dir.path().join("run");
-    // The paper's sizes here (every other test trains the small model).
+    // The paper's sizes here (the other tests train the small model, one the large).
     ok(learner(&w, &r, "2", &["--mode", "il", "--model", "paper"]));
     let last = last_evaluation(&r);
     let results = dir.path().join("results");
