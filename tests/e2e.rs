@@ -351,6 +351,80 @@ fn large_model_trains_and_its_checkpoint_keeps_its_sizes() {
     ok(resume_to_4(&r, &[]));
 }
 
+/// `learner average` of a run's kept checkpoints writes a checkpoint of the mean weights
+/// that the evaluator takes as any other; fewer than two checkpoints are refused.
+#[test]
+fn averaged_checkpoints_evaluate_as_any_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = world(dir.path());
+    let r = dir.path().join("run");
+    ok(learner(&w, &r, "6", &["--mode", "il", "--keep-evaluated"]));
+    let avg = dir.path().join("avg");
+    let out = ok(run(
+        "learner",
+        &[
+            "average",
+            "--run",
+            &s(&r),
+            "--from",
+            "2",
+            "--to",
+            "6",
+            "--out",
+            &s(&avg),
+        ],
+    ));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON line");
+    assert_eq!(report["iteration"], 6);
+    assert_eq!(report["averaged"], serde_json::json!([2, 4, 6]));
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(avg.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["averaged"], serde_json::json!([2, 4, 6]));
+    assert_ne!(
+        std::fs::read(avg.join("model.safetensors")).unwrap(),
+        std::fs::read(r.join("ckpt/6/model.safetensors")).unwrap(),
+        "the mean is not the last checkpoint's weights"
+    );
+    let eval = ok(run(
+        "evaluator",
+        &[
+            "run",
+            "--checkpoint",
+            &s(&avg),
+            "--data-dir",
+            &w,
+            "--split",
+            "val_unseen",
+            "--json",
+        ],
+    ));
+    let eval: serde_json::Value = serde_json::from_slice(&eval.stdout).unwrap();
+    let sr = eval["val_unseen"]["sr"].as_f64().expect("a success rate");
+    assert!((0.0..=1.0).contains(&sr), "{sr}");
+    assert_eq!(
+        eval["val_unseen"]["episodes"],
+        last_evaluation(&r)["val_unseen"]["episodes"],
+        "every episode of the split"
+    );
+    refused(
+        run(
+            "learner",
+            &[
+                "average",
+                "--run",
+                &s(&r),
+                "--from",
+                "6",
+                "--to",
+                "6",
+                "--out",
+                &s(&dir.path().join("one")),
+            ],
+        ),
+        "learner average needs at least two checkpoints",
+    );
+}
+
 /// The last line of a run's metrics.jsonl (its last evaluation).
 fn last_evaluation(run: &Path) -> serde_json::Value {
     let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();

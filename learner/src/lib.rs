@@ -111,6 +111,31 @@ impl VtraceTally {
     }
 }
 
+/// The checkpoints a run kept (`--keep-evaluated`: `<run>/ckpt/<iteration>`) with
+/// `from ≤ iteration ≤ to`, by iteration.
+pub fn kept_checkpoints(run: &Path, from: u64, to: u64) -> Result<Vec<std::path::PathBuf>> {
+    let kept = run.join(run::KEPT);
+    let entries = std::fs::read_dir(&kept)
+        .with_context(|| format!("{}: no kept checkpoints (--keep-evaluated)", kept.display()))?;
+    let mut found = Vec::new();
+    for entry in entries {
+        let path = entry
+            .with_context(|| format!("reading {}", kept.display()))?
+            .path();
+        let iteration = path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .and_then(|n| n.parse::<u64>().ok());
+        if let Some(i) = iteration.filter(|i| (from..=to).contains(i))
+            && path.join("manifest.json").is_file()
+        {
+            found.push((i, path));
+        }
+    }
+    found.sort();
+    Ok(found.into_iter().map(|(_, p)| p).collect())
+}
+
 /// Seed of iteration `iter` of a run: every random draw of that iteration comes from it.
 pub fn iteration_seed(run_seed: u64, iter: u64) -> u64 {
     derive_seed(run_seed, iter)

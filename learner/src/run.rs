@@ -559,6 +559,7 @@ impl<'r> Session<'r> {
             mode: format!("{:?}", record.mode).to_lowercase(),
             lr: record.lr,
             training: serde_json::to_value(record).expect("serialisable"),
+            averaged: Vec::new(),
         }
     }
 

@@ -26,6 +26,10 @@ pub struct Manifest {
     /// The training settings of the run that wrote it (what `--resume` continues).
     #[serde(default)]
     pub training: serde_json::Value,
+    /// The iterations of the checkpoints whose weights were averaged into this one
+    /// ([`average`]); empty for a checkpoint a run wrote.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub averaged: Vec<u64>,
 }
 
 /// The manifest of a speaker checkpoint (`learner speaker`).
@@ -64,6 +68,12 @@ pub enum CheckpointError {
     },
     #[error("{path}: {reason}")]
     Optimizer { path: PathBuf, reason: String },
+    #[error("{path}: cannot be averaged with {first}: {reason}")]
+    Incompatible {
+        path: PathBuf,
+        first: PathBuf,
+        reason: String,
+    },
     #[error("{path}: vocabulary has {words} words but the model's embedding has {embedding}")]
     Vocabulary {
         path: PathBuf,
@@ -251,6 +261,76 @@ pub fn load_optimizer(dir: &Path) -> Result<Vec<(String, Tensor)>, CheckpointErr
     Tensor::read_safetensors(&path).map_err(|source| CheckpointError::Tensors { path, source })
 }
 
+/// Averages the follower weights of `dirs` (checkpoints of one run, or of runs with the
+/// same model, vocabulary and feature store) into the checkpoint `out`: each weight is the
+/// mean of its values, summed in f64. The manifest and the optimizer state are those of the
+/// checkpoint with the highest iteration, and the manifest lists the averaged iterations
+/// (`averaged`), so `--init`, `--resume`, the evaluator and the services take it as any other.
+/// A checkpoint whose sizes, vocabulary, dataset hash or feature store differ from the
+/// first's is refused by name, as is a weight file that does not fit its manifest.
+pub fn average(dirs: &[PathBuf], out: &Path) -> Result<Manifest, CheckpointError> {
+    let (first_dir, rest) = dirs.split_first().ok_or_else(|| CheckpointError::Incompatible {
+        path: out.to_owned(),
+        first: out.to_owned(),
+        reason: "no checkpoint to average".into(),
+    })?;
+    let first = read_manifest(first_dir)?;
+    let mut manifests = vec![first.clone()];
+    for dir in rest {
+        let m = read_manifest(dir)?;
+        let differs = if m.follower != first.follower {
+            Some("the model's configuration (sizes, feature width, projection) differs")
+        } else if m.vocab.words() != first.vocab.words() {
+            Some("the vocabulary differs")
+        } else if m.dataset_hash != first.dataset_hash {
+            Some("the training split or feature store differs (dataset hash)")
+        } else {
+            None
+        };
+        if let Some(reason) = differs {
+            return Err(CheckpointError::Incompatible {
+                path: dir.clone(),
+                first: first_dir.clone(),
+                reason: reason.into(),
+            });
+        }
+        manifests.push(m);
+    }
+    let mut vs = nn::VarStore::new(tch::Device::Cpu);
+    let _follower = crate::follower::Follower::new(&vs.root(), first.follower.clone());
+    let mut sums: std::collections::BTreeMap<String, Tensor> = Default::default();
+    for (dir, m) in dirs.iter().zip(&manifests) {
+        load_weights(dir, &mut vs, m, m.follower.feature_dim)?;
+        for (name, t) in vs.variables() {
+            let t = t.to_kind(tch::Kind::Double);
+            match sums.get_mut(&name) {
+                Some(sum) => *sum += t,
+                // A copy: the next checkpoint is loaded into the same variables.
+                None => {
+                    sums.insert(name, t.copy());
+                }
+            }
+        }
+    }
+    let n = dirs.len() as f64;
+    tch::no_grad(|| {
+        for (name, mut var) in vs.variables() {
+            let mean = (&sums[&name] / n).to_kind(var.kind());
+            var.copy_(&mean);
+        }
+    });
+    let latest = (0..dirs.len())
+        .max_by_key(|&i| manifests[i].iteration)
+        .expect("at least one checkpoint");
+    let optimizer = load_optimizer(&dirs[latest])?;
+    let mut manifest = manifests[latest].clone();
+    let mut iterations: Vec<u64> = manifests.iter().map(|m| m.iteration).collect();
+    iterations.sort_unstable();
+    manifest.averaged = iterations;
+    save(out, &vs, &optimizer, &manifest)?;
+    Ok(manifest)
+}
+
 /// A speaker loaded from its checkpoint for inference (the var store keeps its weights).
 #[derive(Debug)]
 pub struct LoadedSpeaker {
@@ -297,6 +377,137 @@ mod tests {
     /// A save killed after its first rename leaves `dir.old`: the next save still works
     /// (the observed failure: "Directory not empty" on resume), and a save killed between
     /// the renames is undone when the checkpoint is read.
+    /// Writes a follower checkpoint of `config` at `iteration` with weights drawn from
+    /// `seed`, and returns its var store.
+    fn follower_checkpoint(
+        dir: &Path,
+        config: &FollowerConfig,
+        vocab: &Vocab,
+        iteration: u64,
+        seed: i64,
+    ) -> nn::VarStore {
+        tch::manual_seed(seed);
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let _f = crate::follower::Follower::new(&vs.root(), config.clone());
+        let manifest = Manifest {
+            format: 1,
+            follower: config.clone(),
+            vocab: vocab.clone(),
+            dataset_hash: "00ff".into(),
+            feature_store: "f.r2rf".into(),
+            iteration,
+            seed: 0,
+            mode: "ilrl".into(),
+            lr: 1e-4,
+            training: serde_json::json!({"iters": iteration}),
+            averaged: Vec::new(),
+        };
+        let optimizer = vec![(
+            format!("step{iteration}"),
+            Tensor::from_slice(&[iteration as f32]),
+        )];
+        save(dir, &vs, &optimizer, &manifest).unwrap();
+        vs
+    }
+
+    /// Each weight of the average is the mean of the checkpoints' (worked out here from
+    /// the saved weights); the manifest and optimizer state are the latest's, with the
+    /// averaged iterations listed; it loads as any checkpoint; a checkpoint of another
+    /// model or vocabulary is refused naming it, and a missing one names its manifest.
+    #[test]
+    fn the_average_of_checkpoints_is_the_mean_of_each_weight_and_the_latest_manifest() {
+        let d = tempfile::tempdir().unwrap();
+        let words: Vec<String> = ["<pad>", "<unk>", "<bos>", "<eos>", "left", "stop"]
+            .map(String::from)
+            .to_vec();
+        let vocab = Vocab::from_words(words.clone());
+        let config = FollowerConfig::small(vocab.len() as i64, 4);
+        let dirs: Vec<PathBuf> = [600, 200, 400]
+            .iter()
+            .map(|i| d.path().join(format!("ckpt/{i}")))
+            .collect();
+        let stores: Vec<nn::VarStore> = dirs
+            .iter()
+            .zip([600u64, 200, 400])
+            .enumerate()
+            .map(|(k, (dir, it))| follower_checkpoint(dir, &config, &vocab, it, 10 + k as i64))
+            .collect();
+        let out = d.path().join("avg");
+        let manifest = average(&dirs, &out).unwrap();
+        assert_eq!(manifest.iteration, 600, "the latest checkpoint's manifest");
+        assert_eq!(manifest.averaged, vec![200, 400, 600]);
+        assert_eq!(manifest.training, serde_json::json!({"iters": 600}));
+        let read = read_manifest(&out).unwrap();
+        assert_eq!(
+            read, manifest,
+            "the manifest on disk lists the averaged iterations"
+        );
+        let opt = load_optimizer(&out).unwrap();
+        assert_eq!(opt.len(), 1);
+        assert_eq!(opt[0].0, "step600", "the latest checkpoint's optimizer state");
+
+        let mut vs = nn::VarStore::new(tch::Device::Cpu);
+        let _f = crate::follower::Follower::new(&vs.root(), config.clone());
+        load_weights(&out, &mut vs, &read, 4).unwrap();
+        let averaged = vs.variables();
+        let parts: Vec<_> = stores.iter().map(|s| s.variables()).collect();
+        assert!(averaged.len() > 10, "every weight of the follower");
+        let mut differed = 0;
+        for (name, t) in &averaged {
+            let values: Vec<Vec<f32>> = parts
+                .iter()
+                .map(|p| Vec::<f32>::try_from(p[name].flatten(0, -1)).unwrap())
+                .collect();
+            let got = Vec::<f32>::try_from(t.flatten(0, -1)).unwrap();
+            for (j, g) in got.iter().enumerate() {
+                let mean =
+                    (f64::from(values[0][j]) + f64::from(values[1][j]) + f64::from(values[2][j])) / 3.0;
+                assert!(
+                    (f64::from(*g) - mean).abs() <= 1e-6 * mean.abs().max(1.0),
+                    "{name}[{j}]: {g} against {mean}"
+                );
+                differed += usize::from(values[0][j] != values[1][j]);
+            }
+        }
+        assert!(
+            differed > 1000,
+            "the checkpoints' weights differ, so the mean is not one of them"
+        );
+
+        // Another model's sizes, another vocabulary: refused naming the checkpoint.
+        let other = d.path().join("other");
+        follower_checkpoint(
+            &other,
+            &FollowerConfig {
+                hidden: 32,
+                ..config.clone()
+            },
+            &vocab,
+            800,
+            3,
+        );
+        let err = average(&[dirs[0].clone(), other.clone()], &d.path().join("bad"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("other") && err.contains("configuration"), "{err}");
+        let mut swapped = words.clone();
+        swapped.swap(4, 5);
+        let renamed = d.path().join("renamed");
+        follower_checkpoint(&renamed, &config, &Vocab::from_words(swapped), 800, 3);
+        let err = average(&[dirs[0].clone(), renamed], &d.path().join("bad"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("renamed") && err.contains("vocabulary"), "{err}");
+        let err = average(
+            &[dirs[0].clone(), d.path().join("missing")],
+            &d.path().join("bad"),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("missing/manifest.json"), "{err}");
+        assert!(!d.path().join("bad").exists(), "nothing written when refused");
+    }
+
     #[test]
     fn an_interrupted_save_neither_blocks_the_next_nor_loses_the_last() {
         let d = tempfile::tempdir().unwrap();

@@ -52,6 +52,25 @@ enum Command {
         #[arg(long, default_value = "Runs compared")]
         title: String,
     },
+    /// Average the weights of several follower checkpoints into one (the mean of each
+    /// weight; the manifest and optimizer state of the latest): e.g. a run's kept
+    /// checkpoints over its plateau.
+    Average {
+        /// A checkpoint folder; repeat for each.
+        #[arg(long = "checkpoint", value_name = "DIR")]
+        checkpoints: Vec<PathBuf>,
+        /// A run folder whose kept checkpoints (`ckpt/<iteration>`, `--keep-evaluated`)
+        /// between --from and --to are averaged.
+        #[arg(long, value_name = "DIR")]
+        run: Option<PathBuf>,
+        #[arg(long, value_name = "N", requires = "run")]
+        from: Option<u64>,
+        #[arg(long, value_name = "N", requires = "run")]
+        to: Option<u64>,
+        /// The averaged checkpoint's folder.
+        #[arg(long, value_name = "DIR")]
+        out: PathBuf,
+    },
     /// Run as a rollout actor of a learner elsewhere (the `actor` binary's flags).
     Actor(transport::worker::ActorOptions),
     /// Exit 0 when a service's grpc.health.v1.Health reports SERVING (container probes).
@@ -117,6 +136,39 @@ fn run(cli: Cli) -> Result<()> {
     }) = &cli.command
     {
         print!("{}", learner::compare::write(runs, splits, select, out, title)?);
+        return Ok(());
+    }
+    if let Some(Command::Average {
+        checkpoints,
+        run,
+        from,
+        to,
+        out,
+    }) = &cli.command
+    {
+        let mut dirs = checkpoints.clone();
+        if let Some(run) = run {
+            dirs.extend(learner::kept_checkpoints(
+                run,
+                from.unwrap_or(0),
+                to.unwrap_or(u64::MAX),
+            )?);
+        }
+        if dirs.len() < 2 {
+            anyhow::bail!(
+                "learner average needs at least two checkpoints (--checkpoint DIR, or --run DIR with kept checkpoints between --from and --to); got {}",
+                dirs.len()
+            );
+        }
+        let manifest = model::checkpoint::average(&dirs, out)?;
+        println!(
+            "{}",
+            serde_json::json!({
+                "out": out,
+                "iteration": manifest.iteration,
+                "averaged": manifest.averaged,
+            })
+        );
         return Ok(());
     }
     if let Some(Command::Ablation { dir }) = &cli.command {
