@@ -374,9 +374,6 @@ pub fn load_speaker(
 mod tests {
     use super::*;
 
-    /// A save killed after its first rename leaves `dir.old`: the next save still works
-    /// (the observed failure: "Directory not empty" on resume), and a save killed between
-    /// the renames is undone when the checkpoint is read.
     /// Writes a follower checkpoint of `config` at `iteration` with weights drawn from
     /// `seed`, and returns its var store.
     fn follower_checkpoint(
@@ -508,6 +505,9 @@ mod tests {
         assert!(!d.path().join("bad").exists(), "nothing written when refused");
     }
 
+    /// A save killed after its first rename leaves `dir.old`: the next save still works
+    /// (the observed failure: "Directory not empty" on resume), and a save killed between
+    /// the renames is undone when the checkpoint is read.
     #[test]
     fn an_interrupted_save_neither_blocks_the_next_nor_loses_the_last() {
         let d = tempfile::tempdir().unwrap();
