@@ -86,6 +86,11 @@ pub enum Command {
         seed: u64,
         #[arg(long, default_value_t = 1_000_000)]
         first_path_id: i64,
+        /// Leave out the routes of these splits' paths (same scan, start and goal), e.g.
+        /// the evaluation paths of the buildings pre-exploration samples in; a split name or
+        /// an R2R-format file (a path ending in .json), repeatable or comma-separated.
+        #[arg(long, value_delimiter = ',', value_name = "SPLIT")]
+        exclude_split: Vec<String>,
         /// Output R2R JSON file.
         #[arg(long, value_name = "FILE")]
         out: PathBuf,
@@ -441,6 +446,7 @@ pub fn run(cli: Cli, allocations: &dyn Fn() -> u64) -> Result<()> {
             min_length,
             seed,
             first_path_id,
+            exclude_split,
             out,
             json,
         } => {
@@ -451,6 +457,20 @@ pub fn run(cli: Cli, allocations: &dyn Fn() -> u64) -> Result<()> {
             };
             let world = World::load_scans(&data.data_dir, &names)?;
             let indices: Vec<u32> = (0..world.scans().len() as u32).collect();
+            let mut exclude = std::collections::HashSet::new();
+            for name in &exclude_split {
+                let file = if name.ends_with(".json") {
+                    PathBuf::from(name)
+                } else {
+                    split_path(&data.data_dir, name)
+                };
+                for p in sim::dataset::read_r2r(&file)? {
+                    let (Some(start), Some(goal)) = (p.path.first(), p.path.last()) else {
+                        bail!("{}: path {:?} has no viewpoints", file.display(), p.path_id);
+                    };
+                    exclude.insert((p.scan.clone(), start.clone(), goal.clone()));
+                }
+            }
             let filter = sim::routes::RouteFilter {
                 min_edges,
                 max_edges,
@@ -459,14 +479,28 @@ pub fn run(cli: Cli, allocations: &dyn Fn() -> u64) -> Result<()> {
                 per_scan: (per_scan > 0).then_some(per_scan),
                 seed,
                 first_path_id,
+                exclude,
             };
-            let routes = sim::routes::sample_routes(&world, &indices, &filter);
+            let (routes, removed) = sim::routes::sample_routes_counting(&world, &indices, &filter);
             write_r2r(&out, &routes)?;
-            let value =
-                json!({ "out": out.display().to_string(), "routes": routes.len(), "scans": names.len() });
+            let value = json!({
+                "out": out.display().to_string(),
+                "routes": routes.len(),
+                "scans": names.len(),
+                "excluded_paths": filter.exclude.len(),
+                "excluded_routes": removed,
+            });
             emit(json, &value, || {
+                let excluded = if filter.exclude.is_empty() {
+                    String::new()
+                } else {
+                    format!(
+                        "; {removed} qualifying routes left out as the routes of {} excluded paths",
+                        filter.exclude.len()
+                    )
+                };
                 format!(
-                    "wrote {} routes in {} scans to {}",
+                    "wrote {} routes in {} scans to {}{excluded}",
                     routes.len(),
                     names.len(),
                     out.display()

@@ -4,7 +4,7 @@
 use std::path::Path;
 use std::process::{Command, Output};
 
-use sim::fixture::{self, A, B, C, E};
+use sim::fixture::{self, A, B, C, D, E};
 
 fn r2r(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_r2r"))
@@ -214,6 +214,57 @@ fn stats_features_and_routes_commands() {
             .iter()
             .all(|r| r["instructions"].as_array().unwrap().is_empty())
     );
+
+    // Pre-exploration without the evaluation paths: val_seen's two paths (E→…→D, B→C) are
+    // among the 20 and are left out by their ends; the other 18 keep their order.
+    let ends = |r: &serde_json::Value| {
+        let p = r["path"].as_array().unwrap();
+        (
+            p[0].as_str().unwrap().to_owned(),
+            p[p.len() - 1].as_str().unwrap().to_owned(),
+        )
+    };
+    let kept = dir.path().join("R2R_pre.json");
+    let routes_excluding = |exclude: &str| {
+        r2r(&[
+            "routes",
+            "--data-dir",
+            &d,
+            "--min-edges",
+            "1",
+            "--min-length",
+            "0",
+            "--per-scan",
+            "0",
+            "--exclude-split",
+            exclude,
+            "--out",
+            kept.to_str().unwrap(),
+            "--json",
+        ])
+    };
+    let v = json_of(&routes_excluding("val_seen"));
+    assert_eq!(
+        (v["routes"].as_u64(), v["excluded_routes"].as_u64()),
+        (Some(18), Some(2))
+    );
+    assert_eq!(v["excluded_paths"], 2);
+    let left: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(&kept).unwrap()).unwrap();
+    let expected: Vec<_> = written
+        .iter()
+        .map(ends)
+        .filter(|e| *e != (E.to_owned(), D.to_owned()) && *e != (B.to_owned(), C.to_owned()))
+        .collect();
+    assert_eq!(left.iter().map(ends).collect::<Vec<_>>(), expected);
+    // The same paths given as an R2R-format file; a split that does not exist is refused
+    // naming its file.
+    let file = dir.path().join("R2R_val_seen.json");
+    assert_eq!(json_of(&routes_excluding(file.to_str().unwrap()))["routes"], 18);
+    let out = routes_excluding("nosuch");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("R2R_nosuch.json"), "{err}");
 }
 
 #[test]

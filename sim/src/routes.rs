@@ -1,6 +1,8 @@
 //! Route sampler for augmentation: shortest-path routes filtered like R2R's (number of
 //! edges, minimum length), deterministic by seed, as R2R JSON without instructions.
 
+use std::collections::HashSet;
+
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 
@@ -19,6 +21,10 @@ pub struct RouteFilter {
     pub seed: u64,
     /// `path_id` of the first route; later ones count up.
     pub first_path_id: i64,
+    /// Routes never sampled, as (scan, start viewpoint, goal viewpoint): a route is the
+    /// shortest path between its ends, so this leaves out e.g. a split's evaluation paths.
+    /// Removed before `per_scan` is applied; the other routes keep their order.
+    pub exclude: HashSet<(String, String, String)>,
 }
 
 impl Default for RouteFilter {
@@ -31,13 +37,20 @@ impl Default for RouteFilter {
             per_scan: Some(100),
             seed: 0,
             first_path_id: 1_000_000,
+            exclude: HashSet::new(),
         }
     }
 }
 
 /// Samples routes in `scans` (indices into `world`), in the given order.
 pub fn sample_routes(world: &World, scans: &[u32], filter: &RouteFilter) -> Vec<R2rPath> {
+    sample_routes_counting(world, scans, filter).0
+}
+
+/// [`sample_routes`], with the number of qualifying routes that `filter.exclude` left out.
+pub fn sample_routes_counting(world: &World, scans: &[u32], filter: &RouteFilter) -> (Vec<R2rPath>, usize) {
     let mut out = Vec::new();
+    let mut removed = 0;
     let mut next_id = filter.first_path_id;
     for &scan_index in scans {
         let scan = world.scan(scan_index);
@@ -63,6 +76,19 @@ pub fn sample_routes(world: &World, scans: &[u32], filter: &RouteFilter) -> Vec<
             }
         }
         pairs.shuffle(&mut rng);
+        if !filter.exclude.is_empty() {
+            let excluded = |a: u32, b: u32| {
+                let key = (
+                    scan.name().to_owned(),
+                    scan.viewpoint_id(a).to_owned(),
+                    scan.viewpoint_id(b).to_owned(),
+                );
+                filter.exclude.contains(&key)
+            };
+            let before = pairs.len();
+            pairs.retain(|&(a, b)| !excluded(a, b));
+            removed += before - pairs.len();
+        }
         if let Some(k) = filter.per_scan {
             pairs.truncate(k);
         }
@@ -79,5 +105,5 @@ pub fn sample_routes(world: &World, scans: &[u32], filter: &RouteFilter) -> Vec<
             next_id += 1;
         }
     }
-    out
+    (out, removed)
 }

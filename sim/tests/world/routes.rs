@@ -59,3 +59,46 @@ fn sampled_routes_are_filtered_shortest_paths_and_deterministic() {
     let split = sim::Split::load_file(&path, "aug", &world).unwrap();
     assert_eq!((split.routes.len(), split.episodes.len()), (50, 0));
 }
+
+#[test]
+fn excluded_routes_are_left_out_before_the_per_scan_cut() {
+    let entries = sim::toy::grid_building(0, 5, 0.6);
+    let scan = sim::Scan::from_entries("toy0", &entries, std::path::Path::new("<memory>")).unwrap();
+    let world = sim::World::from_scans(vec![scan]);
+    let all = RouteFilter {
+        per_scan: None,
+        ..Default::default()
+    };
+    let (every, none_removed) = sim::routes::sample_routes_counting(&world, &[0], &all);
+    assert_eq!(none_removed, 0);
+    assert!(every.len() > 20, "{} routes", every.len());
+    let ends =
+        |r: &sim::dataset::R2rPath| (r.scan.clone(), r.path[0].clone(), r.path.last().unwrap().clone());
+    // Leave out the 1st, 4th and 10th routes, and a pair from a scan not sampled.
+    let mut exclude: std::collections::HashSet<_> = [0, 3, 9].iter().map(|&i| ends(&every[i])).collect();
+    exclude.insert(("elsewhere".into(), "a".into(), "b".into()));
+    let filter = RouteFilter {
+        exclude,
+        ..all.clone()
+    };
+    let (kept, removed) = sim::routes::sample_routes_counting(&world, &[0], &filter);
+    assert_eq!((kept.len(), removed), (every.len() - 3, 3));
+    let expected: Vec<_> = every
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| ![0, 3, 9].contains(i))
+        .map(|(_, r)| r.path.clone())
+        .collect();
+    assert_eq!(kept.iter().map(|r| r.path.clone()).collect::<Vec<_>>(), expected);
+    // With a per-scan cut the cut still yields its count, none of them excluded.
+    let cut = RouteFilter {
+        per_scan: Some(10),
+        ..filter.clone()
+    };
+    let first = sim::routes::sample_routes(&world, &[0], &cut);
+    assert_eq!(first.len(), 10);
+    assert_eq!(
+        first.iter().map(|r| r.path.clone()).collect::<Vec<_>>(),
+        expected[..10].to_vec()
+    );
+}
