@@ -189,21 +189,24 @@ fn stats_features_and_routes_commands() {
     let b = sim::FeatureStore::open(&back).unwrap();
     assert_eq!(a.as_f32(), b.as_f32());
 
+    // Every route of 1 edge or more, with extra flags, written to `out`.
+    let sample = |extra: &[&str], out: &Path| {
+        let out = dir_arg(out);
+        let mut args = vec![
+            "routes",
+            "--data-dir",
+            &d,
+            "--min-edges",
+            "1",
+            "--min-length",
+            "0",
+        ];
+        args.extend(["--per-scan", "0", "--out", &out, "--json"]);
+        args.extend_from_slice(extra);
+        r2r(&args)
+    };
     let routes = dir.path().join("R2R_aug.json");
-    let v = json_of(&r2r(&[
-        "routes",
-        "--data-dir",
-        &d,
-        "--min-edges",
-        "1",
-        "--min-length",
-        "0",
-        "--per-scan",
-        "0",
-        "--out",
-        &dir_arg(&routes),
-        "--json",
-    ]));
+    let v = json_of(&sample(&[], &routes));
     // 5 viewpoints, all connected: 20 ordered pairs, each a shortest path of 1–3 edges.
     assert_eq!(v["routes"], 20);
     let written: Vec<serde_json::Value> =
@@ -225,24 +228,7 @@ fn stats_features_and_routes_commands() {
         )
     };
     let kept = dir.path().join("R2R_pre.json");
-    let routes_excluding = |exclude: &str| {
-        r2r(&[
-            "routes",
-            "--data-dir",
-            &d,
-            "--min-edges",
-            "1",
-            "--min-length",
-            "0",
-            "--per-scan",
-            "0",
-            "--exclude-split",
-            exclude,
-            "--out",
-            kept.to_str().unwrap(),
-            "--json",
-        ])
-    };
+    let routes_excluding = |exclude: &str| sample(&["--exclude-split", exclude], &kept);
     let v = json_of(&routes_excluding("val_seen"));
     assert_eq!(
         (v["routes"].as_u64(), v["excluded_routes"].as_u64()),
