@@ -817,12 +817,7 @@ fn with_back_translation<'a>(
 ) -> Result<Trainer<'a>> {
     let speaker = checkpoint::load_speaker(&bt.speaker, store.dim() as i64, device, Some(vocab))
         .with_context(|| format!("--speaker {}", bt.speaker.display()))?;
-    // A split of the dataset folder by name, or any R2R-format file by path.
-    let aug_file = if bt.aug_split.ends_with(".json") {
-        std::path::PathBuf::from(&bt.aug_split)
-    } else {
-        sim::world::split_path(&record.data_dir, &bt.aug_split)
-    };
+    let aug_file = sim::world::split_or_file(&record.data_dir, &bt.aug_split);
     let aug = Split::load_file(&aug_file, &bt.aug_split, world)?;
     if aug.routes.is_empty() {
         bail!("{}: no augmentation routes", aug_file.display());

@@ -459,11 +459,7 @@ pub fn run(cli: Cli, allocations: &dyn Fn() -> u64) -> Result<()> {
             let indices: Vec<u32> = (0..world.scans().len() as u32).collect();
             let mut exclude = std::collections::HashSet::new();
             for name in &exclude_split {
-                let file = if name.ends_with(".json") {
-                    PathBuf::from(name)
-                } else {
-                    split_path(&data.data_dir, name)
-                };
+                let file = sim::world::split_or_file(&data.data_dir, name);
                 for p in sim::dataset::read_r2r(&file)? {
                     let (Some(start), Some(goal)) = (p.path.first(), p.path.last()) else {
                         bail!("{}: path {:?} has no viewpoints", file.display(), p.path_id);

@@ -76,17 +76,16 @@ pub fn sample_routes_counting(world: &World, scans: &[u32], filter: &RouteFilter
             }
         }
         pairs.shuffle(&mut rng);
-        if !filter.exclude.is_empty() {
-            let excluded = |a: u32, b: u32| {
-                let key = (
-                    scan.name().to_owned(),
-                    scan.viewpoint_id(a).to_owned(),
-                    scan.viewpoint_id(b).to_owned(),
-                );
-                filter.exclude.contains(&key)
-            };
+        // This scan's excluded pairs as viewpoint indices (ids it does not have match nothing).
+        let excluded: HashSet<(u32, u32)> = filter
+            .exclude
+            .iter()
+            .filter(|(s, _, _)| s == scan.name())
+            .filter_map(|(_, a, b)| Some((scan.index_of(a)?, scan.index_of(b)?)))
+            .collect();
+        if !excluded.is_empty() {
             let before = pairs.len();
-            pairs.retain(|&(a, b)| !excluded(a, b));
+            pairs.retain(|pair| !excluded.contains(pair));
             removed += before - pairs.len();
         }
         if let Some(k) = filter.per_scan {

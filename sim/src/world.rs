@@ -30,6 +30,15 @@ pub fn split_path(data_dir: &Path, split: &str) -> PathBuf {
     data_dir.join(format!("R2R_{split}.json"))
 }
 
+/// A split of `data_dir` by name, or any R2R-format file by path (a name ending in `.json`).
+pub fn split_or_file(data_dir: &Path, name: &str) -> PathBuf {
+    if name.ends_with(".json") {
+        PathBuf::from(name)
+    } else {
+        split_path(data_dir, name)
+    }
+}
+
 /// Names of all scans with a connectivity file in `data_dir`, sorted.
 pub fn scan_names(data_dir: &Path) -> Result<Vec<String>, WorldError> {
     let dir = data_dir.join("connectivity");
